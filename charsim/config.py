@@ -1,0 +1,283 @@
+"""Typed scenario configuration (pydantic), loaded from YAML.
+
+Every field carries its unit in brackets. Unknown keys are rejected with the key named,
+and every CLI option of ``charsim run`` maps onto exactly one field here.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from charsim.errors import ConfigError
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class SimConfig(_Model):
+    """How SUMO runs."""
+
+    backend: Literal["libsumo", "traci"] = "libsumo"
+    """SUMO connection: in-process libsumo (fast, default) or a TraCI socket (GUI, co-simulation)."""
+    gui: bool = False
+    """Start ``sumo-gui`` instead of ``sumo`` (needs ``backend: traci`` and a display)."""
+    step_length: float = Field(0.1, gt=0.0, le=1.0)
+    """Simulation step [s]."""
+    steps: int = Field(1200, ge=1)
+    """Number of simulation steps a run lasts [steps]."""
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    """Root seed: derives the numpy Generator, SUMO's ``--seed`` and the torch seed."""
+    time_to_teleport: float = 120.0
+    """SUMO ``--time-to-teleport`` [s]: a vehicle stuck this long is teleported (and recorded); -1 disables."""
+    collision_action: Literal["remove", "warn", "teleport", "none"] = "remove"
+    """SUMO ``--collision.action`` on a collision (both vehicles are recorded in every case)."""
+    traci_port: int | None = Field(None, ge=1024, le=65535)
+    """TCP port for the TraCI backend [port]; ``None`` picks a free one."""
+    num_clients: int = Field(1, ge=1, le=16)
+    """TraCI clients SUMO waits for (co-simulation: other clients join with their own order)."""
+
+
+class DemandConfig(_Model):
+    """Traffic entering the network."""
+
+    density: float = Field(400.0, ge=0.0)
+    """Arrival rate per entry edge [veh/h per entry] (Poisson arrivals)."""
+    total_density: float | None = Field(None, ge=0.0)
+    """If set, the total arrival rate over all entries [veh/h]; overrides ``density``."""
+    controlled_share: float = Field(0.3, ge=0.0, le=1.0)
+    """Probability that an inserted vehicle is RL-controlled [-]."""
+    controlled_count: int | None = Field(None, ge=0)
+    """If set: keep up to this many controlled vehicles in the network [veh]; a new
+    vehicle is controlled while fewer are present (``controlled_share`` is then ignored)."""
+    max_controlled: int | None = Field(None, ge=0)
+    """Stop making vehicles controlled after this many in the whole run [veh]."""
+    allow_uturn: bool = False
+    """Allow routes that leave the roundabout on the arm they entered from."""
+
+    @field_validator("density", "total_density")
+    @classmethod
+    def _finite(cls, v: float | None) -> float | None:
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"density must be a finite number of veh/h, got {v}")
+        return v
+
+
+class CharacterConfig(_Model):
+    """The character space (paper Definition 2.1) controlled vehicles draw from."""
+
+    family: Literal["truncnorm", "gaussian", "gamma", "poisson"] = "truncnorm"
+    """Character distribution family."""
+    low: float = 0.0
+    """Lower bound a of the character box (and of c_mu) [-]."""
+    high: float = 1.0
+    """Upper bound b of the character box (and of c_mu) [-]."""
+    sigma_low: float = Field(0.0, ge=0.0)
+    """Smallest c_sigma drawn for a vehicle [-] (0 = deterministic character)."""
+    sigma_high: float = Field(0.2, ge=0.0)
+    """Largest c_sigma drawn for a vehicle [-]."""
+    mode: Literal["expected", "sampled"] = "expected"
+    """``expected``: the policy sees (c_mu, c_sigma) and the reward uses the expected
+    character (paper eq. 1); ``sampled``: a momentary character c_t ~ f(c; c_mu, c_sigma)
+    is redrawn every ``resample_s`` and the policy sees (c_t, 0)."""
+    resample_s: float = Field(5.0, gt=0.0)
+    """Time between two momentary-character draws in ``sampled`` mode [s]."""
+
+    @model_validator(mode="after")
+    def _box(self) -> CharacterConfig:
+        for name in ("low", "high", "sigma_low", "sigma_high"):
+            v = getattr(self, name)
+            if not math.isfinite(v):
+                raise ValueError(f"character {name}={v} must be finite")
+        if self.low >= self.high:
+            raise ValueError(
+                f"character bounds a={self.low} >= b={self.high}; need low < high"
+            )
+        if self.sigma_low > self.sigma_high:
+            raise ValueError(
+                f"character sigma_low={self.sigma_low} > sigma_high={self.sigma_high}; "
+                "need sigma_low <= sigma_high"
+            )
+        return self
+
+    def space(self) -> Any:
+        """The :class:`charsim.character.CharacterSpace` this config describes."""
+        from charsim.character import CharacterSpace
+
+        return CharacterSpace(
+            family=self.family,
+            low=self.low,
+            high=self.high,
+            sigma_low=self.sigma_low,
+            sigma_high=self.sigma_high,
+        )
+
+
+class ControlConfig(_Model):
+    """Who drives the controlled vehicles and how much SUMO may interfere."""
+
+    controller: str = "sumo"
+    """Controller name: ``sumo`` (SUMO drives, actions are observed), ``keep`` (hold speed
+    and lane), ``random`` (uniform random actions); the trained policy comes later."""
+    guard: Literal["none", "junction", "full"] = "none"
+    """SUMO safety checks on RL actions: ``none`` (speed mode 0: the action is what
+    happens), ``junction`` (SUMO still yields at junctions, speed mode 8), ``full``
+    (SUMO's safe speed caps the action, speed mode 31)."""
+    lane_change_mode: int = Field(1, ge=0, le=4095)
+    """SUMO lane-change mode bitset for controlled vehicles; default 1 lets SUMO make only
+    the strategic changes a route needs, everything else is the RL intent."""
+    decision_interval: float = Field(0.1, gt=0.0)
+    """Time between two RL decisions [s]; the action is held (repeated) in between.
+    Must be a multiple of the step length."""
+
+
+class RewardConfig(_Model):
+    """Reward components (charsim.rewards) and the fixed terms outside the character."""
+
+    components: list[str] = Field(default_factory=lambda: ["speed", "safety", "comfort"])
+    """Names of the character-weighted reward components R_1..R_N (registry names)."""
+    time_gap_ref: float = Field(1.5, gt=0.0)
+    """Reference time gap of the safety term: zero reward at this gap [s]."""
+    time_gap_max: float = Field(6.0, gt=0.0)
+    """Time gap beyond which more gap earns no more safety reward [s]."""
+    jerk_ref: float = Field(10.0, gt=0.0)
+    """Jerk that costs one comfort unit [m/s^3]."""
+    lane_change_cost: float = Field(0.5, ge=0.0)
+    """Comfort cost of one lane change [-]."""
+    collision_penalty: float = Field(10.0, ge=0.0)
+    """Fixed-weight penalty on a collision or teleport, outside the character [-]."""
+    progress_weight: float = Field(0.0, ge=0.0)
+    """Fixed weight of the route-progress term (distance driven / 10 m per step) [-]."""
+
+    @model_validator(mode="after")
+    def _gaps(self) -> RewardConfig:
+        if self.time_gap_ref >= self.time_gap_max:
+            raise ValueError(
+                f"time_gap_ref={self.time_gap_ref} must be < time_gap_max={self.time_gap_max}"
+            )
+        return self
+
+
+class ScenarioConfig(_Model):
+    """One scenario: network, demand, characters, control and rewards."""
+
+    name: str = "roundabout"
+    """Scenario name (free text, shown in reports)."""
+    net: str | None = None
+    """SUMO network file (.net.xml); ``None`` = the shipped default roundabout."""
+    vtypes: str | None = None
+    """SUMO additional file with the vType ``charsim_rl`` and vTypeDistribution
+    ``background``; ``None`` = the shipped one."""
+    sim: SimConfig = Field(default_factory=SimConfig)
+    demand: DemandConfig = Field(default_factory=DemandConfig)
+    character: CharacterConfig = Field(default_factory=CharacterConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    reward: RewardConfig = Field(default_factory=RewardConfig)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ScenarioConfig:
+        ratio = self.control.decision_interval / self.sim.step_length
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(
+                f"control.decision_interval={self.control.decision_interval} s is not a "
+                f"positive multiple of sim.step_length={self.sim.step_length} s"
+            )
+        if self.sim.gui and self.sim.backend != "traci":
+            raise ValueError("sim.gui=true needs sim.backend='traci' (libsumo has no GUI)")
+        if len(self.reward.components) != 3:
+            # The character space is 3-D throughout (paper section 4).
+            raise ValueError(
+                f"reward.components has {len(self.reward.components)} names; "
+                "need exactly 3 (one per character component)"
+            )
+        return self
+
+    @property
+    def action_repeat(self) -> int:
+        """Simulation steps per RL decision [steps]."""
+        return int(round(self.control.decision_interval / self.sim.step_length))
+
+    def to_yaml(self) -> str:
+        """The resolved config as YAML (what a run directory stores)."""
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _format_validation_error(exc: ValidationError, source: str) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    if err["type"] == "extra_forbidden":
+        return f"{source}: unknown key {loc!r}"
+    value = err.get("input")
+    msg = err["msg"].removeprefix("Value error, ")
+    if isinstance(value, dict):
+        return f"{source}: {loc}: {msg}"
+    return f"{source}: {loc}={value!r}: {msg}"
+
+
+def build_config(data: dict[str, Any] | None = None, source: str = "config") -> ScenarioConfig:
+    """Validate a plain dict into a :class:`ScenarioConfig`.
+
+    Raises:
+        ConfigError: a key is unknown or a value is invalid; the message names it.
+    """
+    try:
+        return ScenarioConfig.model_validate(data or {})
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, source)) from None
+
+
+def load_config(path: str | Path) -> ScenarioConfig:
+    """Load and validate a scenario YAML file.
+
+    Raises:
+        ConfigError: missing file, malformed YAML, not a mapping, unknown key or bad value.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file '{p}' does not exist")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"config file '{p}' is not valid YAML{where}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"config file '{p}' must hold a mapping of keys, got {type(data).__name__}"
+        )
+    return build_config(data, source=str(p))
+
+
+def override(cfg: ScenarioConfig, **dotted: Any) -> ScenarioConfig:
+    """Return a copy of ``cfg`` with ``{"sim.seed": 3, "net": "x"}``-style overrides applied.
+
+    ``None`` values are skipped (an unset CLI option leaves the config as it is).
+    """
+    data = cfg.model_dump()
+    for key, value in dotted.items():
+        if value is None:
+            continue
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node[part]
+        node[parts[-1]] = value
+    return build_config(data, source="options")
+
+
+def example_scenarios() -> dict[str, Path]:
+    """Shipped example scenarios by name (``default``, ``dense``...)."""
+    root = resources.files("charsim.scenarios")
+    out: dict[str, Path] = {}
+    for entry in root.iterdir():
+        if entry.name.endswith(".yaml"):
+            out[entry.name.removesuffix(".yaml")] = Path(str(entry))
+    return out

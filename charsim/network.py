@@ -1,0 +1,653 @@
+"""SUMO road networks: build the parametric roundabout, load and inspect any net.
+
+The default network ships in ``charsim.sumo_nets`` (plain-XML sources plus the net
+compiled from them by SUMO's ``netconvert``). :func:`build_roundabout` regenerates it
+(or a variant) from a :class:`RoundaboutSpec`; :func:`inspect_net` reads any SUMO
+network with sumolib and finds what the co-simulation needs: roundabouts and their
+ring edges, the entry/exit edges at the network fringe and one route per
+entry -> exit pair.
+
+Geometry of the built roundabout (right-hand traffic, counter-clockwise ring): arm
+``i`` points at ``360 * i / arms`` degrees from east. Node ``r<i>`` is where arm ``i``
+meets the ring, node ``f<i>`` is its fringe (dead-end) node. Edge ``in_<i>`` runs
+``f<i> -> r<i>``, ``out_<i>`` runs ``r<i> -> f<i>`` and ``ring_<i>_<i+1>`` is the ring
+arc ``r<i> -> r<i+1>`` (a polyline, so its length is the real arc length).
+
+This module uses sumolib and the ``netconvert`` program only; it never imports libsumo.
+"""
+
+from __future__ import annotations
+
+import gzip
+import logging
+import math
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator, Mapping
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from importlib.resources import as_file, files
+from pathlib import Path
+from typing import Any
+from xml.sax import SAXException
+
+import sumolib
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from charsim.errors import ConfigError, NetworkError
+from charsim.sumo_paths import sumo_binary, sumo_home
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "DEFAULT_NET",
+    "NetInfo",
+    "Roundabout",
+    "RoundaboutSpec",
+    "Route",
+    "build_roundabout",
+    "default_net",
+    "inspect_net",
+    "load_net",
+    "shipped_file",
+    "write_sources",
+]
+
+#: File name of the shipped default network inside ``charsim.sumo_nets``.
+DEFAULT_NET = "roundabout.net.xml"
+#: Base name of the plain-XML sources (``<stem>.nod.xml``, ``<stem>.edg.xml``).
+SOURCE_STEM = "roundabout"
+#: Vehicle class whose permissions decide whether a lane is drivable.
+DRIVABLE_VCLASS = "passenger"
+
+# Fixed netconvert options of the built roundabout. No turnarounds: a U-turn on a
+# roundabout is a full lap of the ring, not a reversal at the arm's mouth or the fringe.
+_NETCONVERT_OPTIONS = ("--no-turnarounds", "true", "--roundabouts.guess", "false")
+
+# Shortest ring arc / arm [m] left between junctions that still counts as a road.
+_MIN_EDGE_M = 5.0
+
+# Largest angle [deg] between two shape points of a ring arc.
+_ARC_STEP_DEG = 5.0
+
+
+# ---------------------------------------------------------------------------- spec
+
+
+class RoundaboutSpec(BaseModel):
+    """Parameters of the generated roundabout; out-of-range values raise ConfigError.
+
+    Example: ``RoundaboutSpec(arms=3, ring_lanes=1, radius=20.0)``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    radius: float = Field(35.0, ge=10.0, le=200.0)
+    """Radius of the ring carriageway's centre line, the circle through the ring nodes [m]."""
+    ring_lanes: int = Field(2, ge=1, le=4)
+    """Lanes on the circulating ring [-]."""
+    arms: int = Field(4, ge=3, le=6)
+    """Number of two-way arms, evenly spaced around the ring [-]."""
+    arm_length: float = Field(200.0, ge=20.0, le=2000.0)
+    """Length of each arm from its fringe node to the ring node [m]."""
+    arm_lanes: int = Field(2, ge=1, le=4)
+    """Lanes per direction on each arm [-]."""
+    speed: float = Field(13.89, ge=1.0, le=40.0)
+    """Speed limit on the arms, and on the ring unless ``ring_speed`` is set [m/s]."""
+    ring_speed: float | None = Field(None, ge=1.0, le=40.0)
+    """Speed limit on the ring; ``None`` means the same as ``speed`` [m/s]."""
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise ConfigError(_spec_error_line(exc)) from None
+
+    @classmethod
+    def model_validate(cls, obj: Any, **kwargs: Any) -> RoundaboutSpec:  # type: ignore[override]
+        """Validate a mapping (e.g. from YAML); errors raise ConfigError like ``__init__``."""
+        try:
+            return super().model_validate(obj, **kwargs)
+        except ValidationError as exc:
+            raise ConfigError(_spec_error_line(exc)) from None
+
+    @property
+    def ring_speed_mps(self) -> float:
+        """Effective ring speed limit [m/s]."""
+        return self.speed if self.ring_speed is None else self.ring_speed
+
+    @classmethod
+    def valid_range(cls, name: str) -> tuple[float, float] | None:
+        """Inclusive ``(low, high)`` bounds of field ``name``; ``None`` if it has none."""
+        info = cls.model_fields.get(name)
+        if info is None:
+            return None
+        lo = hi = None
+        for m in info.metadata:
+            lo = getattr(m, "ge", lo)
+            hi = getattr(m, "le", hi)
+        return (lo, hi) if lo is not None and hi is not None else None
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _spec_error_line(exc: ValidationError) -> str:
+    """One line for the first problem pydantic found (field, value, what is valid)."""
+    err = exc.errors()[0]
+    inner = err.get("ctx", {}).get("error")
+    if isinstance(inner, ConfigError):  # model_validate runs __init__, which already said it
+        return str(inner)
+    name = ".".join(str(p) for p in err["loc"]) or "roundabout"
+    value = err.get("input")
+    if err["type"] == "extra_forbidden":
+        return (f"unknown roundabout parameter {name!r}; "
+                f"valid: {', '.join(RoundaboutSpec.model_fields)}")
+    rng = RoundaboutSpec.valid_range(name)
+    if rng is None:
+        return f"{name}={value!r} is invalid: {err['msg']}"
+    if err["type"] in {"greater_than_equal", "less_than_equal"}:
+        return f"{name}={_fmt(value)} is out of range; valid: {_fmt(rng[0])}..{_fmt(rng[1])}"
+    return f"{name}={value!r} is invalid ({err['msg']}); valid: {_fmt(rng[0])}..{_fmt(rng[1])}"
+
+
+# --------------------------------------------------------------------- build / sources
+
+
+def _xml_num(v: float) -> str:
+    return f"{round(v, 2) + 0.0:.2f}"  # + 0.0 turns -0.0 into 0.0
+
+
+def _node_xy(spec: RoundaboutSpec, i: int, radius: float) -> tuple[float, float]:
+    a = 2.0 * math.pi * i / spec.arms
+    return radius * math.cos(a), radius * math.sin(a)
+
+
+def _arc_shape(spec: RoundaboutSpec, i: int) -> str:
+    """Polyline of the ring arc from arm ``i`` to arm ``i+1`` (counter-clockwise)."""
+    a0 = 2.0 * math.pi * i / spec.arms
+    span = 2.0 * math.pi / spec.arms
+    steps = max(2, math.ceil(math.degrees(span) / _ARC_STEP_DEG))
+    pts = []
+    for k in range(steps + 1):
+        a = a0 + span * k / steps
+        pts.append(f"{_xml_num(spec.radius * math.cos(a))},{_xml_num(spec.radius * math.sin(a))}")
+    return " ".join(pts)
+
+
+def _ring_edge_id(spec: RoundaboutSpec, i: int) -> str:
+    return f"ring_{i}_{(i + 1) % spec.arms}"
+
+
+def _write_xml(root: ET.Element, path: Path) -> None:
+    ET.indent(root, space="    ")
+    tree = ET.ElementTree(root)
+    with open(path, "wb") as fh:
+        tree.write(fh, encoding="UTF-8", xml_declaration=True)
+        fh.write(b"\n")
+
+
+def write_sources(
+    spec: RoundaboutSpec, directory: Path, stem: str = SOURCE_STEM
+) -> tuple[Path, Path]:
+    """Write the plain-XML node and edge files of ``spec`` for netconvert.
+
+    The edge file carries an explicit ``<roundabout nodes=... edges=.../>`` element, so
+    the ring is a roundabout for SUMO without guessing.
+
+    Args:
+        spec: roundabout parameters.
+        directory: existing directory to write into.
+        stem: base name of the files.
+
+    Returns:
+        Paths of ``<stem>.nod.xml`` and ``<stem>.edg.xml``.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ConfigError(f"output directory '{directory}' does not exist; create it first")
+    n = spec.arms
+    comment = (
+        f" charsim roundabout: radius={_fmt(spec.radius)} m, ring_lanes={spec.ring_lanes},"
+        f" arms={n}, arm_length={_fmt(spec.arm_length)} m, arm_lanes={spec.arm_lanes},"
+        f" speed={_fmt(spec.speed)} m/s, ring_speed={_fmt(spec.ring_speed_mps)} m/s."
+        " Generated by charsim.network.write_sources; edit the spec, not this file. "
+    )
+
+    nodes = ET.Element("nodes")
+    nodes.append(ET.Comment(comment))
+    for i in range(n):
+        x, y = _node_xy(spec, i, spec.radius)
+        ET.SubElement(nodes, "node", id=f"r{i}", x=_xml_num(x), y=_xml_num(y), type="priority")
+    for i in range(n):
+        x, y = _node_xy(spec, i, spec.radius + spec.arm_length)
+        ET.SubElement(nodes, "node", id=f"f{i}", x=_xml_num(x), y=_xml_num(y),
+                      type="priority", fringe="outer")
+
+    edges = ET.Element("edges")
+    edges.append(ET.Comment(comment))
+    arm = {"numLanes": str(spec.arm_lanes), "speed": _xml_num(spec.speed), "priority": "2"}
+    for i in range(n):
+        ET.SubElement(edges, "edge", {"id": f"in_{i}", "from": f"f{i}", "to": f"r{i}", **arm})
+        ET.SubElement(edges, "edge", {"id": f"out_{i}", "from": f"r{i}", "to": f"f{i}", **arm})
+    # spreadType=center: the node circle is the carriageway's centre line, so ``radius``
+    # is the ring radius a driver would name (lane centres at radius +- k * lane width).
+    ring = {"numLanes": str(spec.ring_lanes), "speed": _xml_num(spec.ring_speed_mps),
+            "priority": "3", "spreadType": "center"}
+    for i in range(n):
+        ET.SubElement(edges, "edge", {"id": _ring_edge_id(spec, i), "from": f"r{i}",
+                                      "to": f"r{(i + 1) % n}", "shape": _arc_shape(spec, i),
+                                      **ring})
+    ET.SubElement(edges, "roundabout", nodes=" ".join(f"r{i}" for i in range(n)),
+                  edges=" ".join(_ring_edge_id(spec, i) for i in range(n)))
+
+    nod_path = directory / f"{stem}.nod.xml"
+    edg_path = directory / f"{stem}.edg.xml"
+    _write_xml(nodes, nod_path)
+    _write_xml(edges, edg_path)
+    return nod_path, edg_path
+
+
+def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
+    """Build the roundabout of ``spec`` with netconvert and write it to ``out``.
+
+    The write is atomic: netconvert runs in a scratch directory and the result is
+    renamed into place, so a failed build leaves ``out`` untouched (or absent).
+
+    Args:
+        spec: roundabout parameters.
+        out: target ``.net.xml`` path; its directory must exist.
+
+    Returns:
+        ``out`` as an absolute path.
+
+    Raises:
+        ConfigError: the directory of ``out`` does not exist.
+        NetworkError: netconvert failed or produced no roundabout.
+    """
+    out = Path(out).absolute()
+    if not out.parent.is_dir():
+        raise ConfigError(f"output directory '{out.parent}' does not exist; create it first")
+    with tempfile.TemporaryDirectory(prefix="charsim-net-") as tmp:
+        tmpdir = Path(tmp)
+        nod, edg = write_sources(spec, tmpdir)
+        net_name = f"{SOURCE_STEM}.net.xml"
+        # Relative names and cwd=tmp keep scratch paths out of the net's header.
+        cmd = [sumo_binary("netconvert"), "--node-files", nod.name, "--edge-files", edg.name,
+               "--output-file", net_name, *_NETCONVERT_OPTIONS]
+        log.debug("running %s", " ".join(cmd))
+        env = {**os.environ, "SUMO_HOME": str(sumo_home())}
+        try:
+            proc = subprocess.run(cmd, cwd=tmpdir, env=env, capture_output=True, text=True,
+                                  timeout=120, check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise NetworkError(f"netconvert could not run: {exc}") from None
+        for line in proc.stderr.splitlines():
+            if line.strip():
+                log.debug("netconvert: %s", line)
+        built = tmpdir / net_name
+        if proc.returncode != 0 or not built.is_file():
+            msg = next((ln for ln in proc.stderr.splitlines() if "Error" in ln),
+                       proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "")
+            raise NetworkError(f"netconvert failed (exit {proc.returncode}): {msg}")
+        _check_built(spec, load_net(built))
+        _atomic_copy(built, out)
+    log.info("wrote %s", out)
+    return out
+
+
+def _check_built(spec: RoundaboutSpec, net: sumolib.net.Net) -> None:
+    """Reject geometry netconvert could only realise with degenerate edges."""
+    if not net.getRoundabouts():
+        raise NetworkError("netconvert produced a network without a <roundabout>")
+    ring = min(net.getEdge(_ring_edge_id(spec, i)).getLength() for i in range(spec.arms))
+    if ring < _MIN_EDGE_M:
+        raise NetworkError(
+            f"radius={_fmt(spec.radius)} m is too small for {spec.arms} arms with "
+            f"{spec.arm_lanes} arm lanes and {spec.ring_lanes} ring lanes: the ring between "
+            f"two arms is {ring:.1f} m long after the junctions (need >= {_fmt(_MIN_EDGE_M)} m); "
+            "increase radius or reduce arms/lanes"
+        )
+    arm = min(net.getEdge(f"{d}_{i}").getLength() for i in range(spec.arms) for d in ("in", "out"))
+    if arm < _MIN_EDGE_M:
+        raise NetworkError(
+            f"arm_length={_fmt(spec.arm_length)} m is too short: arms are {arm:.1f} m long after "
+            f"the junctions (need >= {_fmt(_MIN_EDGE_M)} m); increase arm_length"
+        )
+
+
+def _atomic_copy(src: Path, dst: Path) -> None:
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        shutil.copyfile(src, tmp)
+        shutil.copymode(src, tmp)  # mkstemp's 0600 would make the net private
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# ------------------------------------------------------------------- shipped files
+
+
+@contextmanager
+def _shipped(name: str) -> Iterator[Path]:
+    res = files("charsim.sumo_nets").joinpath(name)
+    if not res.is_file():
+        raise NetworkError(f"shipped file {name!r} not found in charsim.sumo_nets")
+    with as_file(res) as p:
+        yield Path(p)
+
+
+_keep: ExitStack = ExitStack()  # holds extracted copies (zip installs) for the process
+
+
+def shipped_file(name: str) -> Path:
+    """Real filesystem path of a file shipped in ``charsim.sumo_nets`` (e.g. ``vtypes.add.xml``).
+
+    For a zipped install the file is extracted once and kept for the process' lifetime.
+
+    Raises:
+        NetworkError: no such shipped file.
+    """
+    return _keep.enter_context(_shipped(name))
+
+
+def default_net() -> Path:
+    """Path of the shipped default roundabout network (``roundabout.net.xml``)."""
+    return shipped_file(DEFAULT_NET)
+
+
+# ------------------------------------------------------------------------ loading
+
+
+def _open_maybe_gz(path: Path) -> Any:
+    with open(path, "rb") as fh:
+        magic = fh.read(2)
+    return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
+
+
+def _root_tag(path: Path) -> str:
+    with _open_maybe_gz(path) as fh:
+        for _event, elem in ET.iterparse(fh, events=("start",)):
+            return elem.tag
+    return ""
+
+
+def load_net(path: Path | str, *, with_internal: bool = False) -> sumolib.net.Net:
+    """Read a SUMO network (``.net.xml`` or ``.net.xml.gz``) with sumolib.
+
+    Args:
+        path: network file.
+        with_internal: also load internal junction lanes (ids starting with ``:``).
+
+    Raises:
+        NetworkError: the file is missing, unreadable, not XML or not a SUMO network.
+    """
+    path = Path(path)
+    name = str(path)
+    if not path.exists():
+        raise NetworkError(f"network file '{name}' does not exist")
+    if path.is_dir():
+        raise NetworkError(f"network file '{name}' is a directory; expected a .net.xml file")
+    try:
+        tag = _root_tag(path)
+    except ET.ParseError as exc:
+        raise NetworkError(f"network file '{name}' is not XML: {exc}") from None
+    except (OSError, EOFError) as exc:
+        raise NetworkError(f"network file '{name}' cannot be read: {exc}") from None
+    if tag != "net":
+        raise NetworkError(
+            f"network file '{name}' is not a SUMO network: root element is <{tag or 'none'}>, "
+            "expected <net> (build one with netconvert or 'charsim net build')"
+        )
+    try:
+        return sumolib.net.readNet(str(path), withInternal=with_internal)
+    except SAXException as exc:
+        raise NetworkError(f"network file '{name}' is not XML: {exc}") from None
+    except (OSError, EOFError) as exc:
+        raise NetworkError(f"network file '{name}' cannot be read: {exc}") from None
+    except Exception as exc:  # sumolib raises bare errors on malformed nets
+        raise NetworkError(f"network file '{name}' is not a valid SUMO network: "
+                           f"{type(exc).__name__}: {exc}") from None
+
+
+# ---------------------------------------------------------------------- inspection
+
+
+@dataclass(frozen=True)
+class Route:
+    """A drivable path from an entry edge to an exit edge."""
+
+    entry: str
+    """First edge (an entry edge)."""
+    exit: str
+    """Last edge (an exit edge)."""
+    edges: tuple[str, ...]
+    """Normal (non-internal) edges in driving order, ``entry`` ... ``exit``."""
+    length_m: float
+    """Length along the route including junction-internal lanes [m]."""
+
+
+@dataclass(frozen=True)
+class Roundabout:
+    """One ``<roundabout>`` of a network."""
+
+    nodes: tuple[str, ...]
+    """Junction ids on the ring."""
+    edges: tuple[str, ...]
+    """Ring edge ids."""
+    center: tuple[float, float]
+    """Approximate ring centre, the mean of the ring nodes' positions [m]."""
+    radius_m: float
+    """Approximate radius, the mean node distance from ``center`` [m]."""
+
+
+@dataclass(frozen=True)
+class NetInfo:
+    """What the co-simulation needs to know about a SUMO network."""
+
+    path: Path
+    """Network file."""
+    roundabouts: tuple[Roundabout, ...]
+    """All roundabouts, in file order."""
+    ring_edges: frozenset[str]
+    """Edges on any roundabout ring."""
+    ring_lanes: int
+    """Largest lane count of a ring edge (0 without roundabout) [-]."""
+    entry_edges: tuple[str, ...]
+    """Drivable edges nothing drives into: vehicles are inserted there (natural order)."""
+    exit_edges: tuple[str, ...]
+    """Drivable edges that lead nowhere: vehicles leave the network there (natural order)."""
+    drivable_lanes: int
+    """Lanes (on normal edges) that allow the ``passenger`` class [-]."""
+    total_lanes: int
+    """All lanes on normal edges [-]."""
+    bbox: tuple[float, float, float, float]
+    """Bounding box ``(xmin, ymin, xmax, ymax)`` [m]."""
+    routes: tuple[Route, ...]
+    """One shortest route per entry -> reachable exit pair (see :func:`inspect_net`)."""
+    warnings: tuple[str, ...] = field(default=())
+    """Problems that do not stop a simulation (e.g. no roundabout)."""
+
+    def ring_exit_edge(self, route: Route) -> str | None:
+        """First edge after the last ring edge of ``route``.
+
+        Returns ``None`` when the route does not touch a ring or ends on it.
+        """
+        last = None
+        for k, e in enumerate(route.edges):
+            if e in self.ring_edges:
+                last = k
+        if last is None or last + 1 >= len(route.edges):
+            return None
+        return route.edges[last + 1]
+
+    def routes_from(self, entry: str) -> tuple[Route, ...]:
+        """Routes starting at edge ``entry``.
+
+        Raises:
+            NetworkError: ``entry`` is not an entry edge.
+        """
+        if entry not in self.entry_edges:
+            raise NetworkError(
+                f"edge {entry!r} is not an entry edge of '{self.path.name}'; "
+                f"valid: {', '.join(self.entry_edges)}"
+            )
+        return tuple(r for r in self.routes if r.entry == entry)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (sets become sorted lists)."""
+        return {
+            "path": str(self.path),
+            "roundabouts": [
+                {"nodes": list(r.nodes), "edges": list(r.edges), "center": list(r.center),
+                 "radius_m": r.radius_m}
+                for r in self.roundabouts
+            ],
+            "ring_edges": sorted(self.ring_edges),
+            "ring_lanes": self.ring_lanes,
+            "entry_edges": list(self.entry_edges),
+            "exit_edges": list(self.exit_edges),
+            "drivable_lanes": self.drivable_lanes,
+            "total_lanes": self.total_lanes,
+            "bbox": list(self.bbox),
+            "routes": [
+                {"entry": r.entry, "exit": r.exit, "edges": list(r.edges),
+                 "length_m": r.length_m, "ring_exit": self.ring_exit_edge(r)}
+                for r in self.routes
+            ],
+            "warnings": list(self.warnings),
+        }
+
+
+def _natural_key(s: str) -> list[Any]:
+    """Sort key putting ``in_2`` before ``in_10``."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+
+def _drivable(edge: Any) -> bool:
+    return any(lane.allows(DRIVABLE_VCLASS) for lane in edge.getLanes())
+
+
+def _is_internal(edge: Any) -> bool:
+    return edge.getID().startswith(":") or edge.getFunction() == "internal"
+
+
+def _is_reverse(a: Any, b: Any) -> bool:
+    return a.getFromNode() is b.getToNode() and a.getToNode() is b.getFromNode()
+
+
+def _drivable_links(edges: Mapping[Any, Any], me: Any) -> list[Any]:
+    """Neighbouring edges linked to ``me`` by a passenger-usable connection (no reversals)."""
+    out = []
+    for other, conns in edges.items():
+        if _is_internal(other) or not _drivable(other) or _is_reverse(other, me):
+            continue
+        if any(c.getFromLane().allows(DRIVABLE_VCLASS) and c.getToLane().allows(DRIVABLE_VCLASS)
+               for c in conns):
+            out.append(other)
+    return out
+
+
+def inspect_net(path: Path | str, *, allow_uturn: bool = False) -> NetInfo:
+    """Find roundabouts, entry/exit edges and entry -> exit routes of a SUMO network.
+
+    An entry edge is a drivable edge no other edge leads into (its from-node is a dead
+    end or fringe; a reversal from its own opposite edge does not count); an exit edge
+    is one that leads to no other edge. Internal (``:``) edges are ignored. Routes are
+    ``net.getShortestPath(entry, exit, vClass="passenger")`` for every reachable pair.
+
+    Args:
+        path: network file.
+        allow_uturn: keep routes that leave on the arm they entered on (exit's to-node
+            is the entry's from-node). Without it such routes are kept only for an
+            entry that has no other route.
+
+    Raises:
+        NetworkError: unreadable file (see :func:`load_net`), or no drivable
+            entry -> exit route at all.
+    """
+    path = Path(path)
+    net = load_net(path, with_internal=True)
+    warnings: list[str] = []
+
+    normal = [e for e in net.getEdges(withInternal=False) if not _is_internal(e)]
+    drivable = [e for e in normal if _drivable(e)]
+    total_lanes = sum(e.getLaneNumber() for e in normal)
+    drivable_lanes = sum(1 for e in normal for lane in e.getLanes() if lane.allows(DRIVABLE_VCLASS))
+
+    rbs: list[Roundabout] = []
+    for rb in net.getRoundabouts():
+        node_ids = tuple(rb.getNodes())
+        coords = [net.getNode(n).getCoord() for n in node_ids if net.hasNode(n)]
+        cx = sum(c[0] for c in coords) / len(coords) if coords else 0.0
+        cy = sum(c[1] for c in coords) / len(coords) if coords else 0.0
+        rad = sum(math.hypot(c[0] - cx, c[1] - cy) for c in coords) / len(coords) if coords else 0.0
+        rbs.append(Roundabout(nodes=node_ids, edges=tuple(rb.getEdges() or ()),
+                              center=(cx, cy), radius_m=rad))
+    ring_edges = frozenset(e for rb in rbs for e in rb.edges if net.hasEdge(e))
+    ring_lanes = max((net.getEdge(e).getLaneNumber() for e in ring_edges), default=0)
+    if not rbs:
+        warnings.append(f"no <roundabout> in network '{path.name}'; vehicles still drive, "
+                        "ring features will be zero")
+
+    entries = sorted((e.getID() for e in drivable if not _drivable_links(e.getIncoming(), e)),
+                     key=_natural_key)
+    exits = sorted((e.getID() for e in drivable if not _drivable_links(e.getOutgoing(), e)),
+                   key=_natural_key)
+
+    routes: list[Route] = []
+    for ent_id in entries:
+        ent = net.getEdge(ent_id)
+        found: list[tuple[bool, Route]] = []
+        for ex_id in exits:
+            ex = net.getEdge(ex_id)
+            if ex is ent:
+                edges_, cost = [ent], ent.getLength()
+            else:
+                edges_, cost = net.getShortestPath(ent, ex, vClass=DRIVABLE_VCLASS,
+                                                   withInternal=True)
+            if not edges_:
+                continue
+            ids = tuple(e.getID() for e in edges_ if not _is_internal(e))
+            uturn = ex is not ent and ex.getToNode() is ent.getFromNode()
+            found.append((uturn, Route(ent_id, ex_id, ids, round(float(cost), 2))))
+        if not allow_uturn and any(not u for u, _ in found):
+            found = [(u, r) for u, r in found if not u]
+        routes.extend(r for _, r in found)
+
+    if not routes:
+        raise NetworkError(
+            f"network '{path.name}' has no drivable route from an entry to an exit edge "
+            f"(entries: {', '.join(entries) or 'none'}; exits: {', '.join(exits) or 'none'}); "
+            "vehicles need fringe edges where they can enter and leave"
+        )
+    unreachable = [e for e in entries if not any(r.entry == e for r in routes)]
+    if unreachable:
+        warnings.append(f"entry edges without any route to an exit: {', '.join(unreachable)}")
+
+    try:  # netconvert's convBoundary covers edge shapes, not just nodes
+        xmin, ymin, xmax, ymax = net.getBoundary()
+    except (KeyError, TypeError, ValueError, AttributeError):
+        (xmin, ymin), (xmax, ymax) = net.getBBoxXY()
+    return NetInfo(
+        path=path,
+        roundabouts=tuple(rbs),
+        ring_edges=ring_edges,
+        ring_lanes=ring_lanes,
+        entry_edges=tuple(entries),
+        exit_edges=tuple(exits),
+        drivable_lanes=drivable_lanes,
+        total_lanes=total_lanes,
+        bbox=(float(xmin), float(ymin), float(xmax), float(ymax)),
+        routes=tuple(routes),
+        warnings=tuple(warnings),
+    )

@@ -1,0 +1,107 @@
+"""Reward components R_n (paper eq. for r_t) and the fixed terms outside the character.
+
+Every component is a vectorised function of :class:`RewardInputs` (arrays over the
+controlled vehicles of one decision step) returning one value per vehicle, on
+comparable scales (about [-2, 1]). The reward of vehicle i is
+
+    r_i = sum_n  c̄_{i,n} R_n(i)  -  collision_penalty * failed_i  +  progress_weight * P(i)
+
+where c̄ is the expected character (paper eq. 1, with the true truncated mean). The
+failure penalty keeps a fixed weight so that the magnitude of c is identifiable too.
+
+New components are added with ``@REWARDS.register("name")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from charsim.config import RewardConfig
+from charsim.registry import Registry
+
+FloatArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class RewardInputs:
+    """Per-vehicle quantities after one decision step (arrays of shape (n,)).
+
+    Attributes:
+        speed: speed after the step [m/s].
+        v_target: desired speed, the lane's speed limit [m/s].
+        accel: realised acceleration over the step [m/s^2].
+        prev_accel: realised acceleration over the previous step [m/s^2].
+        dt: decision interval [s].
+        time_gap_leader: gap to the leader / own speed [s] (``inf`` if none in range).
+        time_gap_follower: follower's gap / follower's speed [s] (``inf`` if none).
+        lane_changed: 1 if the vehicle changed lane during the step, else 0.
+        progress: distance driven during the step [m].
+        failed: 1 on collision or teleport, else 0.
+    """
+
+    speed: FloatArray
+    v_target: FloatArray
+    accel: FloatArray
+    prev_accel: FloatArray
+    dt: float
+    time_gap_leader: FloatArray
+    time_gap_follower: FloatArray
+    lane_changed: FloatArray
+    progress: FloatArray
+    failed: FloatArray
+
+
+RewardFn = Callable[[RewardInputs, RewardConfig], FloatArray]
+REWARDS: Registry[RewardFn] = Registry("reward component")
+
+
+@REWARDS.register("speed")
+def speed_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R1 = 1 - |v - v*| / v*, in [-1, 1]: 1 at the speed limit v*, 0 at standstill."""
+    vt = np.maximum(x.v_target, 0.1)
+    return np.clip(1.0 - np.abs(x.speed - vt) / vt, -1.0, 1.0)
+
+
+def _log_gap(tau: FloatArray, cfg: RewardConfig) -> FloatArray:
+    lo = 0.1
+    t = np.clip(np.nan_to_num(tau, nan=cfg.time_gap_max, posinf=cfg.time_gap_max), lo, cfg.time_gap_max)
+    return np.log(t / cfg.time_gap_ref) / np.log(cfg.time_gap_max / cfg.time_gap_ref)
+
+
+@REWARDS.register("safety")
+def safety_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R2 = mean of phi(tau_leader), phi(tau_follower); phi(tau) = ln(tau/tau_ref)/ln(tau_max/tau_ref).
+
+    tau is clipped to [0.1 s, tau_max]; phi is 0 at the reference gap, 1 at tau_max and
+    keeps falling (to about -2) for shorter gaps, so it does not saturate where it matters:
+    a larger safety weight always pays for a larger gap up to tau_max.
+    """
+    return 0.5 * (_log_gap(x.time_gap_leader, cfg) + _log_gap(x.time_gap_follower, cfg))
+
+
+@REWARDS.register("comfort")
+def comfort_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R3 = -min((jerk / jerk_ref)^2, 1) - lane_change_cost * lane_changed, in [-1.5, 0]."""
+    jerk = (x.accel - x.prev_accel) / x.dt
+    return -np.minimum((jerk / cfg.jerk_ref) ** 2, 1.0) - cfg.lane_change_cost * x.lane_changed
+
+
+def reward_components(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """Stack the configured components: shape (n, N)."""
+    fns = [REWARDS.get(name) for name in cfg.components]
+    if len(x.speed) == 0:
+        return np.zeros((0, len(fns)))
+    return np.stack([fn(x, cfg) for fn in fns], axis=1)
+
+
+def fixed_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """The terms outside the character: failure penalty and route progress (per vehicle)."""
+    return -cfg.collision_penalty * x.failed + cfg.progress_weight * x.progress / 10.0
+
+
+def total_reward(components: FloatArray, weights: FloatArray, fixed: FloatArray) -> FloatArray:
+    """r = sum_n c̄_n R_n + fixed, per vehicle; ``weights`` is the expected character (n, N)."""
+    return (components * weights).sum(axis=1) + fixed

@@ -1,0 +1,136 @@
+"""The SUMO connection: libsumo in-process or TraCI over a socket, behind one interface.
+
+Both modules expose the same domain API (``conn.vehicle.getSpeed``...), so the world
+holds a ``conn`` object and never asks which backend it is.  libsumo allows one
+simulation per process; opening a second one raises a clear error instead of
+silently sharing state.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from types import ModuleType
+from typing import Any
+
+from charsim.errors import SimulationError
+from charsim.sumo_paths import sumo_binary, sumo_home
+
+log = logging.getLogger(__name__)
+
+_libsumo_lock = threading.Lock()
+_libsumo_owner: list[object] = []
+_label_counter = [0]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Connection:
+    """An open SUMO simulation.
+
+    Attributes:
+        api: the module-like object with ``vehicle``, ``simulation``, ``lane``... domains.
+        tc: the TraCI constants module.
+        backend: ``"libsumo"`` or ``"traci"``.
+        port: the TraCI port (``None`` for libsumo).
+    """
+
+    def __init__(self, backend: str, cmd: list[str], port: int | None = None,
+                 num_clients: int = 1) -> None:
+        sumo_home()
+        self.backend = backend
+        self.port: int | None = None
+        self._closed = False
+        if backend == "libsumo":
+            with _libsumo_lock:
+                if _libsumo_owner:
+                    raise SimulationError(
+                        "a libsumo simulation is already running in this process "
+                        "(libsumo allows one per process); close it first or use backend 'traci'"
+                    )
+                import libsumo
+
+                try:
+                    libsumo.start(cmd)
+                except Exception as exc:  # libsumo raises its own TraCIException
+                    raise SimulationError(f"SUMO failed to start: {_first_line(exc)}") from None
+                _libsumo_owner.append(self)
+            self.api: Any = libsumo
+            import traci.constants as tc  # the same numbers serve libsumo
+
+            self.tc: ModuleType = tc
+        elif backend == "traci":
+            import traci
+
+            self.port = port or _free_port()
+            _label_counter[0] += 1
+            self.label = f"charsim-{_label_counter[0]}"
+            if num_clients > 1:
+                cmd = [*cmd, "--num-clients", str(num_clients)]
+            try:
+                traci.start(cmd, port=self.port, label=self.label)
+            except Exception as exc:
+                raise SimulationError(f"SUMO (traci) failed to start: {_first_line(exc)}") from None
+            self.api = traci.getConnection(self.label)
+            if num_clients > 1:
+                self.api.setOrder(1)
+            import traci.constants as tc
+
+            self.tc = tc
+        else:  # pragma: no cover - config validation forbids it
+            raise SimulationError(f"unknown backend {backend!r}; valid: libsumo, traci")
+
+    def load(self, args: list[str]) -> None:
+        """Restart the simulation in place with new arguments (cheaper than close+start)."""
+        self.api.load(args)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.api.close()
+        except Exception as exc:  # closing a dead connection must not mask the real error
+            log.debug("closing SUMO: %s", exc)
+        if self.backend == "libsumo":
+            with _libsumo_lock:
+                if self in _libsumo_owner:
+                    _libsumo_owner.remove(self)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def sumo_command(gui: bool = False) -> str:
+    """Path of the ``sumo`` (or ``sumo-gui``) binary of the installed SUMO."""
+    return sumo_binary("sumo-gui" if gui else "sumo")
+
+
+def exception_types() -> tuple[type[BaseException], ...]:
+    """The exception classes SUMO raises for a failed command (both backends)."""
+    sumo_home()  # before libsumo's import, which sets SUMO_HOME to a data-only copy
+    types: list[type[BaseException]] = []
+    try:
+        import traci.exceptions as te
+
+        types += [te.TraCIException, te.FatalTraCIError]
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import libsumo
+
+        types.append(libsumo.TraCIException)
+    except (ImportError, AttributeError):  # pragma: no cover
+        pass
+    return tuple(types)

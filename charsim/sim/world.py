@@ -1,0 +1,676 @@
+"""The world: the only place that talks to SUMO (libsumo or TraCI).
+
+A :class:`World` owns one SUMO simulation of a scenario. It inserts traffic from the
+network's own entry->exit routes (Poisson arrivals per entry, seeded), turns some
+vehicles into RL-controlled ones with a character, applies their actions (the action
+is what happens unless ``control.guard`` says otherwise), observes them every step
+and reports reward components, collisions and teleports per vehicle.
+
+Typical loop (what :class:`charsim.session.Session` and the envs do)::
+
+    with World(cfg) as w:
+        ob = w.observe()
+        while not w.finished:
+            w.act(ob.ids, actions)        # normalised actions, one row per vehicle
+            tr = w.advance()              # one decision step (action_repeat SUMO steps)
+            ob = w.observe()
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from charsim import seeding, spaces
+from charsim.config import ScenarioConfig
+from charsim.errors import ConfigError, SimulationError
+from charsim.rewards import RewardInputs, fixed_reward, reward_components, total_reward
+from charsim.sim.backend import Connection, exception_types, sumo_command
+from charsim.types import CharacterParams, Observation, Outcome, RunCounts, Transition, VehicleRecord
+
+log = logging.getLogger(__name__)
+
+CONTROLLED_TYPE = "charsim_rl"
+BACKGROUND_TYPE = "background"
+_SPEED_MODES = {"none": 0, "junction": 8, "full": 31}
+# getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
+# (observation slot, getNeighbors mode) for left leader/follower and right leader/follower,
+# by which side lanes exist: index = has_right + 2 * has_left
+_NEIGH_SLOTS = (
+    (),
+    ((4, 3), (5, 1)),
+    ((2, 2), (3, 0)),
+    ((2, 2), (3, 0), (4, 3), (5, 1)),
+)
+
+
+@dataclass
+class _RouteGeom:
+    """Route geometry for cheap along-route positions."""
+
+    rid: str
+    edges: tuple[str, ...]
+    index: dict[str, int]
+    start: np.ndarray  # [m] cumulative start offset of each edge (internal lanes ignored)
+    length: np.ndarray  # [m]
+    entry_pos: float  # [m] start of the first ring edge (0 if none)
+    exit_pos: float  # [m] start of the ring exit edge (route end if none)
+    ring_mask: np.ndarray
+
+
+@dataclass
+class _Agent:
+    """State the world keeps per controlled vehicle."""
+
+    vid: str
+    route: _RouteGeom
+    params: CharacterParams
+    weights: np.ndarray  # reward weights: expected character or momentary c_t
+    momentary: np.ndarray  # c_t (= expected character in ``expected`` mode)
+    next_resample: float = math.inf
+    present: bool = False
+    action: np.ndarray = field(default_factory=lambda: np.zeros(spaces.ACTION_DIM, np.float32))
+    accel_cmd: float = 0.0
+    lane_cmd: int = 0
+    speed: float = 0.0
+    prev_accel: float = 0.0
+    last_edge: str = ""
+    last_lane: int = 0
+    last_lanes: int = 1
+    last_offset: float = 0.0
+    route_pos: float = 0.0
+    lane_change: int = 0
+    outcome: Outcome = "running"
+    raw_row: dict[str, float] = field(default_factory=dict)
+
+
+class World:
+    """One SUMO simulation of a scenario.
+
+    Args:
+        cfg: the scenario.
+        controller_drives: if False, SUMO drives the controlled vehicles (the ``sumo``
+            controller): the world observes them and reports their realised actions.
+    """
+
+    def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True) -> None:
+        from charsim.network import default_net, inspect_net, shipped_file
+
+        self.cfg = cfg
+        self.controller_drives = controller_drives
+        net_path = Path(cfg.net) if cfg.net else default_net()
+        self.net_info = inspect_net(net_path, allow_uturn=cfg.demand.allow_uturn)
+        self.net_path = Path(self.net_info.path)
+        self.vtypes_path = Path(cfg.vtypes) if cfg.vtypes else shipped_file("vtypes.add.xml")
+        if not self.vtypes_path.is_file():
+            raise ConfigError(f"vtypes file '{self.vtypes_path}' does not exist")
+        self.space = cfg.character.space()
+        self.dt = cfg.sim.step_length
+        self.repeat = cfg.action_repeat
+        self.decision_dt = self.dt * self.repeat
+        self.conn: Connection | None = None
+        self._sumo_errors = exception_types()
+        self._reset_state(cfg.sim.seed)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _reset_state(self, seed: int) -> None:
+        self.seed = int(seed)
+        self._rng_demand = seeding.stream(seed, "demand")
+        self._rng_char = seeding.stream(seed, "character")
+        self.step_count = 0
+        self.time = 0.0
+        self.agents: dict[str, _Agent] = {}
+        self._active: dict[str, _Agent] = {}  # present and running, in departure order
+        self.records: dict[str, VehicleRecord] = {}
+        self.counts = RunCounts()
+        self._n_bg = 0
+        self._n_rl = 0
+        self._pending_ctrl = 0
+        self._failed_this_step: dict[str, Outcome] = {}
+        self._obs_cache: Observation | None = None
+        self._forced_characters: list[CharacterParams] = []
+        self._speed_sum = 0.0
+        self._speed_n = 0
+        self._bg_collisions: set[str] = set()
+
+    def _sumo_args(self) -> list[str]:
+        s = self.cfg.sim
+        args = [
+            "-n", str(self.net_path),
+            "-a", str(self.vtypes_path),
+            "--step-length", f"{s.step_length}",
+            "--seed", str(seeding.sumo_seed(self.seed)),
+            "--collision.action", s.collision_action if s.collision_action != "none" else "none",
+            "--collision.check-junctions", "true",
+            "--time-to-teleport", f"{s.time_to_teleport}",
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--duration-log.disable", "true",
+            "--default.action-step-length", f"{s.step_length}",
+        ]
+        return args
+
+    def start(self, seed: int | None = None) -> World:
+        """Start SUMO (or reload it in place with a new seed if already running)."""
+        if seed is not None:
+            self._reset_state(seed)
+        args = self._sumo_args()
+        if self.conn is not None and not self.conn.closed:
+            try:
+                self.conn.load(args)
+            except self._sumo_errors as exc:
+                raise SimulationError(f"SUMO failed to reload: {exc}") from None
+        else:
+            cmd = [sumo_command(self.cfg.sim.gui), *args]
+            if self.cfg.sim.gui:
+                cmd += ["--start", "--quit-on-end"]
+            self.conn = Connection(self.cfg.sim.backend, cmd, port=self.cfg.sim.traci_port,
+                                   num_clients=self.cfg.sim.num_clients)
+        self._setup_routes()
+        return self
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+
+    def __enter__(self) -> World:
+        if self.conn is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def api(self):  # noqa: ANN201 - the libsumo module or a traci Connection
+        if self.conn is None:
+            raise SimulationError("the world is not started; call start() first")
+        return self.conn.api
+
+    # ------------------------------------------------------------------ setup
+    def _setup_routes(self) -> None:
+        api = self.api
+        info = self.net_info
+        routes = list(info.routes)
+        self.routes: dict[str, _RouteGeom] = {}
+        self.routes_by_entry: dict[str, list[str]] = {}
+        ring = info.ring_edges
+        for i, r in enumerate(routes):
+            rid = f"r{i}_{r.entry}_{r.exit}"
+            api.route.add(rid, list(r.edges))
+            lengths = np.array([api.lane.getLength(f"{e}_0") for e in r.edges], dtype=float)
+            starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+            mask = np.array([e in ring for e in r.edges])
+            if mask.any():
+                first = int(np.argmax(mask))
+                last = len(mask) - 1 - int(np.argmax(mask[::-1]))
+                entry_pos = float(starts[first])
+                exit_pos = float(starts[last + 1]) if last + 1 < len(starts) else float(lengths.sum())
+            else:
+                entry_pos, exit_pos = 0.0, float(lengths.sum())
+            geom = _RouteGeom(rid, tuple(r.edges), {e: j for j, e in enumerate(r.edges)},
+                              starts, lengths, entry_pos, exit_pos, mask)
+            self.routes[rid] = geom
+            self.routes_by_entry.setdefault(r.entry, []).append(rid)
+        self.entries = sorted(self.routes_by_entry)
+        try:
+            self._accel_max = float(api.vehicletype.getAccel(CONTROLLED_TYPE))
+            self._decel_max = float(api.vehicletype.getDecel(CONTROLLED_TYPE))
+            self._min_gap = float(api.vehicletype.getMinGap(CONTROLLED_TYPE))
+            self._vmax = float(api.vehicletype.getMaxSpeed(CONTROLLED_TYPE))
+        except self._sumo_errors:
+            raise ConfigError(
+                f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
+            ) from None
+        self._lane_speed: dict[str, float] = {}
+        self._edge_lanes: dict[str, int] = {}
+        self._offset_cache: dict[tuple[str, str], float] = {}
+
+    # ------------------------------------------------------------------ demand
+    def _arrival_rate(self) -> float:
+        """Arrivals per entry per second."""
+        d = self.cfg.demand
+        if d.total_density is not None:
+            return d.total_density / 3600.0 / max(len(self.entries), 1)
+        return d.density / 3600.0
+
+    def _wants_controlled(self) -> bool:
+        d = self.cfg.demand
+        if d.max_controlled is not None and self._n_rl >= d.max_controlled:
+            return False
+        if d.controlled_count is not None:
+            waiting = sum(1 for a in self.agents.values() if not a.present and a.outcome == "running")
+            return len(self._active) + waiting < d.controlled_count
+        return bool(self._rng_demand.random() < d.controlled_share)
+
+    def _insert_demand(self) -> None:
+        lam = self._arrival_rate() * self.dt
+        if lam <= 0:
+            return
+        counts = self._rng_demand.poisson(lam, size=len(self.entries))
+        for entry, k in zip(self.entries, counts):
+            for _ in range(int(k)):
+                rids = self.routes_by_entry[entry]
+                rid = rids[int(self._rng_demand.integers(len(rids)))]
+                self.insert(rid, controlled=self._wants_controlled())
+
+    def insert(self, route_id: str | None = None, controlled: bool = False,
+               character: CharacterParams | None = None) -> str:
+        """Ask SUMO to insert a vehicle now (it departs when there is room).
+
+        Args:
+            route_id: one of :attr:`routes`; random if ``None``.
+            controlled: make it an RL-controlled vehicle with a character.
+            character: its character; sampled from the character space if ``None``.
+
+        Returns:
+            The new vehicle's id (``rl_<n>`` or ``bg_<n>``).
+        """
+        api = self.api
+        if route_id is None:
+            keys = list(self.routes)
+            route_id = keys[int(self._rng_demand.integers(len(keys)))]
+        if route_id not in self.routes:
+            raise ConfigError(f"unknown route {route_id!r}; valid: {', '.join(self.routes)}")
+        if controlled:
+            vid = f"rl_{self._n_rl}"
+            self._n_rl += 1
+            if character is None:
+                mu, sigma = self.space.sample_params(self._rng_char, 1)
+                character = CharacterParams(mu[0].astype(float), sigma[0].astype(float))
+            api.vehicle.add(vid, route_id, typeID=CONTROLLED_TYPE, depart="now",
+                            departLane="best", departSpeed="max")
+            self.agents[vid] = self._new_agent(vid, route_id, character)
+            self.counts.inserted_controlled += 0  # counted at departure
+        else:
+            vid = f"bg_{self._n_bg}"
+            self._n_bg += 1
+            api.vehicle.add(vid, route_id, typeID=BACKGROUND_TYPE, depart="now",
+                            departLane="best", departSpeed="max")
+        self.records[vid] = VehicleRecord(vid, controlled, route_id, character=character)
+        return vid
+
+    def _new_agent(self, vid: str, route_id: str, ch: CharacterParams) -> _Agent:
+        expected = np.asarray(self.space.expected_character(ch.mu, ch.sigma), dtype=float)
+        agent = _Agent(vid, self.routes[route_id], ch, weights=expected, momentary=expected.copy())
+        if self.cfg.character.mode == "sampled":
+            self._resample(agent)
+        return agent
+
+    def _resample(self, agent: _Agent) -> None:
+        c = self.space.sample_character(self._rng_char, agent.params.mu, agent.params.sigma)
+        agent.momentary = np.asarray(c, dtype=float).reshape(-1)
+        agent.weights = agent.momentary
+        agent.next_resample = self.time + self.cfg.character.resample_s
+
+    # ------------------------------------------------------------------ stepping
+    @property
+    def finished(self) -> bool:
+        """True once the configured number of steps has run."""
+        return self.step_count >= self.cfg.sim.steps
+
+    def act(self, ids: list[str], actions: np.ndarray) -> None:
+        """Set the actions of controlled vehicles (normalised, shape (len(ids), 2))."""
+        actions = np.asarray(actions, dtype=np.float32).reshape(len(ids), spaces.ACTION_DIM)
+        if not np.isfinite(actions).all():
+            raise ValueError("actions contain NaN or inf")
+        acc = spaces.decode_accel(actions[:, 0], self._accel_max, self._decel_max)
+        lane = spaces.decode_lane(actions[:, 1])
+        api = self.api
+        for vid, a, acc_i, lane_i in zip(ids, actions, acc, lane):
+            agent = self.agents.get(vid)
+            if agent is None or not agent.present:
+                continue
+            agent.action = a
+            agent.accel_cmd = float(acc_i)
+            agent.lane_cmd = int(lane_i)
+            if self.controller_drives and lane_i != 0:
+                target = agent.last_lane + int(lane_i)
+                if 0 <= target < agent.last_lanes and not agent.last_edge.startswith(":"):
+                    api.vehicle.changeLaneRelative(vid, int(lane_i), self.decision_dt)
+
+    def _drive(self) -> None:
+        if not self.controller_drives:
+            return
+        veh = self.api.vehicle
+        fresh = self._obs_cache is not None  # speeds observed at this very step
+        vmax, dt = self._vmax, self.dt
+        for agent in self._active.values():
+            v = agent.speed if fresh else veh.getSpeed(agent.vid)
+            veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
+
+    def _sim_step(self) -> None:
+        api = self.api
+        self._insert_demand()
+        self._drive()
+        try:
+            api.simulationStep()
+        except self._sumo_errors as exc:
+            raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
+        self._obs_cache = None
+        self.step_count += 1
+        self.time = float(api.simulation.getTime())
+        for vid in api.simulation.getDepartedIDList():
+            self.counts.inserted += 1
+            rec = self.records.get(vid)
+            if rec is not None:
+                rec.depart_time = self.time
+            agent = self.agents.get(vid)
+            if agent is not None:
+                self.counts.inserted_controlled += 1
+                agent.present = True
+                self._active[vid] = agent
+                if self.controller_drives:
+                    api.vehicle.setSpeedMode(vid, _SPEED_MODES[self.cfg.control.guard])
+                api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
+                agent.speed = api.vehicle.getSpeed(vid)
+        for col in api.simulation.getCollisions():
+            for vid in (col.collider, col.victim):
+                self._end(vid, "collision")
+        for vid in api.simulation.getStartingTeleportIDList():
+            self._end(vid, "teleport")
+            if vid in self.agents:
+                try:
+                    api.vehicle.remove(vid)
+                except self._sumo_errors:
+                    pass
+        for vid in api.simulation.getArrivedIDList():
+            self._end(vid, "arrived")
+
+    def _end(self, vid: str, outcome: Outcome) -> None:
+        rec = self.records.get(vid)
+        if rec is None or rec.outcome != "running":
+            return
+        rec.outcome = outcome
+        rec.end_time = self.time
+        ctrl = vid in self.agents
+        if outcome == "arrived":
+            self.counts.arrived += 1
+            self.counts.arrived_controlled += ctrl
+        elif outcome == "collision":
+            self.counts.collisions += 1
+            self.counts.collisions_controlled += ctrl
+        elif outcome == "teleport":
+            self.counts.teleports += 1
+            self.counts.teleports_controlled += ctrl
+        if ctrl:
+            agent = self.agents[vid]
+            agent.outcome = outcome
+            self._active.pop(vid, None)
+            rec.distance = agent.route_pos
+            if outcome != "arrived":
+                self._failed_this_step[vid] = outcome
+
+    def advance(self) -> Transition:
+        """Run one decision step (``action_repeat`` SUMO steps) and report the acting vehicles."""
+        prev = self._obs_cache if self._obs_cache is not None else self.observe()
+        before = {vid: self.agents[vid] for vid in prev.ids}
+        start_speed = np.array([a.speed for a in before.values()])
+        start_pos = np.array([a.route_pos for a in before.values()])
+        start_lane = [(a.last_edge, a.last_lane) for a in before.values()]
+        for _ in range(self.repeat):
+            self._sim_step()
+            if self.cfg.character.mode == "sampled":
+                for agent in self._active.values():
+                    if self.time >= agent.next_resample:
+                        self._resample(agent)
+        self._obs_cache = None
+        ob = self.observe()
+        row = {vid: i for i, vid in enumerate(ob.ids)}
+        n = len(prev.ids)
+        speed = np.empty(n)
+        tgl = np.empty(n)
+        tgf = np.empty(n)
+        vt = np.empty(n)
+        pos = np.empty(n)
+        lane_change = np.zeros(n, dtype=np.int8)
+        outcomes: list[Outcome] = []
+        for i, vid in enumerate(prev.ids):
+            agent = before[vid]
+            src = ob.raw if vid in row else prev.raw
+            j = row.get(vid, i)
+            speed[i] = src["speed"][j]
+            tgl[i] = src["time_gap_leader"][j]
+            tgf[i] = src["time_gap_follower"][j]
+            vt[i] = src["v_target"][j]
+            pos[i] = src["route_pos"][j]
+            if vid in row:
+                edge0, lane0 = start_lane[i]
+                if agent.last_edge == edge0 and agent.last_lane != lane0:
+                    lane_change[i] = int(np.sign(agent.last_lane - lane0))
+            outcomes.append(agent.outcome)
+        accel = (speed - start_speed) / self.decision_dt
+        prev_accel = np.array([a.prev_accel for a in before.values()])
+        failed = np.array([o in ("collision", "teleport") for o in outcomes], dtype=float)
+        inputs = RewardInputs(
+            speed=speed, v_target=vt, accel=accel, prev_accel=prev_accel, dt=self.decision_dt,
+            time_gap_leader=tgl, time_gap_follower=tgf, lane_changed=np.abs(lane_change).astype(float),
+            progress=np.maximum(pos - start_pos, 0.0), failed=failed,
+        )
+        comps = reward_components(inputs, self.cfg.reward)
+        nchar = self.space.n
+        weights = np.array([a.weights for a in before.values()], dtype=float).reshape(n, nchar)
+        fixed = fixed_reward(inputs, self.cfg.reward)
+        if self.controller_drives:
+            actions = np.array([a.action for a in before.values()], dtype=np.float32)
+            actions = actions.reshape(n, spaces.ACTION_DIM)
+        else:
+            actions = np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
+                                lane_change.astype(np.float32)], axis=1).astype(np.float32)
+        for i, agent in enumerate(before.values()):
+            agent.prev_accel = float(accel[i])
+            agent.lane_change = int(lane_change[i])
+        done = np.array([o != "running" for o in outcomes], dtype=bool)
+        self._failed_this_step.clear()
+        return Transition(
+            ids=list(prev.ids), actions=actions, components=comps, weights=weights, fixed=fixed,
+            reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
+            lane_change=lane_change,
+        )
+
+    def run_to(self, steps: int) -> None:
+        """Advance SUMO with no decisions (warm-up) for ``steps`` steps."""
+        for _ in range(steps):
+            self._sim_step()
+        self._obs_cache = None
+
+    # ------------------------------------------------------------------ observation
+    def _lane_info(self, lane_id: str, edge: str) -> tuple[float, int]:
+        api = self.api
+        vmax = self._lane_speed.get(lane_id)
+        if vmax is None:
+            vmax = float(api.lane.getMaxSpeed(lane_id))
+            self._lane_speed[lane_id] = vmax
+        n = self._edge_lanes.get(edge)
+        if n is None:
+            n = int(api.edge.getLaneNumber(edge))
+            self._edge_lanes[edge] = n
+        return vmax, n
+
+    def _route_offset(self, vid: str, lane_id: str, rid: str) -> float:
+        """Lanes to move (+ left) so the route can be followed without a forced change later.
+
+        0 when the current lane reaches as far along the route as any lane of the edge.
+        Cached per (lane, route): SUMO measures these lengths from the lane's start.
+        """
+        key = (lane_id, rid)
+        off = self._offset_cache.get(key)
+        if off is None:
+            best = self.api.vehicle.getBestLanes(vid)
+            lengths = {int(d[0].rsplit("_", 1)[1]): float(d[1]) for d in best}
+            mine = lengths.get(int(lane_id.rsplit("_", 1)[1]), 0.0)
+            target = max(lengths, key=lambda k: (lengths[k], -abs(k - int(lane_id.rsplit("_", 1)[1]))))
+            if mine >= lengths[target] - 1.0:
+                off = 0.0
+            else:
+                off = float(np.sign(target - int(lane_id.rsplit("_", 1)[1])))
+            self._offset_cache[key] = off
+        return off
+
+    def observe(self) -> Observation:
+        """Observations of every controlled vehicle now in the network (cached per step).
+
+        The per-vehicle loop only gathers raw numbers from SUMO (about 15 cheap calls);
+        all normalisation is done once, vectorised, at the end.
+        """
+        if self._obs_cache is not None:
+            return self._obs_cache
+        veh = self.api.vehicle
+        get_speed = veh.getSpeed
+        get_acc = veh.getAcceleration
+        get_road = veh.getRoadID
+        get_lane = veh.getLaneID
+        get_pos = veh.getLanePosition
+        get_leader = veh.getLeader
+        get_follower = veh.getFollower
+        get_neigh = veh.getNeighbors
+        gr = spaces.GAP_RANGE
+        nan = math.nan
+        speeds: dict[str, float] = {}
+        agents = list(self._active.values())
+        ids = list(self._active)
+        n = len(ids)
+        v_l, acc_l, lane_l, lanes_l, exit_l, entry_l, ring_l, off_l, vmax_l, pos_l = (
+            [], [], [], [], [], [], [], [], [], [])
+        gaps = np.full((n, 6), nan)
+        nsp = np.zeros((n, 6))
+        for i, agent in enumerate(agents):
+            vid = agent.vid
+            g = agent.route
+            v = get_speed(vid)
+            speeds[vid] = v
+            road = get_road(vid)
+            lane_id = get_lane(vid)
+            lane_pos = get_pos(vid)
+            if road[:1] == ":":
+                ridx = min(max(veh.getRouteIndex(vid), 0), len(g.edges) - 1)
+                pos = g.start[ridx] + g.length[ridx] + lane_pos
+                in_ring = bool(g.ring_mask[ridx]) and ridx + 1 < len(g.edges) and bool(g.ring_mask[ridx + 1])
+                vmax = self._lane_speed.get(lane_id) or self._lane_info(lane_id, road)[0]
+                lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
+            else:
+                ridx = g.index.get(road, 0)
+                pos = g.start[ridx] + lane_pos
+                in_ring = bool(g.ring_mask[ridx])
+                vmax, lanes = self._lane_info(lane_id, road)
+                lane_idx = int(lane_id.rsplit("_", 1)[1])
+                offset = self._route_offset(vid, lane_id, g.rid)
+                agent.last_edge, agent.last_lane, agent.last_lanes = road, lane_idx, lanes
+                agent.last_offset = offset
+            agent.speed = v
+            agent.route_pos = pos
+            v_l.append(v)
+            acc_l.append(get_acc(vid))
+            lane_l.append(lane_idx)
+            lanes_l.append(lanes)
+            exit_l.append(g.exit_pos - pos)
+            entry_l.append(g.entry_pos - pos)
+            ring_l.append(in_ring)
+            off_l.append(offset)
+            vmax_l.append(vmax)
+            pos_l.append(pos)
+            row_g = gaps[i]
+            row_v = nsp[i]
+            for k, res in enumerate((get_leader(vid, gr), get_follower(vid, gr))):
+                if res and res[0]:
+                    nid = res[0]
+                    row_g[k] = res[1]
+                    s = speeds.get(nid)
+                    if s is None:
+                        s = speeds[nid] = get_speed(nid)
+                    row_v[k] = s
+            for k, mode in _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]:
+                neigh = get_neigh(vid, mode)
+                if neigh:
+                    nid, dist = min(neigh, key=_second) if len(neigh) > 1 else neigh[0]
+                    row_g[k] = dist
+                    s = speeds.get(nid)
+                    if s is None:
+                        s = speeds[nid] = get_speed(nid)
+                    row_v[k] = s
+        v_a = np.asarray(v_l, dtype=float)
+        acc_a = np.asarray(acc_l, dtype=float)
+        lane_a = np.asarray(lane_l, dtype=float)
+        lanes_a = np.asarray(lanes_l, dtype=float)
+        ring_a = np.asarray(ring_l, dtype=float)
+        bump = gaps + self._min_gap  # bumper-to-bumper [m]; NaN = nobody found
+        obs = np.empty((n, spaces.OBS_DIM), dtype=np.float32)
+        obs[:, 0] = v_a / spaces.V_REF
+        obs[:, 1] = acc_a / spaces.A_REF
+        obs[:, 2] = np.where(lanes_a > 1, lane_a / np.maximum(lanes_a - 1, 1), 0.0)
+        obs[:, 3] = lanes_a / spaces.MAX_LANES
+        obs[:, 4] = np.maximum(np.asarray(exit_l, dtype=float), 0.0) / spaces.D_REF
+        obs[:, 5] = np.maximum(np.asarray(entry_l, dtype=float), 0.0) / spaces.D_REF
+        obs[:, 6] = ring_a
+        obs[:, 7] = np.asarray(off_l, dtype=float)
+        found = ~np.isnan(gaps)
+        obs[:, 8::2] = np.where(found, np.clip(bump / gr, 0.0, 1.0), 1.0)
+        obs[:, 9::2] = np.where(found, np.clip((nsp - v_a[:, None]) / spaces.V_REF, -1.0, 1.0), 0.0)
+        np.clip(obs, spaces.OBS_LOW, spaces.OBS_HIGH, out=obs)
+        vsafe = np.maximum(v_a, 0.1)
+        raw = {
+            "speed": v_a,
+            "accel": acc_a,
+            "lane": lane_a,
+            "gap_leader": bump[:, 0],
+            "time_gap_leader": bump[:, 0] / vsafe,
+            "time_gap_follower": bump[:, 1] / np.maximum(nsp[:, 1], 0.1),
+            "in_ring": ring_a,
+            "v_target": np.minimum(np.asarray(vmax_l, dtype=float), self._vmax),
+            "route_pos": np.asarray(pos_l, dtype=float),
+        }
+        nchar = self.space.n
+        pchar = np.zeros((n, 2 * nchar), dtype=np.float32)
+        if n:
+            if self.cfg.character.mode == "sampled":
+                pchar[:, :nchar] = [a.momentary for a in agents]
+            else:
+                pchar[:, :nchar] = [a.params.mu for a in agents]
+                pchar[:, nchar:] = [a.params.sigma for a in agents]
+        self._obs_cache = Observation(ids=ids, obs=obs, policy_character=pchar, raw=raw)
+        return self._obs_cache
+
+    # ------------------------------------------------------------------ reporting
+    def character_of(self, vid: str) -> CharacterParams:
+        """True character parameters of a controlled vehicle."""
+        return self.agents[vid].params
+
+    def momentary_of(self, vid: str) -> np.ndarray:
+        """The character currently weighting the vehicle's reward (c̄ or c_t)."""
+        return self.agents[vid].weights
+
+    def set_parameter(self, vid: str, key: str, value: str) -> None:
+        """Publish a value as a SUMO vehicle parameter (visible to every TraCI client)."""
+        try:
+            self.api.vehicle.setParameter(vid, key, value)
+        except self._sumo_errors:
+            log.debug("vehicle %s left before parameter %s was set", vid, key)
+
+    def vehicle_count(self) -> int:
+        """Vehicles now in the network."""
+        return int(self.api.vehicle.getIDCount())
+
+    def mean_speed_all(self) -> float:
+        """Mean speed of all vehicles now in the network [m/s] (0 if empty)."""
+        veh = self.api.vehicle
+        ids = veh.getIDList()
+        return float(np.mean([veh.getSpeed(v) for v in ids])) if ids else 0.0
+
+    def finalize(self) -> RunCounts:
+        """Mark vehicles still in the network as ``unfinished`` and return the counts."""
+        self.counts.pending = 0
+        for rec in self.records.values():
+            if rec.outcome == "running":
+                rec.outcome = "unfinished"
+                if rec.depart_time is None:
+                    self.counts.pending += 1
+        return self.counts
+
+
+def _second(t: tuple[str, float]) -> float:
+    return t[1]

@@ -1,0 +1,103 @@
+"""Shared records passed between the world, controllers, sessions and sinks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+
+Outcome = Literal["running", "arrived", "collision", "teleport", "unfinished"]
+
+
+class CharacterParams(NamedTuple):
+    """Parameters of a character distribution, per component.
+
+    Attributes:
+        mu: ``c_mu``, location of the (parent) distribution, shape ``(..., N)`` [-].
+        sigma: ``c_sigma``, scale of the (parent) distribution, shape ``(..., N)`` [-].
+    """
+
+    mu: Any
+    sigma: Any
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the world reports for the controlled vehicles at one decision step.
+
+    Attributes:
+        ids: vehicle ids, one per row.
+        obs: normalised observations o_t, shape (n, OBS_DIM) (see :mod:`charsim.spaces`).
+        policy_character: character inputs of the policy, shape (n, 2N): (c_mu, c_sigma)
+            in ``expected`` mode, (c_t, 0) in ``sampled`` mode.
+        raw: physical quantities per row (``speed`` [m/s], ``accel`` [m/s^2], ``lane``,
+            ``gap_leader`` [m], ``time_gap_leader`` [s], ``time_gap_follower`` [s],
+            ``in_ring``, ``v_target`` [m/s], ``route_pos`` [m]).
+    """
+
+    ids: list[str]
+    obs: np.ndarray
+    policy_character: np.ndarray
+    raw: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """Result of one decision step for the vehicles that acted.
+
+    Attributes:
+        ids: vehicles that acted (the rows of the previous :class:`Observation`).
+        actions: the actions applied (normalised, (n, ACTION_DIM)); for the ``sumo``
+            controller the realised ones.
+        components: reward components R_n, shape (n, N).
+        weights: the character weights used in the reward, shape (n, N).
+        fixed: reward terms outside the character, shape (n,).
+        reward: total reward, shape (n,).
+        done: True where the vehicle left the simulation (arrived or failed), shape (n,).
+        outcome: per vehicle ``running``/``arrived``/``collision``/``teleport``.
+        lane_change: realised lane change during the step (+1 left, -1 right), shape (n,).
+    """
+
+    ids: list[str]
+    actions: np.ndarray
+    components: np.ndarray
+    weights: np.ndarray
+    fixed: np.ndarray
+    reward: np.ndarray
+    done: np.ndarray
+    outcome: list[Outcome]
+    lane_change: np.ndarray
+
+
+@dataclass
+class VehicleRecord:
+    """Life of one vehicle (controlled or background) in a run."""
+
+    vehicle_id: str
+    controlled: bool
+    route: str
+    depart_time: float | None = None
+    end_time: float | None = None
+    outcome: Outcome = "running"
+    character: CharacterParams | None = None
+    distance: float = 0.0  # [m] along the route when it ended (controlled only)
+
+
+@dataclass
+class RunCounts:
+    """Counters of a run (what ``summary.json`` reports)."""
+
+    inserted: int = 0
+    inserted_controlled: int = 0
+    arrived: int = 0
+    arrived_controlled: int = 0
+    collisions: int = 0
+    collisions_controlled: int = 0
+    teleports: int = 0
+    teleports_controlled: int = 0
+    pending: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
