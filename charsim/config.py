@@ -132,9 +132,9 @@ class ControlConfig(_Model):
     lane_change_mode: int = Field(1, ge=0, le=4095)
     """SUMO lane-change mode bitset for controlled vehicles; default 1 lets SUMO make only
     the strategic changes a route needs, everything else is the RL intent."""
-    decision_interval: float = Field(0.1, gt=0.0)
+    decision_interval: float | None = Field(None, gt=0.0)
     """Time between two RL decisions [s]; the action is held (repeated) in between.
-    Must be a multiple of the step length."""
+    A multiple of the step length; ``None`` = decide every simulation step."""
 
 
 class RewardConfig(_Model):
@@ -182,7 +182,8 @@ class ScenarioConfig(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> ScenarioConfig:
-        ratio = self.control.decision_interval / self.sim.step_length
+        di = self.control.decision_interval
+        ratio = 1.0 if di is None else di / self.sim.step_length
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(
                 f"control.decision_interval={self.control.decision_interval} s is not a "
@@ -201,7 +202,8 @@ class ScenarioConfig(_Model):
     @property
     def action_repeat(self) -> int:
         """Simulation steps per RL decision [steps]."""
-        return int(round(self.control.decision_interval / self.sim.step_length))
+        di = self.control.decision_interval
+        return 1 if di is None else int(round(di / self.sim.step_length))
 
     def to_yaml(self) -> str:
         """The resolved config as YAML (what a run directory stores)."""

@@ -381,6 +381,10 @@ class World:
                     pass
         for vid in api.simulation.getArrivedIDList():
             self._end(vid, "arrived")
+        if self.cfg.character.mode == "sampled":
+            for agent in self._active.values():
+                if self.time >= agent.next_resample:
+                    self._resample(agent)
 
     def _end(self, vid: str, outcome: Outcome) -> None:
         rec = self.records.get(vid)
@@ -415,10 +419,6 @@ class World:
         start_lane = [(a.last_edge, a.last_lane) for a in before.values()]
         for _ in range(self.repeat):
             self._sim_step()
-            if self.cfg.character.mode == "sampled":
-                for agent in self._active.values():
-                    if self.time >= agent.next_resample:
-                        self._resample(agent)
         self._obs_cache = None
         ob = self.observe()
         row = {vid: i for i, vid in enumerate(ob.ids)}

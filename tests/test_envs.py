@@ -1,0 +1,94 @@
+"""Gymnasium and PettingZoo envs pass the official API checkers and behave as documented."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import parallel_api_test
+
+from charsim import spaces
+from charsim.envs import ENV_ID, RoundaboutEnv, RoundaboutParallelEnv
+from charsim.errors import ConfigError
+
+
+@pytest.fixture
+def env():
+    e = RoundaboutEnv({"sim": {"steps": 100000}, "demand": {"density": 400}}, max_episode_steps=150)
+    yield e
+    e.close()
+
+
+def test_gym_env_passes_check_env(env) -> None:
+    check_env(env, skip_render_check=True)
+    assert env.observation_space.shape == (spaces.OBS_DIM + 6,)
+    assert env.action_space.shape == (2,)
+
+
+def test_gym_make_registered_id() -> None:
+    e = gym.make(ENV_ID, config={"sim": {"steps": 100000}}, max_episode_steps=20)
+    try:
+        obs, info = e.reset(seed=1)
+        assert e.observation_space.contains(obs)
+        assert info["vehicle_id"].startswith("rl_")
+    finally:
+        e.close()
+
+
+def test_reset_with_seed_is_deterministic_and_character_option_is_used(env) -> None:
+    ch = {"mu": [0.2, 0.7, 0.4], "sigma": [0.05, 0.0, 0.1]}
+    o1, _ = env.reset(seed=5, options={"character": ch})
+    traj1 = [env.step(np.array([0.3, 0.0], np.float32))[0] for _ in range(30)]
+    o2, info = env.reset(seed=5, options={"character": ch})
+    traj2 = [env.step(np.array([0.3, 0.0], np.float32))[0] for _ in range(30)]
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(np.array(traj1), np.array(traj2))
+    np.testing.assert_allclose(o1[-6:], np.r_[ch["mu"], ch["sigma"]], rtol=1e-6)
+    np.testing.assert_allclose(info["c_mu"], ch["mu"])
+
+
+def test_episode_ends_with_outcome_and_reward_adds_up(env) -> None:
+    env.reset(seed=2)
+    total, steps = 0.0, 0
+    while True:
+        obs, r, term, trunc, info = env.step(np.array([0.5, 0.0], np.float32))
+        w = env.world.momentary_of(info["vehicle_id"])
+        assert r == pytest.approx(float(np.dot(w, info["reward_components"]) + info["reward_fixed"]))
+        total += r
+        steps += 1
+        if term or trunc:
+            break
+    assert (term and info["outcome"] in ("arrived", "collision", "teleport")) or (trunc and steps == 150)
+
+
+def test_bad_character_option_is_rejected(env) -> None:
+    with pytest.raises(ConfigError, match="3 values"):
+        env.reset(seed=0, options={"character": {"mu": [0.1, 0.2], "sigma": [0, 0]}})
+
+
+def test_parallel_env_passes_api_test_and_agents_come_and_go() -> None:
+    pz = RoundaboutParallelEnv({"demand": {"controlled_share": 0.6, "density": 600}}, max_agents=6)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            parallel_api_test(pz, num_cycles=3000)
+        assert not [w for w in caught if "agent" in str(w.message).lower()]
+        obs, _ = pz.reset(seed=3)
+        seen, max_live, ended = set(obs), len(obs), set()
+        for _ in range(3000):
+            acts = {a: pz.action_space(a).sample() for a in pz.agents}
+            obs, rew, term, trunc, info = pz.step(acts)
+            seen |= set(obs)
+            ended |= {a for a in term if term[a] or trunc[a]}
+            max_live = max(max_live, len(pz.agents))
+            for a, o in obs.items():
+                assert pz.observation_space(a).contains(o)
+            if not pz.agents:
+                break
+        assert len(seen) == 6 and ended == seen
+        assert max_live >= 2
+    finally:
+        pz.close()

@@ -1,0 +1,63 @@
+"""Reward components: formulas, ranges and monotonicity (no SUMO)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from charsim.config import RewardConfig
+from charsim.errors import RegistryError
+from charsim.rewards import REWARDS, RewardInputs, fixed_reward, reward_components, total_reward
+
+
+def _inputs(n: int = 1, **kw) -> RewardInputs:  # noqa: ANN003
+    base = dict(speed=np.full(n, 10.0), v_target=np.full(n, 13.89), accel=np.zeros(n),
+                prev_accel=np.zeros(n), dt=0.1, time_gap_leader=np.full(n, 1.5),
+                time_gap_follower=np.full(n, 1.5), lane_changed=np.zeros(n), progress=np.ones(n),
+                failed=np.zeros(n))
+    base.update({k: np.asarray(v, dtype=float) for k, v in kw.items()})
+    return RewardInputs(**base)
+
+
+CFG = RewardConfig()
+
+
+def test_speed_reward_peaks_at_target() -> None:
+    v = np.array([0.0, 6.945, 13.89, 20.835, 50.0])
+    r = REWARDS.get("speed")(_inputs(5, speed=v), CFG)
+    np.testing.assert_allclose(r, [0.0, 0.5, 1.0, 0.5, -1.0], atol=1e-9)
+
+
+def test_safety_reward_is_log_time_gap_without_saturation_below_max() -> None:
+    tau = np.array([0.05, 0.375, 1.5, 3.0, 6.0, 30.0, np.nan])
+    r = REWARDS.get("safety")(_inputs(7, time_gap_leader=tau, time_gap_follower=tau), CFG)
+    np.testing.assert_allclose(r[2], 0.0, atol=1e-12)  # reference gap
+    np.testing.assert_allclose(r[4], 1.0)  # tau_max
+    np.testing.assert_allclose(r[1], -1.0)  # tau_ref / 4 -> -1 on a log scale
+    assert np.all(np.diff(r[:5]) > 0)  # strictly increasing up to tau_max
+    assert r[5] == r[6] == 1.0  # beyond tau_max and "nobody" are a free road
+
+
+def test_comfort_reward_squared_jerk_and_lane_change() -> None:
+    r = REWARDS.get("comfort")(_inputs(4, accel=[0.0, 0.5, 2.0, 0.0], lane_changed=[0, 0, 0, 1]), CFG)
+    np.testing.assert_allclose(r, [0.0, -(5.0 / 10.0) ** 2, -1.0, -CFG.lane_change_cost])
+
+
+def test_components_stack_weights_and_fixed_terms() -> None:
+    x = _inputs(2, failed=[0, 1])
+    comps = reward_components(x, CFG)
+    assert comps.shape == (2, 3)
+    fixed = fixed_reward(x, CFG)
+    np.testing.assert_allclose(fixed, [0.0, -CFG.collision_penalty])
+    w = np.array([[1.0, 0.0, 0.0], [0.2, 0.3, 0.5]])
+    np.testing.assert_allclose(total_reward(comps, w, fixed), (comps * w).sum(1) + fixed)
+
+
+def test_progress_term_has_fixed_weight() -> None:
+    cfg = RewardConfig(progress_weight=2.0)
+    np.testing.assert_allclose(fixed_reward(_inputs(1, progress=[5.0]), cfg), [1.0])
+
+
+def test_unknown_component_lists_valid_names() -> None:
+    with pytest.raises(RegistryError, match="valid: comfort, safety, speed"):
+        REWARDS.get("sped")

@@ -1,0 +1,285 @@
+"""The world: demand, control, observation, rewards, collisions/teleports, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from charsim import spaces
+from charsim.controllers import CONTROLLERS
+from charsim.errors import SimulationError
+from charsim.session import Session
+from charsim.types import CharacterParams, Observation
+from tests.conftest import make_cfg
+
+
+def _drive(world, actions_fn, n):  # noqa: ANN001, ANN202
+    out = []
+    for _ in range(n):
+        ob = world.observe()
+        if len(ob):
+            world.act(ob.ids, actions_fn(ob))
+        out.append((ob, world.advance()))
+    return out
+
+
+def test_observations_have_documented_layout_and_bounds(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 2000, "seed": 2}, demand={"density": 700, "controlled_share": 0.5}))
+    seen = 0
+    for ob, _ in _drive(w, lambda ob: np.zeros((len(ob), 2)), 500):
+        assert ob.obs.shape == (len(ob), spaces.OBS_DIM) == (len(ob), len(spaces.OBS_NAMES))
+        assert ob.obs.dtype == np.float32
+        assert np.isfinite(ob.obs).all()
+        assert (ob.obs >= spaces.OBS_LOW).all() and (ob.obs <= spaces.OBS_HIGH).all()
+        seen += len(ob)
+    assert seen > 1000
+    assert spaces.OBS_DIM == 20
+
+
+def test_observation_features_mean_what_they_say(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 3000, "seed": 5}, demand={"density": 500, "controlled_share": 1.0},
+                               control={"controller": "sumo"}), drives=False)
+    rows = []
+    for ob, _ in _drive(w, lambda ob: np.zeros((len(ob), 2)), 900):
+        for i in range(len(ob)):
+            rows.append(np.concatenate([ob.obs[i], [ob.raw["speed"][i], ob.raw["in_ring"][i],
+                                                    ob.raw["gap_leader"][i]]]))
+    a = np.array(rows)
+    speed_feat, in_ring, dist_exit, dist_entry = a[:, 0], a[:, 6], a[:, 4], a[:, 5]
+    np.testing.assert_allclose(speed_feat * spaces.V_REF, a[:, -3], rtol=1e-5, atol=1e-4)
+    # inside the ring there is no distance left to the ring, outside there is
+    assert np.all(dist_entry[in_ring == 1] == 0)
+    assert np.mean(dist_entry[in_ring == 0] > 0) > 0.5
+    assert in_ring.mean() > 0.05
+    # the exit lies ahead of the entry on every route
+    assert np.all(dist_exit >= dist_entry - 1e-6)
+    # the leader gap feature is the bumper-to-bumper gap / 100 m where a leader exists
+    has = ~np.isnan(a[:, -1])
+    np.testing.assert_allclose(a[has, 8], np.clip(a[has, -1] / spaces.GAP_RANGE, 0, 1), atol=1e-5)
+    assert np.all(a[~has, 8] == 1.0)
+
+
+def test_same_seed_same_trajectories_other_seed_differs() -> None:
+    def frame(seed: int) -> pd.DataFrame:
+        cfg = make_cfg(sim={"steps": 400, "seed": seed}, demand={"density": 600, "controlled_share": 0.5},
+                       control={"controller": "random"})
+        with Session(cfg) as s:
+            s.run()
+            return s.steps_frame()
+
+    a, b, c = frame(11), frame(11), frame(12)
+    assert len(a) > 200
+    pd.testing.assert_frame_equal(a, b)
+    assert not a.equals(c)
+
+
+def test_libsumo_and_traci_give_identical_trajectories() -> None:
+    def frame(backend: str) -> pd.DataFrame:
+        cfg = make_cfg(sim={"steps": 300, "seed": 4, "backend": backend},
+                       demand={"density": 600, "controlled_share": 0.5}, control={"controller": "random"})
+        with Session(cfg) as s:
+            s.run()
+            return s.steps_frame()
+
+    a, b = frame("libsumo"), frame("traci")
+    assert len(a) > 100
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_the_action_is_what_happens(world_factory) -> None:
+    """guard=none: a commanded deceleration is realised exactly, step after step."""
+    w = world_factory(make_cfg(sim={"steps": 1000}, demand={"density": 0}))
+    vid = w.insert(next(iter(w.routes)), controlled=True)
+    w.run_to(1)
+    ob = w.observe()
+    assert ob.ids == [vid]
+    v0 = ob.raw["speed"][0]
+    assert v0 > 5
+    decel = w._decel_max  # noqa: SLF001
+    speeds = []
+    for _ in range(10):
+        w.act([vid], np.array([[-0.25, 0.0]]))
+        tr = w.advance()
+        speeds.append(w.observe().raw["speed"][0])
+        np.testing.assert_allclose(tr.actions, [[-0.25, 0.0]])
+    expected = v0 - 0.25 * decel * 0.1 * np.arange(1, 11)
+    np.testing.assert_allclose(speeds, expected, atol=1e-6)
+
+
+def test_lane_change_intent_changes_lane_and_costs_comfort(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 1000}, demand={"density": 0}))
+    route = next(r for r in w.routes if r.startswith("r0_in_0"))
+    vid = w.insert(route, controlled=True)
+    w.run_to(1)
+    ob = w.observe()
+    lane0 = int(ob.raw["lane"][0])
+    intent = 1.0 if lane0 == 0 else -1.0
+    changes = []
+    comfort = []
+    for _ in range(5):
+        ob = w.observe()
+        w.act(ob.ids, np.array([[0.0, intent]]))
+        tr = w.advance()
+        changes.append(int(tr.lane_change[0]))
+        comfort.append(tr.components[0, 2])
+    assert changes.count(int(intent)) == 1
+    k = changes.index(int(intent))
+    assert comfort[k] <= -w.cfg.reward.lane_change_cost + 1e-9
+    assert int(w.observe().raw["lane"][0]) == lane0 + int(intent)
+
+
+def test_collisions_are_recorded_per_vehicle_and_penalised() -> None:
+    cfg = make_cfg(sim={"steps": 1500, "seed": 1}, demand={"density": 900, "controlled_share": 0.5},
+                   control={"controller": "keep", "guard": "none"})
+    failed_rewards = []
+    with Session(cfg) as s:
+        for st in s.steps():
+            tr = st.transition
+            for i, o in enumerate(tr.outcome):
+                if o == "collision":
+                    failed_rewards.append(tr.fixed[i])
+        summary = s.summary()
+        vehicles = s.vehicles_frame()
+    assert summary["collisions_controlled"] > 0
+    assert summary["collisions"] >= summary["collisions_controlled"]
+    coll = vehicles[vehicles.outcome == "collision"]
+    assert len(coll) == summary["collisions"]
+    assert coll.controlled.sum() == summary["collisions_controlled"]
+    assert len(failed_rewards) == summary["collisions_controlled"]
+    assert np.allclose(failed_rewards, -cfg.reward.collision_penalty)
+
+
+class _Brake:
+    name = "brake"
+    drives = True
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def act(self, ob: Observation) -> np.ndarray:
+        return np.tile([-1.0, 0.0], (len(ob), 1))
+
+
+def test_teleports_are_recorded_not_dropped() -> None:
+    cfg = make_cfg(sim={"steps": 600, "seed": 3, "time_to_teleport": 3.0},
+                   demand={"density": 600, "controlled_share": 0.3})
+    with Session(cfg, controller=_Brake()) as s:
+        s.run()
+        summary = s.summary()
+        vehicles = s.vehicles_frame()
+        steps = s.steps_frame()
+    assert summary["teleports_controlled"] > 0
+    tele = vehicles[vehicles.outcome == "teleport"]
+    assert tele.controlled.sum() == summary["teleports_controlled"]
+    assert steps.teleport.sum() == summary["teleports_controlled"]
+
+
+def test_characters_assigned_in_box_and_reward_uses_truncated_mean(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 2000, "seed": 7}, demand={"density": 800, "controlled_share": 1.0}))
+    _drive(w, lambda ob: np.zeros((len(ob), 2)), 300)
+    assert len(w.agents) > 10
+    for vid, agent in w.agents.items():
+        p = w.character_of(vid)
+        assert np.all((p.mu >= 0) & (p.mu <= 1)) and np.all((p.sigma >= 0) & (p.sigma <= 0.2))
+        np.testing.assert_allclose(agent.weights, w.space.expected_character(p.mu, p.sigma))
+
+
+def test_given_character_is_used(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 100}, demand={"density": 0}))
+    ch = CharacterParams(np.array([0.9, 0.1, 0.5]), np.array([0.0, 0.05, 0.1]))
+    vid = w.insert(controlled=True, character=ch)
+    w.run_to(1)
+    ob = w.observe()
+    np.testing.assert_allclose(ob.policy_character[0], np.r_[ch.mu, ch.sigma], rtol=1e-6)
+
+
+def test_sampled_mode_redraws_momentary_character(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 2000}, demand={"density": 0},
+                               character={"mode": "sampled", "resample_s": 1.0, "sigma_low": 0.1}))
+    vid = w.insert(controlled=True)
+    draws = []
+    for _ in range(60):
+        w.run_to(1)
+        ob = w.observe()
+        if ob.ids:
+            draws.append(tuple(ob.policy_character[0]))
+    distinct = {d[:3] for d in draws}
+    assert 4 <= len(distinct) <= 8  # ~one draw per second over ~6 s
+    assert all(d[3:] == (0.0, 0.0, 0.0) for d in draws)  # the policy sees (c_t, 0)
+    assert all(0 <= x <= 1 for d in distinct for x in d)
+
+
+def test_demand_matches_density(world_factory) -> None:
+    cfg = make_cfg(sim={"steps": 6000, "seed": 9}, demand={"density": 300, "controlled_share": 0.0})
+    w = world_factory(cfg, drives=False)
+    w.run_to(6000)
+    expected = 300 * 4 * 600 / 3600  # veh/h per entry * entries * seconds
+    assert abs(w.counts.inserted + w.finalize().pending - expected) < 4 * np.sqrt(expected)
+
+
+def test_zero_density_inserts_nothing(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 500}, demand={"density": 0}))
+    w.run_to(500)
+    assert w.counts.inserted == 0
+
+
+def test_step_length_is_respected(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 100, "step_length": 0.25}, demand={"density": 100}))
+    w.run_to(40)
+    assert w.time == pytest.approx(10.0)
+
+
+def test_decision_interval_repeats_actions(world_factory) -> None:
+    w = world_factory(make_cfg(sim={"steps": 1000, "step_length": 0.1}, demand={"density": 0},
+                               control={"decision_interval": 0.5}))
+    vid = w.insert(controlled=True)
+    w.run_to(1)
+    t0 = w.time
+    w.act([vid], np.array([[-0.2, 0.0]]))
+    w.advance()
+    assert w.time == pytest.approx(t0 + 0.5)
+
+
+def test_second_libsumo_world_in_one_process_is_refused(world_factory) -> None:
+    world_factory(make_cfg())
+    from charsim.sim.world import World
+
+    with pytest.raises(SimulationError, match="one per process"):
+        World(make_cfg()).start()
+
+
+def test_user_network_with_three_arms(tmp_path) -> None:
+    from charsim.network import RoundaboutSpec, build_roundabout
+
+    net = build_roundabout(RoundaboutSpec(arms=3, ring_lanes=1, radius=25, arm_lanes=1), tmp_path / "r3.net.xml")
+    cfg = make_cfg(net=str(net), sim={"steps": 1200, "seed": 1}, demand={"density": 500, "controlled_share": 0.5})
+    with Session(cfg) as s:
+        s.run()
+        df = s.steps_frame()
+        summary = s.summary()
+    assert len(s.world.entries) == 3
+    assert summary["arrived_controlled"] > 0
+    assert df.lane.max() == 0  # single-lane everywhere
+    assert df.in_ring.max() == 1
+
+
+def test_network_without_roundabout_still_drives(tmp_path) -> None:
+    import subprocess
+
+    from charsim.sumo_paths import sumo_binary
+
+    net = tmp_path / "grid.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "--grid.length", "100",
+                    "--grid.attach-length", "80", "--no-turnarounds", "true", "-o", str(net)], check=True, capture_output=True)
+    cfg = make_cfg(net=str(net), sim={"steps": 600, "seed": 2}, demand={"density": 300, "controlled_share": 0.5})
+    with Session(cfg) as s:
+        s.run()
+        df = s.steps_frame()
+    assert len(df) > 50
+    assert df.in_ring.max() == 0
+    assert (df.obs_5 == 0).all()  # no ring: no distance to it
+
+
+def test_every_controller_is_registered() -> None:
+    assert set(CONTROLLERS.names()) >= {"sumo", "keep", "random", "idm"}
