@@ -25,7 +25,7 @@ $(TSTAMP): $(STAMP)
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/charsim run --out runs/demo
+	$(VENV)/bin/charsim run --out runs/demo --overwrite
 
 test: $(TSTAMP)
 	$(VPY) -m pytest -q -m "not slow"

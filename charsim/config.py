@@ -104,6 +104,10 @@ class CharacterConfig(_Model):
                 f"character sigma_low={self.sigma_low} > sigma_high={self.sigma_high}; "
                 "need sigma_low <= sigma_high"
             )
+        try:  # the family's own constraints (e.g. gamma/poisson need low > 0)
+            self.space()
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
         return self
 
     def space(self) -> Any:
@@ -241,10 +245,16 @@ def load_config(path: str | Path) -> ScenarioConfig:
         ConfigError: missing file, malformed YAML, not a mapping, unknown key or bad value.
     """
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file '{p}' is a directory; give a .yaml file")
     if not p.is_file():
         raise ConfigError(f"config file '{p}' does not exist")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file '{p}' is not UTF-8 text") from None
+    except OSError as exc:
+        raise ConfigError(f"config file '{p}' cannot be read: {exc.strerror}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
@@ -269,8 +279,12 @@ def override(cfg: ScenarioConfig, **dotted: Any) -> ScenarioConfig:
             continue
         node = data
         parts = key.split(".")
-        for part in parts[:-1]:
-            node = node[part]
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part) if isinstance(node, dict) else None
+            if not isinstance(child, dict):
+                where = ".".join(parts[: depth + 1])
+                raise ConfigError(f"options: unknown config section {where!r} in {key!r}")
+            node = child
         node[parts[-1]] = value
     return build_config(data, source="options")
 

@@ -31,16 +31,21 @@ def _publish_mode(path: Path, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
 
 
-def _check_parent(path: Path) -> None:
+def _check_parent(path: Path, create: bool = True) -> None:
+    """Check (and with ``create`` make) the parent directory of an output path."""
     parent = path.parent if str(path.parent) else Path(".")
-    if parent.exists() and not parent.is_dir():
-        raise ConfigError(f"output path '{path}': '{parent}' is not a directory")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create output directory '{parent}': {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"output directory '{parent}' is not writable")
+    probe = parent
+    while not probe.exists():  # the nearest existing ancestor decides
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(f"output path '{path}': '{probe}' is not a directory")
+    if not os.access(probe, os.W_OK):
+        raise ConfigError(f"output directory '{probe}' is not writable")
+    if create:
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create output directory '{parent}': {exc.strerror}") from None
 
 
 @contextmanager
@@ -88,35 +93,45 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def check_out_dir(out: str | Path) -> Path:
+def check_out_dir(out: str | Path, overwrite: bool = False) -> Path:
     """Fail early if ``out`` cannot become a fresh run directory.
 
     Raises:
-        ConfigError: ``out`` exists and is not an empty directory, or its parent is unusable.
+        ConfigError: ``out`` exists and is not an empty directory (unless ``overwrite``
+            and it is a directory), or its parent is unusable.
     """
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"output path '{out}' exists and is not a directory")
+    if out.exists() and any(out.iterdir()) and not overwrite:
         raise ConfigError(f"output directory '{out}' already exists and is not empty; "
-                          "choose another --out")
-    _check_parent(out)
+                          "choose another --out or pass --overwrite")
+    _check_parent(out, create=False)
     return out
 
 
 @contextmanager
-def staged_dir(out: str | Path) -> Iterator[Path]:
+def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Build a directory under a temporary name and move it to ``out`` when done.
 
+    With ``overwrite`` an existing ``out`` is replaced only once the new one is complete.
+
     Raises:
-        ConfigError: ``out`` exists and is not an empty directory.
+        ConfigError: ``out`` exists and is not an empty directory (and not ``overwrite``).
     """
-    out = check_out_dir(out)
+    out = check_out_dir(out, overwrite)
+    _check_parent(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         yield tmp
         _publish_mode(tmp, directory=True)
+        old = None
         if out.exists():
-            out.rmdir()
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            os.replace(out, old / out.name)
         os.replace(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

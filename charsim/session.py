@@ -222,13 +222,13 @@ class Session:
             "action_names": list(spaces.ACTION_NAMES),
         }
 
-    def save(self, out: str | Path) -> Path:
+    def save(self, out: str | Path, overwrite: bool = False) -> Path:
         """Write the run directory atomically: config.yaml, steps.parquet,
-        vehicles.parquet, summary.json."""
+        vehicles.parquet, summary.json (``overwrite`` replaces an existing one)."""
         summary = self.summary()
         steps = self.steps_frame()
         vehicles = self.vehicles_frame()
-        with io.staged_dir(out) as tmp:
+        with io.staged_dir(out, overwrite=overwrite) as tmp:
             (tmp / "config.yaml").write_text(self.cfg.to_yaml())
             steps.to_parquet(tmp / "steps.parquet", index=False)
             vehicles.to_parquet(tmp / "vehicles.parquet", index=False)

@@ -18,7 +18,7 @@ _D = RoundaboutSpec()  # option defaults come from the spec itself
 
 
 def _h(name: str, text: str, unit: str) -> str:
-    """Help text with unit and the spec's valid range ."""
+    """Help text with unit and the spec's valid range."""
     lo, hi = RoundaboutSpec.valid_range(name) or ("?", "?")
     return f"{text} [{unit}], {lo:g}..{hi:g}."
 

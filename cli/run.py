@@ -31,6 +31,12 @@ def resolve_config(config: str | None):  # noqa: ANN201
     )
 
 
+def _controller_names() -> list[str]:
+    from charsim.controllers import CONTROLLERS
+
+    return CONTROLLERS.names()
+
+
 def register(app: typer.Typer) -> None:
     @app.command("run")
     @errors_to_exit
@@ -48,8 +54,9 @@ def register(app: typer.Typer) -> None:
         step_length: float | None = typer.Option(None, "--step-length", help="Simulation step [s], in (0, 1]."),
         backend: str | None = typer.Option(None, "--backend", help="libsumo (in-process) or traci (socket)."),
         gui: bool | None = typer.Option(None, "--gui/--no-gui", help="Open sumo-gui (needs --backend traci and a display)."),
-        controller: str | None = typer.Option(None, "--controller", help="Who drives the controlled vehicles: sumo, keep, random."),
+        controller: str | None = typer.Option(None, "--controller", help=f"Who drives the controlled vehicles: {', '.join(_controller_names())}."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out directory (only once the new run is complete)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
     ) -> None:
         """Run a scenario: controlled vehicles among SUMO traffic, recorded per step.
@@ -80,7 +87,7 @@ def register(app: typer.Typer) -> None:
         )
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
-        check_out_dir(out_dir)  # fail before the run, not after it
+        check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         session = Session(cfg)
         with session:
             progress = Progress(
@@ -96,7 +103,7 @@ def register(app: typer.Typer) -> None:
                         progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
                                         f"ctrl {len(st.observation):3d}  coll {c.collisions}")
                     progress.advance(task)
-            session.save(out_dir)
+            session.save(out_dir, overwrite=overwrite)
         _print_summary(session.summary(), out_dir)
 
     _ = run

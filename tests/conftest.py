@@ -7,8 +7,14 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from charsim.config import ScenarioConfig, build_config
+
+
+# Property tests must not flake in CI: the same examples on every run.
+settings.register_profile("charsim", derandomize=True)
+settings.load_profile("charsim")
 
 
 def make_cfg(**sections: Any) -> ScenarioConfig:

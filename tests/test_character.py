@@ -352,10 +352,12 @@ pos_mus = hs.floats(0.05, 5.0)
 @settings(max_examples=150, deadline=None)
 @given(m1=mus, s1=sigmas, m2=mus, s2=sigmas)
 def test_truncnorm_kl_properties(m1: float, s1: float, m2: float, s2: float) -> None:
-    assert abs(float(TN.kl((m1, s1), (m1, s1)))) < 1e-12
-    kl = float(TN.kl((m1, s1), (m2, s2)))
-    assert kl >= -1e-12
     h = float(TN.entropy(m1, s1))
+    # KL is a difference of cross-entropy and entropy: its rounding error scales with them
+    tol = 1e-12 * max(1.0, abs(h))
+    assert abs(float(TN.kl((m1, s1), (m1, s1)))) < tol
+    kl = float(TN.kl((m1, s1), (m2, s2)))
+    assert kl >= -tol
     assert float(TN.cross_entropy((m1, s1), (m2, s2))) == pytest.approx(h + kl, rel=1e-9, abs=1e-9)
 
 

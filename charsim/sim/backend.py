@@ -61,6 +61,7 @@ class Connection:
                     raise SimulationError(f"SUMO failed to start: {_first_line(exc)}") from None
                 _libsumo_owner.append(self)
             self.api: Any = libsumo
+            self.fast_vehicle: Any = _raw_libsumo_vehicle()
             import traci.constants as tc  # the same numbers serve libsumo
 
             self.tc: ModuleType = tc
@@ -77,6 +78,7 @@ class Connection:
             except Exception as exc:
                 raise SimulationError(f"SUMO (traci) failed to start: {_first_line(exc)}") from None
             self.api = traci.getConnection(self.label)
+            self.fast_vehicle = self.api.vehicle
             if num_clients > 1:
                 self.api.setOrder(1)
             import traci.constants as tc
@@ -105,6 +107,31 @@ class Connection:
     @property
     def closed(self) -> bool:
         return self._closed
+
+
+_HOT_VEHICLE_CALLS = ("getSpeed", "getAcceleration", "getRoadID", "getLaneID", "getLanePosition",
+                      "getRouteIndex", "getLeader", "getFollower", "getNeighbors", "setSpeed")
+
+
+def _raw_libsumo_vehicle() -> Any:
+    """The per-step vehicle calls bound straight to libsumo's C functions.
+
+    libsumo's Python class wraps each C function in a static method; on the per-vehicle,
+    per-step path that wrapper is a third of the call's cost. Semantics are identical,
+    except that getLeader returns ("", -1) rather than None when there is no leader.
+    """
+    from types import SimpleNamespace
+
+    import libsumo
+
+    raw = getattr(libsumo, "_libsumo", None)
+    if raw is None:  # pragma: no cover - other libsumo builds
+        return libsumo.vehicle
+    fns = {}
+    for name in _HOT_VEHICLE_CALLS:
+        fn = getattr(raw, f"vehicle_{name}", None)
+        fns[name] = fn if fn is not None else getattr(libsumo.vehicle, name)
+    return SimpleNamespace(**fns)
 
 
 def _first_line(exc: BaseException) -> str:

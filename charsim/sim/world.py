@@ -83,7 +83,6 @@ class _Agent:
     last_lanes: int = 1
     last_offset: float = 0.0
     route_pos: float = 0.0
-    lane_change: int = 0
     outcome: Outcome = "running"
     raw_row: dict[str, float] = field(default_factory=dict)
 
@@ -130,7 +129,6 @@ class World:
         self._n_bg = 0
         self._n_rl = 0
         self._pending_ctrl = 0
-        self._failed_this_step: dict[str, Outcome] = {}
         self._obs_cache: Observation | None = None
         self._forced_characters: list[CharacterParams] = []
         self._speed_sum = 0.0
@@ -337,7 +335,7 @@ class World:
     def _drive(self) -> None:
         if not self.controller_drives:
             return
-        veh = self.api.vehicle
+        veh = self.conn.fast_vehicle  # type: ignore[union-attr]
         fresh = self._obs_cache is not None  # speeds observed at this very step
         vmax, dt = self._vmax, self.dt
         for agent in self._active.values():
@@ -407,66 +405,53 @@ class World:
             agent.outcome = outcome
             self._active.pop(vid, None)
             rec.distance = agent.route_pos
-            if outcome != "arrived":
-                self._failed_this_step[vid] = outcome
 
     def advance(self) -> Transition:
         """Run one decision step (``action_repeat`` SUMO steps) and report the acting vehicles."""
         prev = self._obs_cache if self._obs_cache is not None else self.observe()
-        before = {vid: self.agents[vid] for vid in prev.ids}
-        start_speed = np.array([a.speed for a in before.values()])
-        start_pos = np.array([a.route_pos for a in before.values()])
-        start_lane = [(a.last_edge, a.last_lane) for a in before.values()]
+        agents = [self.agents[vid] for vid in prev.ids]
+        start_lane = [(a.last_edge, a.last_lane) for a in agents]
         for _ in range(self.repeat):
             self._sim_step()
-        self._obs_cache = None
         ob = self.observe()
+        n = len(agents)
+        # rows of the acting vehicles in the new observation; -1: gone (use their last values)
         row = {vid: i for i, vid in enumerate(ob.ids)}
-        n = len(prev.ids)
-        speed = np.empty(n)
-        tgl = np.empty(n)
-        tgf = np.empty(n)
-        vt = np.empty(n)
-        pos = np.empty(n)
+        j = np.fromiter((row.get(v, -1) for v in prev.ids), dtype=np.int64, count=n)
+        here = j >= 0
+        jj = np.where(here, j, 0)
+
+        def now(key: str) -> np.ndarray:
+            return np.where(here, ob.raw[key][jj], prev.raw[key]) if len(ob) else prev.raw[key]
+
+        speed = now("speed")
         lane_change = np.zeros(n, dtype=np.int8)
-        outcomes: list[Outcome] = []
-        for i, vid in enumerate(prev.ids):
-            agent = before[vid]
-            src = ob.raw if vid in row else prev.raw
-            j = row.get(vid, i)
-            speed[i] = src["speed"][j]
-            tgl[i] = src["time_gap_leader"][j]
-            tgf[i] = src["time_gap_follower"][j]
-            vt[i] = src["v_target"][j]
-            pos[i] = src["route_pos"][j]
-            if vid in row:
-                edge0, lane0 = start_lane[i]
-                if agent.last_edge == edge0 and agent.last_lane != lane0:
-                    lane_change[i] = int(np.sign(agent.last_lane - lane0))
-            outcomes.append(agent.outcome)
-        accel = (speed - start_speed) / self.decision_dt
-        prev_accel = np.array([a.prev_accel for a in before.values()])
-        failed = np.array([o in ("collision", "teleport") for o in outcomes], dtype=float)
+        for i in np.flatnonzero(here):
+            a = agents[i]
+            edge0, lane0 = start_lane[i]
+            if a.last_edge == edge0 and a.last_lane != lane0:
+                lane_change[i] = 1 if a.last_lane > lane0 else -1
+        outcomes: list[Outcome] = [a.outcome for a in agents]
+        accel = (speed - prev.raw["speed"]) / self.decision_dt
+        prev_accel = np.fromiter((a.prev_accel for a in agents), dtype=float, count=n)
+        failed = np.fromiter((o == "collision" or o == "teleport" for o in outcomes), dtype=float, count=n)
         inputs = RewardInputs(
-            speed=speed, v_target=vt, accel=accel, prev_accel=prev_accel, dt=self.decision_dt,
-            time_gap_leader=tgl, time_gap_follower=tgf, lane_changed=np.abs(lane_change).astype(float),
-            progress=np.maximum(pos - start_pos, 0.0), failed=failed,
+            speed=speed, v_target=now("v_target"), accel=accel, prev_accel=prev_accel,
+            dt=self.decision_dt, time_gap_leader=now("time_gap_leader"),
+            time_gap_follower=now("time_gap_follower"), lane_changed=np.abs(lane_change).astype(float),
+            progress=np.maximum(now("route_pos") - prev.raw["route_pos"], 0.0), failed=failed,
         )
         comps = reward_components(inputs, self.cfg.reward)
-        nchar = self.space.n
-        weights = np.array([a.weights for a in before.values()], dtype=float).reshape(n, nchar)
+        weights = np.array([a.weights for a in agents], dtype=float).reshape(n, self.space.n)
         fixed = fixed_reward(inputs, self.cfg.reward)
         if self.controller_drives:
-            actions = np.array([a.action for a in before.values()], dtype=np.float32)
-            actions = actions.reshape(n, spaces.ACTION_DIM)
+            actions = np.array([a.action for a in agents], dtype=np.float32).reshape(n, spaces.ACTION_DIM)
         else:
             actions = np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
                                 lane_change.astype(np.float32)], axis=1).astype(np.float32)
-        for i, agent in enumerate(before.values()):
-            agent.prev_accel = float(accel[i])
-            agent.lane_change = int(lane_change[i])
-        done = np.array([o != "running" for o in outcomes], dtype=bool)
-        self._failed_this_step.clear()
+        for a, acc_i in zip(agents, accel.tolist()):
+            a.prev_accel = acc_i
+        done = np.fromiter((o != "running" for o in outcomes), dtype=bool, count=n)
         return Transition(
             ids=list(prev.ids), actions=actions, components=comps, weights=weights, fixed=fixed,
             reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
@@ -520,7 +505,7 @@ class World:
         """
         if self._obs_cache is not None:
             return self._obs_cache
-        veh = self.api.vehicle
+        veh = self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
         get_speed = veh.getSpeed
         get_acc = veh.getAcceleration
         get_road = veh.getRoadID
