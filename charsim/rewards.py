@@ -62,12 +62,12 @@ REWARDS: Registry[RewardFn] = Registry("reward component")
 def speed_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
     """R1 = 1 - |v - v*| / v*, in [-1, 1]: 1 at the speed limit v*, 0 at standstill."""
     vt = np.maximum(x.v_target, 0.1)
-    return np.clip(1.0 - np.abs(x.speed - vt) / vt, -1.0, 1.0)
+    return np.minimum(np.maximum(1.0 - np.abs(x.speed - vt) / vt, -1.0), 1.0)
 
 
 def _log_gap(tau: FloatArray, cfg: RewardConfig) -> FloatArray:
     lo = 0.1
-    t = np.clip(np.nan_to_num(tau, nan=cfg.time_gap_max, posinf=cfg.time_gap_max), lo, cfg.time_gap_max)
+    t = np.fmax(np.fmin(tau, cfg.time_gap_max), lo)  # fmin maps NaN ("nobody there") to the max
     return np.log(t / cfg.time_gap_ref) / np.log(cfg.time_gap_max / cfg.time_gap_ref)
 
 

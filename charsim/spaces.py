@@ -78,14 +78,14 @@ LANE_THRESHOLD = 1.0 / 3.0
 
 def decode_accel(a: np.ndarray, accel_max: float, decel_max: float) -> np.ndarray:
     """Normalised action component -> acceleration [m/s^2]."""
-    a = np.clip(a, -1.0, 1.0)
+    a = np.minimum(np.maximum(a, -1.0), 1.0)
     return np.where(a >= 0.0, a * accel_max, a * decel_max)
 
 
 def encode_accel(acc: np.ndarray, accel_max: float, decel_max: float) -> np.ndarray:
     """Acceleration [m/s^2] -> normalised action component (inverse of :func:`decode_accel`)."""
     acc = np.asarray(acc, dtype=float)
-    return np.clip(np.where(acc >= 0.0, acc / accel_max, acc / decel_max), -1.0, 1.0)
+    return np.minimum(np.maximum(np.where(acc >= 0.0, acc / accel_max, acc / decel_max), -1.0), 1.0)
 
 
 def decode_lane(a: np.ndarray) -> np.ndarray:

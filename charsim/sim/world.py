@@ -38,13 +38,13 @@ CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
 _SPEED_MODES = {"none": 0, "junction": 8, "full": 31}
 # getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
-# (observation slot, getNeighbors mode) for left leader/follower and right leader/follower,
-# by which side lanes exist: index = has_right + 2 * has_left
+# (index of the gap in observe()'s raw row, getNeighbors mode) for left leader/follower and
+# right leader/follower, by which side lanes exist: index = has_right + 2 * has_left
 _NEIGH_SLOTS = (
     (),
-    ((4, 3), (5, 1)),
-    ((2, 2), (3, 0)),
-    ((2, 2), (3, 0), (4, 3), (5, 1)),
+    ((18, 3), (20, 1)),
+    ((14, 2), (16, 0)),
+    ((14, 2), (16, 0), (18, 3), (20, 1)),
 )
 
 
@@ -55,11 +55,13 @@ class _RouteGeom:
     rid: str
     edges: tuple[str, ...]
     index: dict[str, int]
-    start: np.ndarray  # [m] cumulative start offset of each edge (internal lanes ignored)
-    length: np.ndarray  # [m]
+    # Plain tuples, not arrays: they are indexed per vehicle and step, where numpy
+    # scalar indexing costs more than the SUMO call it serves.
+    start: tuple[float, ...]  # [m] cumulative start offset of each edge (internal lanes ignored)
+    length: tuple[float, ...]  # [m]
     entry_pos: float  # [m] start of the first ring edge (0 if none)
     exit_pos: float  # [m] start of the ring exit edge (route end if none)
-    ring_mask: np.ndarray
+    ring_mask: tuple[bool, ...]
 
 
 @dataclass
@@ -73,7 +75,6 @@ class _Agent:
     momentary: np.ndarray  # c_t (= expected character in ``expected`` mode)
     next_resample: float = math.inf
     present: bool = False
-    action: np.ndarray = field(default_factory=lambda: np.zeros(spaces.ACTION_DIM, np.float32))
     accel_cmd: float = 0.0
     lane_cmd: int = 0
     speed: float = 0.0
@@ -84,7 +85,6 @@ class _Agent:
     last_offset: float = 0.0
     route_pos: float = 0.0
     outcome: Outcome = "running"
-    raw_row: dict[str, float] = field(default_factory=dict)
 
 
 class World:
@@ -130,6 +130,8 @@ class World:
         self._n_rl = 0
         self._pending_ctrl = 0
         self._obs_cache: Observation | None = None
+        self._act_ids: list[str] = []
+        self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
         self._forced_characters: list[CharacterParams] = []
         self._speed_sum = 0.0
         self._speed_n = 0
@@ -212,7 +214,8 @@ class World:
             else:
                 entry_pos, exit_pos = 0.0, float(lengths.sum())
             geom = _RouteGeom(rid, tuple(r.edges), {e: j for j, e in enumerate(r.edges)},
-                              starts, lengths, entry_pos, exit_pos, mask)
+                              tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
+                              tuple(bool(m) for m in mask))
             self.routes[rid] = geom
             self.routes_by_entry.setdefault(r.entry, []).append(rid)
         self.entries = sorted(self.routes_by_entry)
@@ -317,20 +320,22 @@ class World:
         actions = np.asarray(actions, dtype=np.float32).reshape(len(ids), spaces.ACTION_DIM)
         if not np.isfinite(actions).all():
             raise ValueError("actions contain NaN or inf")
-        acc = spaces.decode_accel(actions[:, 0], self._accel_max, self._decel_max)
-        lane = spaces.decode_lane(actions[:, 1])
-        api = self.api
-        for vid, a, acc_i, lane_i in zip(ids, actions, acc, lane):
-            agent = self.agents.get(vid)
-            if agent is None or not agent.present:
+        acc = spaces.decode_accel(actions[:, 0], self._accel_max, self._decel_max).tolist()
+        lane = spaces.decode_lane(actions[:, 1]).tolist()
+        self._act_ids = list(ids)
+        self._act_arr = actions
+        active = self._active
+        change = self.api.vehicle.changeLaneRelative
+        for vid, acc_i, lane_i in zip(ids, acc, lane):
+            agent = active.get(vid)
+            if agent is None:
                 continue
-            agent.action = a
-            agent.accel_cmd = float(acc_i)
-            agent.lane_cmd = int(lane_i)
-            if self.controller_drives and lane_i != 0:
-                target = agent.last_lane + int(lane_i)
-                if 0 <= target < agent.last_lanes and not agent.last_edge.startswith(":"):
-                    api.vehicle.changeLaneRelative(vid, int(lane_i), self.decision_dt)
+            agent.accel_cmd = acc_i
+            agent.lane_cmd = lane_i
+            if lane_i and self.controller_drives:
+                target = agent.last_lane + lane_i
+                if 0 <= target < agent.last_lanes:
+                    change(vid, lane_i, self.decision_dt)
 
     def _drive(self) -> None:
         if not self.controller_drives:
@@ -445,7 +450,13 @@ class World:
         weights = np.array([a.weights for a in agents], dtype=float).reshape(n, self.space.n)
         fixed = fixed_reward(inputs, self.cfg.reward)
         if self.controller_drives:
-            actions = np.array([a.action for a in agents], dtype=np.float32).reshape(n, spaces.ACTION_DIM)
+            if self._act_ids == prev.ids:
+                actions = self._act_arr
+            else:  # act() covered other vehicles: zeros for those that got no action
+                given = dict(zip(self._act_ids, self._act_arr))
+                zero = np.zeros(spaces.ACTION_DIM, dtype=np.float32)
+                actions = np.array([given.get(v, zero) for v in prev.ids], dtype=np.float32)
+                actions = actions.reshape(n, spaces.ACTION_DIM)
         else:
             actions = np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
                                 lane_change.astype(np.float32)], axis=1).astype(np.float32)
@@ -500,8 +511,9 @@ class World:
     def observe(self) -> Observation:
         """Observations of every controlled vehicle now in the network (cached per step).
 
-        The per-vehicle loop only gathers raw numbers from SUMO (about 15 cheap calls);
-        all normalisation is done once, vectorised, at the end.
+        The per-vehicle loop only gathers raw numbers from SUMO (about a dozen cheap
+        calls) into one flat row of Python floats; all normalisation is done once,
+        vectorised, at the end. (Per-element numpy writes cost more than the calls.)
         """
         if self._obs_cache is not None:
             return self._obs_cache
@@ -516,15 +528,13 @@ class World:
         get_neigh = veh.getNeighbors
         gr = spaces.GAP_RANGE
         nan = math.nan
+        lane_speed, edge_lanes, offsets = self._lane_speed, self._edge_lanes, self._offset_cache
         speeds: dict[str, float] = {}
         agents = list(self._active.values())
         ids = list(self._active)
         n = len(ids)
-        v_l, acc_l, lane_l, lanes_l, exit_l, entry_l, ring_l, off_l, vmax_l, pos_l = (
-            [], [], [], [], [], [], [], [], [], [])
-        gaps = np.full((n, 6), nan)
-        nsp = np.zeros((n, 6))
-        for i, agent in enumerate(agents):
+        rows: list[list[float]] = []
+        for agent in agents:
             vid = agent.vid
             g = agent.route
             v = get_speed(vid)
@@ -535,68 +545,73 @@ class World:
             if road[:1] == ":":
                 ridx = min(max(veh.getRouteIndex(vid), 0), len(g.edges) - 1)
                 pos = g.start[ridx] + g.length[ridx] + lane_pos
-                in_ring = bool(g.ring_mask[ridx]) and ridx + 1 < len(g.edges) and bool(g.ring_mask[ridx + 1])
-                vmax = self._lane_speed.get(lane_id) or self._lane_info(lane_id, road)[0]
+                in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
+                vmax = lane_speed.get(lane_id) or self._lane_info(lane_id, road)[0]
                 lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
             else:
                 ridx = g.index.get(road, 0)
                 pos = g.start[ridx] + lane_pos
-                in_ring = bool(g.ring_mask[ridx])
-                vmax, lanes = self._lane_info(lane_id, road)
-                lane_idx = int(lane_id.rsplit("_", 1)[1])
-                offset = self._route_offset(vid, lane_id, g.rid)
-                agent.last_edge, agent.last_lane, agent.last_lanes = road, lane_idx, lanes
+                in_ring = g.ring_mask[ridx]
+                vmax = lane_speed.get(lane_id)
+                lanes = edge_lanes.get(road)
+                if vmax is None or lanes is None:
+                    vmax, lanes = self._lane_info(lane_id, road)
+                lane_idx = int(lane_id[lane_id.rindex("_") + 1:])
+                offset = offsets.get((lane_id, g.rid))
+                if offset is None:
+                    offset = self._route_offset(vid, lane_id, g.rid)
+                agent.last_edge = road
+                agent.last_lane = lane_idx
+                agent.last_lanes = lanes
                 agent.last_offset = offset
             agent.speed = v
             agent.route_pos = pos
-            v_l.append(v)
-            acc_l.append(get_acc(vid))
-            lane_l.append(lane_idx)
-            lanes_l.append(lanes)
-            exit_l.append(g.exit_pos - pos)
-            entry_l.append(g.entry_pos - pos)
-            ring_l.append(in_ring)
-            off_l.append(offset)
-            vmax_l.append(vmax)
-            pos_l.append(pos)
-            row_g = gaps[i]
-            row_v = nsp[i]
-            for k, res in enumerate((get_leader(vid, gr), get_follower(vid, gr))):
-                if res and res[0]:
-                    nid = res[0]
-                    row_g[k] = res[1]
-                    s = speeds.get(nid)
-                    if s is None:
-                        s = speeds[nid] = get_speed(nid)
-                    row_v[k] = s
+            # raw row: 10 own values, then (gap, speed) of the six neighbours
+            row = [v, get_acc(vid), lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
+                   in_ring, offset, vmax, pos,
+                   nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
+            res = get_leader(vid, gr)
+            if res and res[0]:
+                nid = res[0]
+                s = speeds.get(nid)
+                row[10] = res[1]
+                row[11] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
+            res = get_follower(vid, gr)
+            if res and res[0]:
+                nid = res[0]
+                s = speeds.get(nid)
+                row[12] = res[1]
+                row[13] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
             for k, mode in _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]:
                 neigh = get_neigh(vid, mode)
                 if neigh:
                     nid, dist = min(neigh, key=_second) if len(neigh) > 1 else neigh[0]
-                    row_g[k] = dist
                     s = speeds.get(nid)
-                    if s is None:
-                        s = speeds[nid] = get_speed(nid)
-                    row_v[k] = s
-        v_a = np.asarray(v_l, dtype=float)
-        acc_a = np.asarray(acc_l, dtype=float)
-        lane_a = np.asarray(lane_l, dtype=float)
-        lanes_a = np.asarray(lanes_l, dtype=float)
-        ring_a = np.asarray(ring_l, dtype=float)
+                    row[k] = dist
+                    row[k + 1] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
+            rows.append(row)
+        a = np.array(rows, dtype=float).reshape(n, 22)
+        v_a, acc_a, lane_a, lanes_a = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+        ring_a = a[:, 6]
+        gaps = a[:, 10::2]
+        nsp = a[:, 11::2]
         bump = gaps + self._min_gap  # bumper-to-bumper [m]; NaN = nobody found
         obs = np.empty((n, spaces.OBS_DIM), dtype=np.float32)
         obs[:, 0] = v_a / spaces.V_REF
         obs[:, 1] = acc_a / spaces.A_REF
         obs[:, 2] = np.where(lanes_a > 1, lane_a / np.maximum(lanes_a - 1, 1), 0.0)
         obs[:, 3] = lanes_a / spaces.MAX_LANES
-        obs[:, 4] = np.maximum(np.asarray(exit_l, dtype=float), 0.0) / spaces.D_REF
-        obs[:, 5] = np.maximum(np.asarray(entry_l, dtype=float), 0.0) / spaces.D_REF
+        obs[:, 4] = np.maximum(a[:, 4], 0.0) / spaces.D_REF
+        obs[:, 5] = np.maximum(a[:, 5], 0.0) / spaces.D_REF
         obs[:, 6] = ring_a
-        obs[:, 7] = np.asarray(off_l, dtype=float)
+        obs[:, 7] = a[:, 7]
         found = ~np.isnan(gaps)
-        obs[:, 8::2] = np.where(found, np.clip(bump / gr, 0.0, 1.0), 1.0)
-        obs[:, 9::2] = np.where(found, np.clip((nsp - v_a[:, None]) / spaces.V_REF, -1.0, 1.0), 0.0)
-        np.clip(obs, spaces.OBS_LOW, spaces.OBS_HIGH, out=obs)
+        # fmin/fmax treat NaN (nobody found) as missing: the gap becomes 1, dv is masked
+        obs[:, 8::2] = np.fmax(np.fmin(bump / gr, 1.0), 0.0)
+        obs[:, 9::2] = np.where(found, (nsp - v_a[:, None]) / spaces.V_REF, 0.0)
+        # ufuncs, not np.clip: np.clip's Python layers cost more than the work on ~50 rows
+        np.minimum(obs, spaces.OBS_HIGH, out=obs)
+        np.maximum(obs, spaces.OBS_LOW, out=obs)
         vsafe = np.maximum(v_a, 0.1)
         raw = {
             "speed": v_a,
@@ -606,8 +621,8 @@ class World:
             "time_gap_leader": bump[:, 0] / vsafe,
             "time_gap_follower": bump[:, 1] / np.maximum(nsp[:, 1], 0.1),
             "in_ring": ring_a,
-            "v_target": np.minimum(np.asarray(vmax_l, dtype=float), self._vmax),
-            "route_pos": np.asarray(pos_l, dtype=float),
+            "v_target": np.minimum(a[:, 8], self._vmax),
+            "route_pos": a[:, 9].copy(),
         }
         nchar = self.space.n
         pchar = np.zeros((n, 2 * nchar), dtype=np.float32)
