@@ -58,6 +58,15 @@ _LN2 = math.log(2.0)
 
 from charsim.types import CharacterParams  # noqa: E402  (shared record, re-exported)
 
+
+def _broadcast_params(m: NDArray[np.float64], s: NDArray[np.float64]) -> CharacterParams:
+    """Validated (mu, sigma) broadcast to one shape, as fresh arrays."""
+    try:
+        m, s = np.broadcast_arrays(m, s)
+    except ValueError as exc:
+        raise ConfigError(f"c_mu shape {m.shape} and c_sigma shape {s.shape} do not broadcast") from exc
+    return CharacterParams(m.copy(), s.copy())
+
 ParamsLike = CharacterParams | tuple[Any, Any]
 
 
@@ -304,13 +313,7 @@ class CharacterFamily(ABC):
             "c_sigma",
             "c_sigma > 0 (a configured character distribution cannot be a Dirac)",
         )
-        try:
-            m, s = np.broadcast_arrays(m, s)
-        except ValueError as exc:
-            raise ConfigError(
-                f"c_mu shape {m.shape} and c_sigma shape {s.shape} do not broadcast"
-            ) from exc
-        return CharacterParams(m.copy(), s.copy())
+        return _broadcast_params(m, s)
 
     def _arrays(
         self, mu: ArrayLike, sigma: ArrayLike | None, *, positive: bool
@@ -1042,13 +1045,7 @@ class CharacterSpace:
             "c_sigma",
             f"{self.sigma_low} <= c_sigma <= {self.sigma_high}",
         )
-        try:
-            m, s = np.broadcast_arrays(m, s)
-        except ValueError as exc:
-            raise ConfigError(
-                f"c_mu shape {m.shape} and c_sigma shape {s.shape} do not broadcast"
-            ) from exc
-        return CharacterParams(m.copy(), s.copy())
+        return _broadcast_params(m, s)
 
     def expected_character(self, mu: ArrayLike, sigma: ArrayLike | None) -> FloatArray:
         """``E[c]`` per component [-]: the true (truncated) mean, for the paper's eq. (1) reward."""

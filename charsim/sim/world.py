@@ -570,6 +570,7 @@ class World:
             row = [v, get_acc(vid), lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
                    in_ring, offset, vmax, pos,
                    nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
+            # leader and follower unrolled: this loop is the world's hot path
             res = get_leader(vid, gr)
             if res and res[0]:
                 nid = res[0]
