@@ -131,8 +131,11 @@ class ControlConfig(_Model):
     and lane), ``random`` (uniform random actions); the trained policy comes later."""
     guard: Literal["none", "junction", "full"] = "none"
     """SUMO safety checks on RL actions: ``none`` (speed mode 0: the action is what
-    happens), ``junction`` (SUMO still yields at junctions, speed mode 8), ``full``
-    (SUMO's safe speed caps the action, speed mode 31)."""
+    happens), ``junction`` (SUMO's safe speed and right of way cap the action only on
+    junctions and the last ``junction_zone`` metres before the ring; the action is what
+    happens everywhere else), ``full`` (SUMO's safe speed always caps it, speed mode 31)."""
+    junction_zone: float = Field(30.0, ge=0.0)
+    """With ``guard: junction``: distance before the ring entry where SUMO's checks apply [m]."""
     lane_change_mode: int = Field(1, ge=0, le=4095)
     """SUMO lane-change mode bitset for controlled vehicles; default 1 lets SUMO make only
     the strategic changes a route needs, everything else is the RL intent."""

@@ -283,3 +283,19 @@ def test_network_without_roundabout_still_drives(tmp_path) -> None:
 
 def test_every_controller_is_registered() -> None:
     assert set(CONTROLLERS.names()) >= {"sumo", "keep", "random", "idm"}
+
+
+def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> None:
+    """IDM sees only its own lane: at the ring entry it hits ring traffic unless guarded."""
+    from charsim.controllers import IdmController
+
+    def run(guard: str) -> dict:
+        cfg = make_cfg(sim={"steps": 3000, "seed": 1}, demand={"density": 500, "controlled_share": 0.6},
+                       control={"guard": guard})
+        with Session(cfg, controller=IdmController(T=1.2, s0=2.5)) as s:
+            return s.run()
+
+    free, guarded = run("none"), run("junction")
+    assert free["collisions_controlled"] >= 5
+    assert guarded["collisions_controlled"] == 0
+    assert guarded["arrived_controlled"] > free["arrived_controlled"]

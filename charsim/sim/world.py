@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
-_SPEED_MODES = {"none": 0, "junction": 8, "full": 31}
+_FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
 # getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
 # (index of the gap in observe()'s raw row, getNeighbors mode) for left leader/follower and
 # right leader/follower, by which side lanes exist: index = has_right + 2 * has_left
@@ -83,6 +83,9 @@ class _Agent:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    safe_mode: bool = False  # SUMO speed mode 31 (checks on) rather than 0
+    dist_to_entry: float = 0.0  # [m] along the route to the ring (0 inside)
+    internal: bool = False  # on a junction's internal lane
     route_pos: float = 0.0
     outcome: Outcome = "running"
 
@@ -343,6 +346,14 @@ class World:
         veh = self.conn.fast_vehicle  # type: ignore[union-attr]
         fresh = self._obs_cache is not None  # speeds observed at this very step
         vmax, dt = self._vmax, self.dt
+        if self.cfg.control.guard == "junction":
+            zone = self.cfg.control.junction_zone
+            set_mode = self.api.vehicle.setSpeedMode
+            for agent in self._active.values():
+                want = agent.internal or 0.0 < agent.dist_to_entry <= zone
+                if want != agent.safe_mode:
+                    agent.safe_mode = want
+                    set_mode(agent.vid, _SAFE if want else _FREE)
         for agent in self._active.values():
             v = agent.speed if fresh else veh.getSpeed(agent.vid)
             veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
@@ -369,7 +380,8 @@ class World:
                 agent.present = True
                 self._active[vid] = agent
                 if self.controller_drives:
-                    api.vehicle.setSpeedMode(vid, _SPEED_MODES[self.cfg.control.guard])
+                    agent.safe_mode = self.cfg.control.guard != "none"
+                    api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
                 api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
                 agent.speed = api.vehicle.getSpeed(vid)
         for col in api.simulation.getCollisions():
@@ -566,6 +578,8 @@ class World:
                 agent.last_offset = offset
             agent.speed = v
             agent.route_pos = pos
+            agent.dist_to_entry = g.entry_pos - pos
+            agent.internal = road[:1] == ":"
             # raw row: 10 own values, then (gap, speed) of the six neighbours
             row = [v, get_acc(vid), lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
                    in_ring, offset, vmax, pos,
