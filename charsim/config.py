@@ -127,8 +127,10 @@ class ControlConfig(_Model):
     """Who drives the controlled vehicles and how much SUMO may interfere."""
 
     controller: str = "sumo"
-    """Controller name: ``sumo`` (SUMO drives, actions are observed), ``keep`` (hold speed
-    and lane), ``random`` (uniform random actions); the trained policy comes later."""
+    """Controller name: ``policy`` (the trained universal policy), ``sumo`` (SUMO drives,
+    actions are observed), ``keep`` (hold speed and lane), ``random``, ``idm``."""
+    model: str | None = None
+    """Policy model file (``policy.zip``) for ``controller: policy``; ``None`` = shipped."""
     guard: Literal["none", "junction", "full"] = "none"
     """SUMO safety checks on RL actions: ``none`` (speed mode 0: the action is what
     happens), ``junction`` (SUMO's safe speed and right of way cap the action only on
@@ -160,7 +162,13 @@ class RewardConfig(_Model):
     collision_penalty: float = Field(10.0, ge=0.0)
     """Fixed-weight penalty on a collision or teleport, outside the character [-]."""
     progress_weight: float = Field(0.0, ge=0.0)
-    """Fixed weight of the route-progress term (distance driven / 10 m per step) [-]."""
+    """Fixed weight p of the progress rate x = distance per step / (v* dt) [-]."""
+    speed_cost: float = Field(0.0, ge=0.0)
+    """Fixed weight k of the speed cost -k x^2 (energy/risk; with ``speed_linear``) [-]."""
+    follower_weight: float = Field(0.5, ge=0.0, le=1.0)
+    """Share of the follower's time gap in the safety term [-]."""
+    accel_ref: float = Field(2.0, gt=0.0)
+    """Acceleration that costs one comfort unit in ``comfort_accel`` [m/s^2]."""
 
     @model_validator(mode="after")
     def _gaps(self) -> RewardConfig:

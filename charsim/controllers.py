@@ -10,11 +10,13 @@ Shipped stand-ins (for exercising the loop and as baselines):
 - ``keep``: zero acceleration, keep lane.
 - ``random``: uniform random actions in [-1, 1]^2 (seeded).
 - ``idm``: the Intelligent Driver Model on the observation (own lane leader), keep lane.
+- ``policy``: the trained universal policy (:mod:`charsim.policy.controller`).
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,7 +36,7 @@ class Controller(Protocol):
     def act(self, ob: Observation) -> np.ndarray: ...
 
 
-CONTROLLERS: Registry[type] = Registry("controller")
+CONTROLLERS: Registry[Callable[..., Controller]] = Registry("controller")
 
 
 @CONTROLLERS.register("sumo")
@@ -118,6 +120,20 @@ class IdmController:
         return out
 
 
-def make_controller(name: str) -> Controller:
-    """Instantiate a registered controller by name (error lists the valid names)."""
-    return CONTROLLERS.get(name)()
+@CONTROLLERS.register("policy")
+def _policy(model: str | None = None, **_: Any) -> Controller:
+    """The trained universal policy (``control.model``, default: the shipped one)."""
+    from charsim.policy.controller import PolicyController
+
+    return PolicyController(model)
+
+
+def make_controller(name: str, model: str | None = None) -> Controller:
+    """Instantiate a registered controller by name (error lists the valid names).
+
+    Args:
+        name: registry name.
+        model: model file for controllers that load one (``policy``).
+    """
+    factory = CONTROLLERS.get(name)
+    return factory(model=model) if name == "policy" else factory()

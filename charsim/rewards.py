@@ -4,7 +4,8 @@ Every component is a vectorised function of :class:`RewardInputs` (arrays over t
 controlled vehicles of one decision step) returning one value per vehicle, on
 comparable scales (about [-2, 1]). The reward of vehicle i is
 
-    r_i = sum_n  c̄_{i,n} R_n(i)  -  collision_penalty * failed_i  +  progress_weight * P(i)
+    r_i = sum_n c̄_{i,n} R_n(i) - collision_penalty * failed_i + progress_weight * x_i
+          - speed_cost * x_i^2,     x_i = (distance driven / step) / (v* dt)
 
 where c̄ is the expected character (paper eq. 1, with the true truncated mean). The
 failure penalty keeps a fixed weight so that the magnitude of c is identifiable too.
@@ -71,15 +72,30 @@ def _log_gap(tau: FloatArray, cfg: RewardConfig) -> FloatArray:
     return np.log(t / cfg.time_gap_ref) / np.log(cfg.time_gap_max / cfg.time_gap_ref)
 
 
+@REWARDS.register("speed_linear")
+def speed_linear_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R1' = min(v, 1.2 v*) / v*, in [0, 1.2]: more speed is always worth more.
+
+    Unlike ``speed`` (peaked at the limit, where every character ends up in free flow)
+    its optimum moves with the weight once a fixed ``speed_cost`` x^2 term pulls back:
+    with weight c, free-flow speed solves max (c + p) x - k x^2, x* = (c + p) / 2k.
+    """
+    vt = np.maximum(x.v_target, 0.1)
+    return np.minimum(np.maximum(x.speed, 0.0), 1.2 * vt) / vt
+
+
 @REWARDS.register("safety")
 def safety_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
-    """R2 = mean of phi(tau_leader), phi(tau_follower); phi(tau) = ln(tau/tau_ref)/ln(tau_max/tau_ref).
+    """R2 = (1 - w_f) phi(tau_leader) + w_f phi(tau_follower); phi(tau) = ln(tau/tau_ref)/ln(tau_max/tau_ref).
+
+    w_f = ``reward.follower_weight`` (default 0.5: the mean of both gaps).
 
     tau is clipped to [0.1 s, tau_max]; phi is 0 at the reference gap, 1 at tau_max and
     keeps falling (to about -2) for shorter gaps, so it does not saturate where it matters:
     a larger safety weight always pays for a larger gap up to tau_max.
     """
-    return 0.5 * (_log_gap(x.time_gap_leader, cfg) + _log_gap(x.time_gap_follower, cfg))
+    wf = cfg.follower_weight
+    return (1.0 - wf) * _log_gap(x.time_gap_leader, cfg) + wf * _log_gap(x.time_gap_follower, cfg)
 
 
 @REWARDS.register("comfort")
@@ -87,6 +103,18 @@ def comfort_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
     """R3 = -min((jerk / jerk_ref)^2, 1) - lane_change_cost * lane_changed, in [-1.5, 0]."""
     jerk = (x.accel - x.prev_accel) / x.dt
     return -np.minimum((jerk / cfg.jerk_ref) ** 2, 1.0) - cfg.lane_change_cost * x.lane_changed
+
+
+@REWARDS.register("comfort_accel")
+def comfort_accel_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R3' = -(a / a_ref)^2 - (jerk / jerk_ref)^2 - lane_change_cost * lane_changed, clipped at -3.
+
+    Penalises acceleration itself, not only its changes, so a comfort-minded driver
+    visibly accelerates and brakes more gently (``reward.accel_ref`` [m/s^2]).
+    """
+    jerk = (x.accel - x.prev_accel) / x.dt
+    cost = (x.accel / cfg.accel_ref) ** 2 + (jerk / cfg.jerk_ref) ** 2
+    return -np.minimum(cost, 3.0) - cfg.lane_change_cost * x.lane_changed
 
 
 def reward_components(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
@@ -98,8 +126,12 @@ def reward_components(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
 
 
 def fixed_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
-    """The terms outside the character: failure penalty and route progress (per vehicle)."""
-    return -cfg.collision_penalty * x.failed + cfg.progress_weight * x.progress / 10.0
+    """The terms outside the character: failure penalty, progress and speed cost (per vehicle).
+
+    ``x`` = distance driven over the step / (v* dt): 1 at the speed limit.
+    """
+    rate = x.progress / (np.maximum(x.v_target, 0.1) * x.dt)
+    return -cfg.collision_penalty * x.failed + cfg.progress_weight * rate - cfg.speed_cost * rate**2
 
 
 def total_reward(components: FloatArray, weights: FloatArray, fixed: FloatArray) -> FloatArray:

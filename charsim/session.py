@@ -30,7 +30,7 @@ from charsim.types import Observation, Transition
 
 @dataclass(frozen=True)
 class SessionStep:
-    """One decision step: what was observed, what was done, what came of it."""
+    """One simulation step: what was observed, what was done, what came of it."""
 
     index: int
     time: float  # [s] simulation time after the step
@@ -55,7 +55,8 @@ class Session:
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
                  record: bool = True) -> None:
         self.cfg = cfg
-        self.controller = controller if controller is not None else make_controller(cfg.control.controller)
+        self.controller = (controller if controller is not None
+                           else make_controller(cfg.control.controller, cfg.control.model))
         self.world = World(cfg, controller_drives=self.controller.drives)
         self.record = record
         self._hooks: list[Hook] = []
@@ -66,6 +67,7 @@ class Session:
         self._speed_sum = 0.0
         self._speed_n = 0
         self._return: dict[str, float] = {}
+        self._acted: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
     def add_hook(self, fn: Hook) -> None:
@@ -90,8 +92,8 @@ class Session:
 
     @property
     def total_steps(self) -> int:
-        """Decision steps this session will run."""
-        return int(np.ceil(self.cfg.sim.steps / self.cfg.action_repeat))
+        """Simulation steps this session will run."""
+        return self.cfg.sim.steps
 
     @property
     def finished(self) -> bool:
@@ -99,15 +101,30 @@ class Session:
 
     # ------------------------------------------------------------------ loop
     def step(self) -> SessionStep:
-        """Run one decision step: observe, act, advance, record, call hooks."""
+        """Run one simulation step: observe, act, advance, record, call hooks.
+
+        The controller decides every ``control.decision_interval`` (all vehicles together)
+        and for a vehicle at its first observation; in between the actions are held.
+        Observation and records stay at every step: the observer sees every step.
+        """
         self.start()
         t0 = time.perf_counter()
         w = self.world
         ob = w.observe()
         if len(ob):
-            actions = np.asarray(self.controller.act(ob), dtype=np.float32)
-            w.act(ob.ids, actions)
-        tr = w.advance()
+            if w.step_count % self.cfg.action_repeat == 0:
+                due = ob
+            else:
+                new = [v for v in ob.ids if v not in self._acted]
+                due = ob.subset(new) if new else None
+            if due is not None:
+                actions = np.asarray(self.controller.act(due), dtype=np.float32)
+                w.act(due.ids, actions)
+                self._acted.update(due.ids)
+        tr = w.advance(steps=1)
+        for vid, d in zip(tr.ids, tr.done):
+            if d:
+                self._acted.discard(vid)
         self._wall += time.perf_counter() - t0
         step = SessionStep(self._index, w.time, ob, tr)
         self._index += 1
@@ -123,7 +140,7 @@ class Session:
         return step
 
     def steps(self) -> Iterator[SessionStep]:
-        """Iterate decision steps until the configured number of SUMO steps has run."""
+        """Iterate simulation steps until the configured number has run."""
         self.start()
         while not self.world.finished:
             yield self.step()
@@ -144,7 +161,7 @@ class Session:
         sigma = np.array([self.world.character_of(v).sigma for v in ob.ids]).reshape(n, nchar)
         row: dict[str, np.ndarray] = {
             "step": np.full(n, st.index, dtype=np.int64),
-            "time": np.full(n, st.time - self.world.decision_dt, dtype=np.float64),
+            "time": np.full(n, st.time - self.world.dt, dtype=np.float64),
             "vehicle_id": np.array(ob.ids, dtype=object),
         }
         for j in range(nchar):

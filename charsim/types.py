@@ -44,6 +44,13 @@ class Observation:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def subset(self, ids: list[str]) -> Observation:
+        """The rows of ``ids`` (in that order)."""
+        pos = {v: i for i, v in enumerate(self.ids)}
+        idx = np.array([pos[v] for v in ids], dtype=np.int64)
+        return Observation(ids=list(ids), obs=self.obs[idx], policy_character=self.policy_character[idx],
+                           raw={k: v[idx] for k, v in self.raw.items()})
+
 
 @dataclass(frozen=True)
 class Transition:

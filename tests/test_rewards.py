@@ -53,11 +53,27 @@ def test_components_stack_weights_and_fixed_terms() -> None:
     np.testing.assert_allclose(total_reward(comps, w, fixed), (comps * w).sum(1) + fixed)
 
 
-def test_progress_term_has_fixed_weight() -> None:
-    cfg = RewardConfig(progress_weight=2.0)
-    np.testing.assert_allclose(fixed_reward(_inputs(1, progress=[5.0]), cfg), [1.0])
+def test_progress_and_speed_cost_terms_have_fixed_weights() -> None:
+    cfg = RewardConfig(progress_weight=2.0, speed_cost=0.5)
+    x = 1.389 / (13.89 * 0.1)  # 1.389 m in 0.1 s at v* = 13.89 m/s: rate 1
+    np.testing.assert_allclose(fixed_reward(_inputs(1, progress=[1.389]), cfg), [2.0 * x - 0.5 * x**2])
+
+
+def test_linear_speed_optimum_moves_with_weight() -> None:
+    """With progress p and speed cost k, free-flow optimum x* = (c + p) / 2k grows with c."""
+    cfg = RewardConfig(progress_weight=0.8, speed_cost=0.8)
+    v = np.linspace(0, 1.2 * 13.89, 241)
+    x = _inputs(len(v), speed=v, progress=v * 0.1)
+    r1 = REWARDS.get("speed_linear")(x, cfg)
+    best = [v[np.argmax(c * r1 + fixed_reward(x, cfg))] / 13.89 for c in (0.0, 0.5, 1.0)]
+    np.testing.assert_allclose(best, [0.5, 0.8125, 1.125], atol=0.01)
+
+
+def test_comfort_accel_penalises_acceleration_itself() -> None:
+    r = REWARDS.get("comfort_accel")(_inputs(3, accel=[0.0, 1.0, 2.0], prev_accel=[0.0, 1.0, 2.0]), CFG)
+    np.testing.assert_allclose(r, [0.0, -0.25, -1.0])
 
 
 def test_unknown_component_lists_valid_names() -> None:
-    with pytest.raises(RegistryError, match="valid: comfort, safety, speed"):
+    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, speed, speed_linear"):
         REWARDS.get("sped")

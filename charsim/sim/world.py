@@ -83,6 +83,7 @@ class _Agent:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    action: list[float] = field(default_factory=lambda: [0.0] * spaces.ACTION_DIM)  # held
     safe_mode: bool = False  # SUMO speed mode 31 (checks on) rather than 0
     dist_to_entry: float = 0.0  # [m] along the route to the ring (0 inside)
     internal: bool = False  # on a junction's internal lane
@@ -329,10 +330,11 @@ class World:
         self._act_arr = actions
         active = self._active
         change = self.api.vehicle.changeLaneRelative
-        for vid, acc_i, lane_i in zip(ids, acc, lane):
+        for vid, a, acc_i, lane_i in zip(ids, actions.tolist(), acc, lane):
             agent = active.get(vid)
             if agent is None:
                 continue
+            agent.action = a
             agent.accel_cmd = acc_i
             agent.lane_cmd = lane_i
             if lane_i and self.controller_drives:
@@ -423,12 +425,14 @@ class World:
             self._active.pop(vid, None)
             rec.distance = agent.route_pos
 
-    def advance(self) -> Transition:
-        """Run one decision step (``action_repeat`` SUMO steps) and report the acting vehicles."""
+    def advance(self, steps: int | None = None) -> Transition:
+        """Run SUMO ``steps`` steps (default: one decision, ``action_repeat`` steps) with the
+        actions held, and report the vehicles that were observed before."""
         prev = self._obs_cache if self._obs_cache is not None else self.observe()
         agents = [self.agents[vid] for vid in prev.ids]
         start_lane = [(a.last_edge, a.last_lane) for a in agents]
-        for _ in range(self.repeat):
+        k = self.repeat if steps is None else int(steps)
+        for _ in range(k):
             self._sim_step()
         ob = self.observe()
         n = len(agents)
@@ -449,12 +453,13 @@ class World:
             if a.last_edge == edge0 and a.last_lane != lane0:
                 lane_change[i] = 1 if a.last_lane > lane0 else -1
         outcomes: list[Outcome] = [a.outcome for a in agents]
-        accel = (speed - prev.raw["speed"]) / self.decision_dt
+        dt = k * self.dt
+        accel = (speed - prev.raw["speed"]) / dt
         prev_accel = np.fromiter((a.prev_accel for a in agents), dtype=float, count=n)
         failed = np.fromiter((o == "collision" or o == "teleport" for o in outcomes), dtype=float, count=n)
         inputs = RewardInputs(
             speed=speed, v_target=now("v_target"), accel=accel, prev_accel=prev_accel,
-            dt=self.decision_dt, time_gap_leader=now("time_gap_leader"),
+            dt=dt, time_gap_leader=now("time_gap_leader"),
             time_gap_follower=now("time_gap_follower"), lane_changed=np.abs(lane_change).astype(float),
             progress=np.maximum(now("route_pos") - prev.raw["route_pos"], 0.0), failed=failed,
         )
@@ -464,10 +469,8 @@ class World:
         if self.controller_drives:
             if self._act_ids == prev.ids:
                 actions = self._act_arr
-            else:  # act() covered other vehicles: zeros for those that got no action
-                given = dict(zip(self._act_ids, self._act_arr))
-                zero = np.zeros(spaces.ACTION_DIM, dtype=np.float32)
-                actions = np.array([given.get(v, zero) for v in prev.ids], dtype=np.float32)
+            else:  # act() covered other vehicles: the ones it missed hold their last action
+                actions = np.array([a.action for a in agents], dtype=np.float32)
                 actions = actions.reshape(n, spaces.ACTION_DIM)
         else:
             actions = np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),

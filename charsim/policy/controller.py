@@ -1,0 +1,82 @@
+"""The trained universal policy as a controller (``control.controller: policy``)."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from charsim import spaces
+from charsim.errors import ModelError
+from charsim.types import Observation
+
+SHIPPED_POLICY = "policy.zip"
+
+
+def shipped_policy_path() -> Path:
+    """Path of the policy that ships in ``charsim.models`` (may not exist in a dev tree)."""
+    return Path(str(resources.files("charsim.models") / SHIPPED_POLICY))
+
+
+def load_policy(path: str | Path | None = None) -> Any:
+    """Load an SB3 SAC model (``policy.zip``) for inference on the CPU.
+
+    Raises:
+        ModelError: the file is missing, not a model, or made for other spaces.
+    """
+    from stable_baselines3 import SAC
+
+    p = Path(path) if path is not None else shipped_policy_path()
+    if not p.is_file():
+        hint = "train one with 'charsim train policy'" if path is None else "give a policy.zip"
+        raise ModelError(f"policy model '{p}' does not exist; {hint}")
+    try:
+        model = SAC.load(p, device="cpu")
+    except Exception as exc:  # SB3 raises zipfile/pickle/key errors for foreign files
+        raise ModelError(f"policy model '{p}' cannot be loaded: {type(exc).__name__}: {exc}") from None
+    want = (spaces.OBS_DIM + 6,)
+    got = model.observation_space.shape
+    if got != want:
+        raise ModelError(f"policy model '{p}' was trained for observations of shape {got}; "
+                         f"this charsim produces {want}")
+    if model.action_space.shape != (spaces.ACTION_DIM,):
+        raise ModelError(f"policy model '{p}' has actions of shape {model.action_space.shape}; "
+                         f"need ({spaces.ACTION_DIM},)")
+    return model
+
+
+class PolicyController:
+    """Deterministic actions of the universal policy for every controlled vehicle at once.
+
+    Args:
+        path: a ``policy.zip``; default: the shipped one.
+    """
+
+    name = "policy"
+    drives = True
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        import torch
+
+        self.model = load_policy(path)
+        self.path = path
+        self._torch = torch
+        self._low = self.model.observation_space.low
+        self._high = self.model.observation_space.high
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def inputs(self, ob: Observation) -> np.ndarray:
+        """The policy input rows: o_t followed by the character inputs, clipped to the space."""
+        x = np.concatenate([ob.obs, ob.policy_character], axis=1).astype(np.float32)
+        return np.clip(x, self._low, self._high)
+
+    def act(self, ob: Observation) -> np.ndarray:
+        if not len(ob):
+            return np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
+        with self._torch.no_grad():
+            a, _ = self.model.predict(self.inputs(ob), deterministic=True)
+        return np.asarray(a, dtype=np.float32).reshape(len(ob), spaces.ACTION_DIM)

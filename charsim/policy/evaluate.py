@@ -1,0 +1,187 @@
+"""Does the policy's behaviour carry the character? The measured bar of the shipped policy.
+
+Three measurements on fresh simulations (seeds not used in training):
+
+1. **Character shows in behaviour** (deployed setting, observed every 0.1 s step):
+   Spearman rho between c_mu_1 and a trajectory's mean speed, c_mu_2 and its mean time gap
+   to the leader, c_mu_3 and its acceleration std, over trajectories of >= ``min_steps``.
+2. **The policy is universal**: each vehicle drives twice in the same traffic stream (same
+   seed, same route, same true character c): once conditioned on c, once on a random other
+   character c'. Both runs are scored with c's own reward (the training objective: the
+   discounted return over its decisions). The paired difference must be > 0 with a 95%
+   bootstrap interval above 0.
+3. **It drives**: the share of controlled vehicles reaching their exit without collision or
+   teleport, beside the collision rate of SUMO's own drivers in the same simulations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from charsim import seeding
+from charsim.config import ScenarioConfig
+from charsim.types import Observation
+
+
+def trajectory_metrics(steps: pd.DataFrame, min_steps: int = 1) -> pd.DataFrame:
+    """One row per controlled vehicle: character and behaviour summaries.
+
+    Columns: vehicle_id, c_mu_1..3, c_sigma_1..3, n_steps, mean_speed [m/s],
+    mean_time_gap [s] (steps with a leader within 100 m), accel_std [m/s^2].
+    """
+    if steps.empty:
+        return pd.DataFrame()
+    df = steps.copy()
+    df["tg"] = df["time_gap_leader"].where(df["gap_leader"] <= 100.0)
+    keys = ["vehicle_id"] + [f"c_mu_{j}" for j in (1, 2, 3)] + [f"c_sigma_{j}" for j in (1, 2, 3)]
+    g = df.groupby(keys, sort=False)
+    out = g.agg(n_steps=("step", "size"), mean_speed=("speed", "mean"),
+                mean_time_gap=("tg", "mean"), accel_std=("accel", "std")).reset_index()
+    return out[out.n_steps >= min_steps].reset_index(drop=True)
+
+
+def behaviour_correlations(traj: pd.DataFrame) -> dict[str, float]:
+    """Spearman rho of each character component with its behavioural signature."""
+    tg = traj.dropna(subset=["mean_time_gap"])
+    return {
+        "rho_c1_speed": float(stats.spearmanr(traj.c_mu_1, traj.mean_speed).statistic),
+        "rho_c2_time_gap": float(stats.spearmanr(tg.c_mu_2, tg.mean_time_gap).statistic),
+        "rho_c3_accel_std": float(stats.spearmanr(traj.c_mu_3, traj.accel_std).statistic),
+    }
+
+
+class _Conditioned:
+    """Policy inputs with each vehicle's character replaced by a fixed random other one."""
+
+    def __init__(self, policy: Any, space: Any, seed: int) -> None:
+        self.policy = policy
+        self.space = space
+        self.rng = seeding.stream(seed, "universality")
+        self.fake: dict[str, np.ndarray] = {}
+
+    def act(self, ob: Observation) -> np.ndarray:
+        pc = ob.policy_character.copy()
+        n = self.space.n
+        for i, vid in enumerate(ob.ids):
+            if vid not in self.fake:
+                mu, sigma = self.space.sample_params(self.rng, 1)
+                self.fake[vid] = np.concatenate([mu[0], sigma[0]]).astype(np.float32)
+            pc[i, : 2 * n] = self.fake[vid]
+        return self.policy.act(Observation(ob.ids, ob.obs, pc, ob.raw))
+
+
+def _decision_returns(cfg: ScenarioConfig, policy: Any, gamma: float, swap_seed: int | None
+                      ) -> dict[str, float]:
+    """Discounted true-character return of every controlled vehicle, decision by decision."""
+    from charsim.sim.world import World
+
+    w = World(cfg, controller_drives=True)
+    ctrl = policy if swap_seed is None else _Conditioned(policy, w.space, swap_seed)
+    ret: dict[str, float] = {}
+    disc: dict[str, float] = {}
+    try:
+        w.start()
+        while not w.finished:
+            ob = w.observe()
+            if len(ob):
+                w.act(ob.ids, ctrl.act(ob))
+            tr = w.advance()
+            for vid, r in zip(tr.ids, tr.reward):
+                d = disc.get(vid, 1.0)
+                ret[vid] = ret.get(vid, 0.0) + d * float(r)
+                disc[vid] = d * gamma
+        # only vehicles that finished in both runs are comparable: keep the finished ones
+        done = {v for v, rec in w.records.items() if rec.outcome in ("arrived", "collision", "teleport")}
+    finally:
+        w.close()
+    return {v: r for v, r in ret.items() if v in done}
+
+
+def bootstrap_ci(x: np.ndarray, rng: np.random.Generator, n: int = 5000) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean."""
+    means = rng.choice(x, size=(n, len(x)), replace=True).mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def evaluate_policy(cfg: ScenarioConfig, policy: Any, seeds: list[int], min_steps: int = 200,
+                    gamma: float = 0.95, progress: Callable[[str, int, int], None] | None = None
+                    ) -> dict[str, Any]:
+    """Run the three measurements over simulations with the given seeds.
+
+    Args:
+        cfg: the deployed scenario (density, decision interval, rewards).
+        policy: a controller (``PolicyController``).
+        seeds: one simulation per seed for each measurement.
+        min_steps: shortest trajectory counted in the correlations [steps].
+        gamma: discount of the universality return per decision.
+        progress: ``progress(stage, done, total)``.
+
+    Returns:
+        A report dict (numbers only; the CLI prints it and writes it as JSON).
+    """
+    from charsim.session import Session
+
+    trajs, vehicles = [], []
+    total = 3 * len(seeds)
+    k = 0
+    for seed in seeds:
+        c = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"seed": int(seed)})})
+        with Session(c, controller=policy) as s:
+            s.run()
+            steps = s.steps_frame()
+            trajs.append(trajectory_metrics(steps, min_steps))
+            vf = s.vehicles_frame()
+            vf["seed"] = seed
+            vehicles.append(vf)
+        k += 1
+        if progress:
+            progress("behaviour", k, total)
+    traj = pd.concat(trajs, ignore_index=True)
+    veh = pd.concat(vehicles, ignore_index=True)
+    diffs = []
+    for seed in seeds:
+        c = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"seed": int(seed)})})
+        own = _decision_returns(c, policy, gamma, None)
+        k += 1
+        if progress:
+            progress("universality", k, total)
+        other = _decision_returns(c, policy, gamma, swap_seed=int(seed) + 7919)
+        k += 1
+        if progress:
+            progress("universality", k, total)
+        diffs += [own[v] - other[v] for v in own if v in other]
+    d = np.asarray(diffs, dtype=float)
+    lo, hi = bootstrap_ci(d, seeding.stream(0, "bootstrap")) if len(d) else (float("nan"), float("nan"))
+    ctrl = veh[veh.controlled & veh.outcome.isin(["arrived", "collision", "teleport"])]
+    bg = veh[~veh.controlled & (veh.depart_time.notna())]
+    report = {
+        "trajectories": int(len(traj)),
+        "min_steps": int(min_steps),
+        **behaviour_correlations(traj),
+        "universality_pairs": int(len(d)),
+        "universality_mean_gain": float(d.mean()) if len(d) else float("nan"),
+        "universality_ci95": [lo, hi],
+        "finished_controlled": int(len(ctrl)),
+        "success_rate_controlled": float((ctrl.outcome == "arrived").mean()) if len(ctrl) else float("nan"),
+        "collision_rate_controlled": float((ctrl.outcome == "collision").mean()) if len(ctrl) else float("nan"),
+        "teleport_rate_controlled": float((ctrl.outcome == "teleport").mean()) if len(ctrl) else float("nan"),
+        "collision_rate_background": float((bg.outcome == "collision").mean()) if len(bg) else float("nan"),
+        "seeds": [int(s) for s in seeds],
+        "density": cfg.demand.density,
+    }
+    report["bar"] = {
+        "rho_c1_speed>=0.5": report["rho_c1_speed"] >= 0.5,
+        "rho_c2_time_gap>=0.3": report["rho_c2_time_gap"] >= 0.3,
+        "rho_c3_accel_std<=-0.3": report["rho_c3_accel_std"] <= -0.3,
+        "universal_ci_above_0": bool(lo > 0),
+        "success>=0.95": report["success_rate_controlled"] >= 0.95,
+        "trajectories>=200": report["trajectories"] >= 200,
+        "pairs>=100": report["universality_pairs"] >= 100,
+    }
+    report["bar_met"] = all(report["bar"].values())
+    return report
