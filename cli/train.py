@@ -35,9 +35,9 @@ def policy(
 
     if resume is not None:
         run_dir = resume
-        tcfg = load_train_config(run_dir / "train.yaml") if (run_dir / "train.yaml").is_file() else None
-        if tcfg is None:
+        if not (run_dir / "train.yaml").is_file():
             raise fail(f"cannot resume: '{run_dir}' has no train.yaml (not a training run directory)")
+        tcfg = load_train_config(run_dir / "train.yaml", steps=steps)
     else:
         run_dir = out or Path("runs") / "train-policy"
         tcfg = load_train_config(config, steps=steps, slots=slots, seed=seed,
@@ -58,7 +58,8 @@ def policy(
                             ret=f"{d['return']:.2f}" if d["return"] is not None else "-",
                             out=f"arrived {o.get('arrived', 0) / fin:.0%} collided {o.get('collision', 0) / fin:.0%}")
 
-        summary = train_policy(tcfg, run_dir, resume=resume is not None, report=report)
+        summary = train_policy(tcfg, run_dir, resume=resume is not None, report=report,
+                               steps=steps)
     if summary["interrupted"]:
         console.print(f"interrupted at {summary['steps']:,} transitions; checkpoint saved. "
                       f"Continue with: charsim train policy --resume {run_dir}")

@@ -166,15 +166,18 @@ def save_checkpoint(model: Any, out: Path) -> Path:
     return ck / "latest.zip"
 
 
-def train_policy(tcfg: TrainConfig, out: str | Path, resume: bool = False,
-                 report: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False,
+                 report: Callable[[dict[str, Any]], None] | None = None,
+                 steps: int | None = None) -> dict[str, Any]:
     """Train (or resume training) and write the run directory ``out``.
 
     Args:
         tcfg: the training config.
         out: run directory; must be new or empty unless ``resume``.
-        resume: continue from ``out/checkpoints/latest.zip`` (config from ``out/train.yaml``).
+        resume: continue from ``out/checkpoints/latest.zip`` (config from ``out/train.yaml``;
+            ``tcfg`` is then ignored).
         report: called after every VecEnv step with ``{"steps", "return", "outcomes"}``.
+        steps: new total number of transitions (e.g. to extend a resumed run).
 
     Returns:
         The training summary (also written to ``out/training.json``). On Ctrl-C a
@@ -191,8 +194,12 @@ def train_policy(tcfg: TrainConfig, out: str | Path, resume: bool = False,
         ck = out / "checkpoints" / "latest.zip"
         if not ck.is_file():
             raise ModelError(f"cannot resume: no checkpoint at '{ck}'")
-        tcfg = load_train_config(out / "train.yaml")
+        tcfg = load_train_config(out / "train.yaml", steps=steps)
     else:
+        if tcfg is None:
+            raise ConfigError("train_policy needs a TrainConfig unless resume=True")
+        if steps is not None:
+            tcfg = tcfg.model_copy(update={"steps": int(steps)})
         check_out_dir(out)
         out.mkdir(parents=True, exist_ok=True)
         write_text(out / "train.yaml", yaml.safe_dump(tcfg.model_dump(mode="json"), sort_keys=False))
@@ -220,6 +227,9 @@ def train_policy(tcfg: TrainConfig, out: str | Path, resume: bool = False,
     start_steps = model.num_timesteps
     interrupted = False
     try:
+        if tcfg.steps <= start_steps:
+            raise ConfigError(f"run '{out}' already has {start_steps} transitions; "
+                              f"give --steps larger than that to continue")
         model.learn(total_timesteps=tcfg.steps - start_steps if resume else tcfg.steps,
                     callback=prog.callback, reset_num_timesteps=not resume, tb_log_name="sac",
                     progress_bar=False)

@@ -59,6 +59,7 @@ class SlotVecEnv(VecEnv):
         self.cfg = cfg.model_copy(update={"demand": demand})
         self.densities = list(densities) if densities else [cfg.demand.density]
         obs_space, act_space = policy_spaces(self.cfg)
+        self.render_mode = None
         super().__init__(int(slots), obs_space, act_space)
         self.world = World(self.cfg, controller_drives=True)
         self._seed = int(seed)

@@ -1,0 +1,228 @@
+"""Universal policy: slot VecEnv, training loop, checkpoints/resume, Ctrl-C, controller, bar."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from charsim import spaces
+from charsim.cli.app import app
+from charsim.errors import ConfigError, ModelError
+from charsim.policy.controller import PolicyController, load_policy, shipped_policy_path
+from charsim.policy.evaluate import behaviour_correlations, trajectory_metrics
+from charsim.policy.train import TrainConfig, default_training_scenario, train_policy
+from charsim.policy.vecenv import SlotReplayBuffer, SlotVecEnv
+from charsim.session import Session
+from tests.conftest import make_cfg
+
+TINY_SAC = {"learning_starts": 64, "buffer_size": 4000, "batch_size": 32, "net_arch": [32, 32],
+            "gradient_steps": 1}
+
+
+def tiny(steps: int = 400, **kw) -> TrainConfig:  # noqa: ANN003
+    sc = default_training_scenario().model_copy(
+        update={"sim": default_training_scenario().sim.model_copy(update={"steps": 600})})
+    return TrainConfig(scenario=sc, steps=steps, slots=4, densities=[500.0], checkpoint_every=200,
+                       sac=TINY_SAC, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    summary = train_policy(tiny(), out)
+    assert summary["steps"] == 400 and not summary["interrupted"]
+    return out
+
+
+def test_slot_vecenv_reports_only_real_transitions() -> None:
+    cfg = default_training_scenario()
+    env = SlotVecEnv(cfg, slots=6, densities=[600.0], seed=3)
+    try:
+        obs = env.reset()
+        assert obs.shape == (6, spaces.OBS_DIM + 6)
+        buf = SlotReplayBuffer(10_000, env.observation_space, env.action_space, n_envs=6)
+        stored = 0
+        done_seen = 0
+        rng = np.random.default_rng(0)
+        for _ in range(300):
+            a = rng.uniform(-1, 1, size=(6, 2)).astype(np.float32)
+            nxt, rew, dones, infos = env.step(a)
+            assert env.observation_space.contains(nxt[0])
+            for i, info in enumerate(infos):
+                if info.get("idle"):
+                    assert rew[i] == 0.0 and not dones[i]
+                if dones[i]:
+                    done_seen += 1
+                    assert "terminal_observation" in info and "episode" in info
+            before = buf.size()
+            buf.add(obs, nxt, a, rew, dones, infos)
+            added = buf.size() - before
+            assert added == sum(not i.get("idle") for i in infos)
+            stored += added
+            obs = nxt
+        assert stored > 300 and done_seen > 0
+        assert buf.n_envs == 1
+        # idle slots are zero observations
+        idle_rows = [i for i, v in enumerate(env._slot) if v is None]  # noqa: SLF001
+        assert all(not obs[i].any() for i in idle_rows)
+    finally:
+        env.close()
+
+
+def test_training_writes_run_directory(trained: Path) -> None:
+    assert (trained / "policy.zip").is_file()
+    assert (trained / "checkpoints" / "latest.zip").is_file()
+    assert (trained / "checkpoints" / "replay_buffer.pkl").is_file()
+    tb = list((trained / "tb").rglob("events.out.tfevents*"))
+    assert tb, "TensorBoard events written"
+    cfg = yaml.safe_load((trained / "train.yaml").read_text())
+    assert cfg["steps"] == 400 and cfg["slots"] == 4
+    summary = json.loads((trained / "training.json").read_text())
+    assert summary["steps"] == 400 and summary["wall_time_s"] > 0
+
+
+def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path) -> None:
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    summary = train_policy(None, run, resume=True, steps=600)
+    assert summary["steps"] == 600
+    assert int((run / "checkpoints" / "steps.txt").read_text()) == 600
+    with pytest.raises(ConfigError, match="already has 600"):
+        train_policy(None, run, resume=True, steps=500)
+
+
+def test_resume_without_checkpoint_is_a_model_error(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="no checkpoint"):
+        train_policy(None, tmp_path, resume=True)
+
+
+def test_policy_controller_acts_within_bounds_and_deterministically(trained: Path) -> None:
+    ctrl = PolicyController(trained / "policy.zip")
+    cfg = make_cfg(sim={"steps": 300, "seed": 2}, demand={"density": 600, "controlled_share": 0.5},
+                   control={"decision_interval": 0.5})
+    with Session(cfg, controller=ctrl) as s:
+        acts = []
+        for st in s.steps():
+            if len(st.observation):
+                a1 = ctrl.act(st.observation)
+                np.testing.assert_array_equal(a1, ctrl.act(st.observation))
+                acts.append(a1)
+    a = np.concatenate(acts)
+    assert a.shape[1] == 2 and np.all(np.abs(a) <= 1.0)
+
+
+def test_session_uses_policy_by_name_with_model_path(trained: Path) -> None:
+    cfg = make_cfg(sim={"steps": 200}, demand={"density": 600, "controlled_share": 0.5},
+                   control={"controller": "policy", "model": str(trained / "policy.zip")})
+    with Session(cfg) as s:
+        summary = s.run()
+    assert summary["controller"] == "policy" and summary["inserted_controlled"] > 0
+
+
+def test_bad_models_are_rejected(tmp_path: Path, trained: Path) -> None:
+    with pytest.raises(ModelError, match="does not exist"):
+        load_policy(tmp_path / "nope.zip")
+    junk = tmp_path / "junk.zip"
+    junk.write_text("not a model")
+    with pytest.raises(ModelError, match="cannot be loaded"):
+        load_policy(junk)
+    # a model trained for another observation size
+    from stable_baselines3 import SAC
+
+    import gymnasium as gym
+
+    env = gym.make("Pendulum-v1")
+    other = tmp_path / "pendulum.zip"
+    SAC("MlpPolicy", env, buffer_size=100, policy_kwargs={"net_arch": [8]}).save(other)
+    with pytest.raises(ModelError, match="trained for observations of shape"):
+        load_policy(other)
+
+
+def test_shipped_policy_matches_env_spaces() -> None:
+    path = shipped_policy_path()
+    if not path.is_file():
+        pytest.skip("no shipped policy in this tree yet")
+    from charsim.envs import RoundaboutEnv
+
+    model = load_policy(path)
+    env = RoundaboutEnv(default_training_scenario(), max_episode_steps=5)
+    try:
+        assert model.observation_space.shape == env.observation_space.shape
+        np.testing.assert_allclose(model.observation_space.low, env.observation_space.low)
+        np.testing.assert_allclose(model.observation_space.high, env.observation_space.high)
+        assert model.action_space.shape == env.action_space.shape
+    finally:
+        env.close()
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
+    cfgfile = tmp_path / "train.yaml"
+    tc = tiny(steps=100_000)
+    cfgfile.write_text(yaml.safe_dump(tc.model_dump(mode="json")))
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "charsim", "train", "policy", "--config", str(cfgfile),
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "checkpoints" / "latest.zip").is_file():
+        time.sleep(0.5)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, output.decode()[-2000:]
+    assert b"checkpoint saved" in output
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["steps"] < 100_000
+    assert not (out / "policy.zip").exists()
+    res = CliRunner().invoke(app, ["train", "policy", "--resume", str(out), "--steps", str(summary["steps"] + 200)])
+    assert res.exit_code == 0, res.output
+    assert (out / "policy.zip").is_file()
+    assert json.loads((out / "training.json").read_text())["steps"] == summary["steps"] + 200
+
+
+def test_cli_train_and_eval_policy(tmp_path: Path, trained: Path) -> None:
+    runner = CliRunner()
+    res = runner.invoke(app, ["train", "policy", "--steps", "0", "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "steps" in res.output
+    report = tmp_path / "rep.json"
+    res = runner.invoke(app, ["eval", "policy", "--model", str(trained / "policy.zip"), "--seeds", "5",
+                              "--steps", "600", "--min-steps", "20", "--density", "700", "--out", str(report)])
+    assert res.exit_code == 0, res.output
+    rep = json.loads(report.read_text())
+    for key in ("rho_c1_speed", "rho_c2_time_gap", "rho_c3_accel_std", "universality_mean_gain",
+                "success_rate_controlled", "collision_rate_background", "bar", "bar_met"):
+        assert key in rep
+    assert rep["trajectories"] > 0 and rep["universality_pairs"] > 0
+    res = runner.invoke(app, ["eval", "policy", "--model", str(tmp_path / "missing.zip")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_trajectory_metrics_and_correlations_on_known_data() -> None:
+    rng = np.random.default_rng(0)
+    rows = []
+    for k in range(60):
+        c = rng.uniform(0, 1, 3)
+        for t in range(50):
+            rows.append({"vehicle_id": f"rl_{k}", "step": t, "c_mu_1": c[0], "c_mu_2": c[1], "c_mu_3": c[2],
+                         "c_sigma_1": 0.1, "c_sigma_2": 0.1, "c_sigma_3": 0.1,
+                         "speed": 5 + 8 * c[0] + rng.normal(0, 0.1), "gap_leader": 30.0,
+                         "time_gap_leader": 1 + 3 * c[1] + rng.normal(0, 0.1),
+                         "accel": rng.normal(0, 2.0 - 1.5 * c[2])})
+    traj = trajectory_metrics(pd.DataFrame(rows), min_steps=40)
+    assert len(traj) == 60
+    r = behaviour_correlations(traj)
+    assert r["rho_c1_speed"] > 0.95 and r["rho_c2_time_gap"] > 0.95 and r["rho_c3_accel_std"] < -0.8
+    assert trajectory_metrics(pd.DataFrame(rows), min_steps=51).empty
