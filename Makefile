@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test install clean nets bench
+.PHONY: demo test install clean nets bench models
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,16 @@ test: $(TSTAMP)
 # Rebuild the shipped default network from its plain-XML sources.
 nets: $(STAMP)
 	$(VENV)/bin/charsim net build --out sumo_nets/roundabout.net.xml
+
+# Retrain the shipped policy with the project's own commands, measure it on held-out
+# seeds and ship it with its model card (about an hour on 2 cores).
+POLICY_RUN := runs/models/policy
+POLICY_CMD := charsim train policy --config charsim/models/policy.train.yaml --out $(POLICY_RUN)
+models: $(STAMP)
+	rm -rf $(POLICY_RUN)
+	$(VENV)/bin/$(POLICY_CMD)
+	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy.zip --out $(POLICY_RUN)/eval.json
+	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_world.py

@@ -21,7 +21,8 @@ def policy(
     model: Path | None = typer.Option(None, "--model", help="policy.zip [default: the shipped policy]."),
     config: str | None = typer.Option(None, "--config", "-c", help="Scenario YAML or shipped name [default: the policy's training scenario]."),
     density: float | None = typer.Option(None, "--density", help="Arrivals per entry [veh/h per entry] [default: 400]."),
-    seeds: str = typer.Option("1001,1002,1003,1004", "--seeds", help="Comma list of simulation seeds (not used in training)."),
+    seeds: str = typer.Option("1001,1002,1003,1004,1005,1006,1007,1008", "--seeds", help="Comma list of simulation seeds (not used in training)."),
+    controlled_share: float = typer.Option(0.5, "--controlled-share", help="Share of inserted vehicles driven by the policy [0..1]."),
     steps: int = typer.Option(3000, "--steps", help="Simulation steps per seed [steps]."),
     min_steps: int = typer.Option(200, "--min-steps", help="Shortest trajectory in the correlations [steps]."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Write the report as JSON here."),
@@ -39,6 +40,7 @@ def policy(
 
     cfg = resolve_config(config) if config else default_training_scenario()
     cfg = override(cfg, **{"demand.density": density if density is not None else 400.0,
+                           "demand.controlled_share": controlled_share,
                            "sim.steps": steps, "control.controller": "policy",
                            "control.model": str(model) if model else None})
     try:

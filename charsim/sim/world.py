@@ -76,7 +76,6 @@ class _Agent:
     next_resample: float = math.inf
     present: bool = False
     accel_cmd: float = 0.0
-    lane_cmd: int = 0
     speed: float = 0.0
     prev_accel: float = 0.0
     last_edge: str = ""
@@ -132,14 +131,9 @@ class World:
         self.counts = RunCounts()
         self._n_bg = 0
         self._n_rl = 0
-        self._pending_ctrl = 0
         self._obs_cache: Observation | None = None
         self._act_ids: list[str] = []
         self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
-        self._forced_characters: list[CharacterParams] = []
-        self._speed_sum = 0.0
-        self._speed_n = 0
-        self._bg_collisions: set[str] = set()
 
     def _sumo_args(self) -> list[str]:
         s = self.cfg.sim
@@ -291,7 +285,6 @@ class World:
             api.vehicle.add(vid, route_id, typeID=CONTROLLED_TYPE, depart="now",
                             departLane="best", departSpeed="max")
             self.agents[vid] = self._new_agent(vid, route_id, character)
-            self.counts.inserted_controlled += 0  # counted at departure
         else:
             vid = f"bg_{self._n_bg}"
             self._n_bg += 1
@@ -336,7 +329,6 @@ class World:
                 continue
             agent.action = a
             agent.accel_cmd = acc_i
-            agent.lane_cmd = lane_i
             if lane_i and self.controller_drives:
                 target = agent.last_lane + lane_i
                 if 0 <= target < agent.last_lanes:

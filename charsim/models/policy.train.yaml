@@ -1,0 +1,73 @@
+# Training config of the shipped universal policy (charsim train policy --config ...).
+scenario:
+  name: policy
+  net: null
+  vtypes: null
+  sim:
+    backend: libsumo
+    gui: false
+    step_length: 0.1
+    steps: 3000
+    seed: 0
+    time_to_teleport: 120.0
+    collision_action: remove
+    traci_port: null
+    num_clients: 1
+  demand:
+    density: 400.0
+    total_density: null
+    controlled_share: 0.3
+    controlled_count: null
+    max_controlled: null
+    allow_uturn: false
+  character:
+    family: truncnorm
+    low: 0.0
+    high: 1.0
+    sigma_low: 0.0
+    sigma_high: 0.2
+    mode: expected
+    resample_s: 5.0
+  control:
+    controller: policy
+    model: null
+    guard: full
+    junction_zone: 30.0
+    lane_change_mode: 1
+    decision_interval: 0.5
+  reward:
+    components:
+    - speed_linear
+    - safety
+    - comfort_accel
+    time_gap_ref: 1.5
+    time_gap_max: 6.0
+    jerk_ref: 10.0
+    lane_change_cost: 0.5
+    collision_penalty: 10.0
+    progress_weight: 0.8
+    speed_cost: 0.8
+    follower_weight: 0.25
+    accel_ref: 2.0
+steps: 2200000
+slots: 24
+densities:
+- 200.0
+- 400.0
+- 600.0
+- 800.0
+seed: 0
+checkpoint_every: 200000
+threads: 1
+sac:
+  learning_rate: 0.0003
+  buffer_size: 400000
+  batch_size: 256
+  gamma: 0.95
+  tau: 0.005
+  gradient_steps: 2
+  learning_starts: 5000
+  net_arch:
+  - 256
+  - 256
+  ent_coef: auto

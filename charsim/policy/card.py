@@ -1,0 +1,114 @@
+"""Ship a trained policy with its model card: ``python -m charsim.policy.card RUN DEST``.
+
+Copies ``RUN/policy.zip`` to ``DEST/policy.zip`` and writes ``DEST/policy.card.json`` and
+``DEST/policy.card.md`` from what the run recorded (``train.yaml``, ``training.json``) and
+what ``charsim eval policy --out RUN/eval.json`` measured on held-out seeds. Nothing is
+typed in by hand: every number comes from those files.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from charsim import __version__
+from charsim.errors import ModelError
+from charsim.io import atomic_path, write_json, write_text
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def build_card(run: Path, command: str) -> dict[str, Any]:
+    """The model card of training run ``run`` (needs train.yaml, training.json, eval.json)."""
+    files = {name: run / name for name in ("train.yaml", "training.json", "eval.json", "policy.zip")}
+    for name, p in files.items():
+        if not p.is_file():
+            raise ModelError(f"cannot write a model card: '{p}' is missing ({name})")
+    train = yaml.safe_load(files["train.yaml"].read_text())
+    summary = json.loads(files["training.json"].read_text())
+    ev = json.loads(files["eval.json"].read_text())
+    import os
+
+    return {
+        "model": "universal policy (SB3 SAC), charsim " + __version__,
+        "command": command,
+        "seed": train["seed"],
+        "transitions": summary["steps"],
+        "wall_time_min": round(summary["wall_time_s"] / 60.0, 1),
+        "cpu": _cpu(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": summary.get("torch_threads"),
+        "training": {k: train[k] for k in ("steps", "slots", "densities", "sac")},
+        "held_out": ev,
+    }
+
+
+def card_markdown(card: dict[str, Any]) -> str:
+    ev = card["held_out"]
+    b = ev["bar"]
+    lo, hi = ev["universality_ci95"]
+
+    def ok(k: str) -> str:
+        return "met" if b[k] else "**not met**"
+
+    return f"""# Model card: shipped universal policy
+
+- Model: {card['model']}
+- Command: `{card['command']}`
+- Seed: {card['seed']}; transitions: {card['transitions']:,}; wall time: {card['wall_time_min']} min
+  on {card['cpu']} ({card['cpu_count']} cores, torch threads {card['torch_threads']})
+- Training: {card['training']['slots']} vehicles at a time, densities {card['training']['densities']}
+  veh/h per entry, SAC {card['training']['sac']}
+
+## Held-out evaluation
+
+Seeds {ev['seeds']} (never used in training), {ev['density']:g} veh/h per entry,
+{ev['trajectories']} trajectories of >= {ev['min_steps']} steps.
+
+| measure | value | bar | |
+|---|---|---|---|
+| Spearman rho(c_mu_1 speed weight, mean speed) | {ev['rho_c1_speed']:.3f} | >= 0.5 | {ok('rho_c1_speed>=0.5')} |
+| Spearman rho(c_mu_2 safety weight, mean time gap) | {ev['rho_c2_time_gap']:.3f} | >= 0.3 | {ok('rho_c2_time_gap>=0.3')} |
+| Spearman rho(c_mu_3 comfort weight, accel std) | {ev['rho_c3_accel_std']:.3f} | <= -0.3 | {ok('rho_c3_accel_std<=-0.3')} |
+| return gain, conditioned on c vs random c' ({ev['universality_pairs']} pairs) | {ev['universality_mean_gain']:.3f} [95% CI {lo:.3f}, {hi:.3f}] | CI > 0 | {ok('universal_ci_above_0')} |
+| controlled vehicles reaching their exit without crash/teleport | {ev['success_rate_controlled']:.3f} | >= 0.95 | {ok('success>=0.95')} |
+| collision rate: policy / SUMO's own drivers | {ev['collision_rate_controlled']:.3f} / {ev['collision_rate_background']:.3f} | | |
+
+Bar met: {'yes' if ev['bar_met'] else 'no'}. Reproduce with `make models`.
+"""
+
+
+def ship(run: str | Path, dest: str | Path, command: str) -> Path:
+    """Copy the policy into ``dest`` with its card (atomically)."""
+    run, dest = Path(run), Path(dest)
+    card = build_card(run, command)
+    with atomic_path(dest / "policy.zip", suffix=".zip") as tmp:
+        shutil.copyfile(run / "policy.zip", tmp)
+    write_json(dest / "policy.card.json", card)
+    write_text(dest / "policy.card.md", card_markdown(card))
+    return dest / "policy.zip"
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised by `make models`
+    if len(sys.argv) != 4:
+        sys.stderr.write("usage: python -m charsim.policy.card RUN_DIR DEST_DIR 'COMMAND'\n")
+        sys.exit(2)
+    try:
+        ship(sys.argv[1], sys.argv[2], sys.argv[3])
+    except ModelError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        sys.exit(2)
