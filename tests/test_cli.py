@@ -34,7 +34,9 @@ STEP_COLUMNS = (
     + [f"c_{j}" for j in (1, 2, 3)]
     + [f"obs_{j}" for j in range(20)]
     + ["act_0", "act_1", "speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ring",
-       "lane_change", "collision", "teleport", "r_speed", "r_safety", "r_comfort", "reward"]
+       "lane_change", "collision", "teleport"]
+    + [f"r_{c}" for c in load_config(example_scenarios()["default"]).reward.components]
+    + ["reward"]
 )
 OBS_COLUMNS = [f"obs_{j}" for j in range(20)]
 SUMMARY_KEYS = {
@@ -197,14 +199,14 @@ def test_steps_parquet_schema_and_ranges(base_run: Path) -> None:
     assert set(steps["in_ring"].unique()) <= {0, 1}
     assert set(steps["lane_change"].unique()) <= {-1, 0, 1}
     assert steps["collision"].dtype == bool and steps["teleport"].dtype == bool
-    assert np.isfinite(steps[["r_speed", "r_safety", "r_comfort", "reward"]].to_numpy()).all()
+    assert np.isfinite(steps[[c for c in steps.columns if c.startswith("r")]].to_numpy()).all()
     assert steps["vehicle_id"].str.startswith("rl_").all()
 
 
 def test_summary_consistent_with_tables(base_run: Path) -> None:
     steps, vehicles, s, _ = read_run(base_run)
     assert SUMMARY_KEYS <= set(s)
-    assert (s["seed"], s["steps"], s["controller"]) == (3, 200, "sumo")
+    assert (s["seed"], s["steps"], s["controller"]) == (3, 200, "policy")  # the shipped default
     assert s["sim_time_s"] == pytest.approx(20.0)
     departed = vehicles[vehicles["depart_time"].notna()]
     assert s["inserted"] == len(departed) > 0
@@ -230,7 +232,7 @@ def _assert_counts_match(vehicles: pd.DataFrame, s: dict) -> None:
 
 
 def test_counts_match_vehicles_table_with_arrivals(tmp_path: Path) -> None:
-    out = run_ok(tmp_path / "run", "--steps", "500", "--seed", "1", "--density", "900",
+    out = run_ok(tmp_path / "run", "--steps", "900", "--seed", "1", "--density", "900",
                  "--controlled-share", "0.5")
     steps, vehicles, s, cfg = read_run(out)
     assert cfg.demand.density == pytest.approx(900.0)
@@ -280,7 +282,10 @@ def test_controller_random_records_spread_actions(tmp_path: Path) -> None:
 
 
 def test_controller_keep_records_zero_actions_and_holds_speed(tmp_path: Path) -> None:
-    out = run_ok(tmp_path / "k", "--steps", "200", "--seed", "3", "--controller", "keep")
+    free = tmp_path / "free.yaml"  # the shipped scenario caps actions (guard full): lift it
+    free.write_text("control: {guard: none}\n")
+    out = run_ok(tmp_path / "k", "--steps", "200", "--seed", "3", "--controller", "keep",
+                 "--config", str(free))
     steps, _, s, cfg = read_run(out)
     assert s["controller"] == "keep" and cfg.control.controller == "keep"
     assert len(steps) > 0

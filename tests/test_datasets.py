@@ -26,13 +26,17 @@ from charsim.errors import CharsimError, ConfigError
 
 EPISODE_S = 20.0
 DENSITIES = [600.0, 300.0]
+_DEFAULT_COMPONENTS = ScenarioConfig().reward.components  # the tests' scenario (build_config)
+
 COLUMNS = (
     ["traj_id", "episode", "vehicle_id", "step", "time", "density", "mode"]
     + [f"c_mu_{j}" for j in (1, 2, 3)] + [f"c_sigma_{j}" for j in (1, 2, 3)]
     + [f"c_{j}" for j in (1, 2, 3)]
     + [f"obs_{j}" for j in range(spaces.OBS_DIM)] + [f"act_{j}" for j in range(spaces.ACTION_DIM)]
     + ["speed", "accel", "lane", "gap_leader", "time_gap_leader", "lane_change", "in_ring",
-       "collision", "teleport", "r_speed", "r_safety", "r_comfort", "reward", "outcome"]
+       "collision", "teleport"]
+    + [f"r_{c}" for c in _DEFAULT_COMPONENTS]
+    + ["reward", "outcome"]
 )
 runner = CliRunner()
 
@@ -301,7 +305,11 @@ def test_cli_generate_writes_the_dataset(tmp_path: Path) -> None:
                               "--min-steps", "5", "--out", str(out)])
     assert res.exit_code == 0, res.output
     df = pd.read_parquet(out)
-    assert list(df.columns) == COLUMNS
+    from charsim.config import example_scenarios, load_config
+
+    shipped = load_config(example_scenarios()["default"]).reward.components  # the CLI's default
+    assert list(df.columns) == [c for c in COLUMNS if not c.startswith("r_")][:-2] + [
+        f"r_{c}" for c in shipped] + ["reward", "outcome"]
     assert df.groupby("traj_id").size().min() >= 5
     assert set(df["density"]) == {600.0, 300.0}
     assert "trajectories" in res.output and str(df["traj_id"].nunique()) in res.output

@@ -226,3 +226,49 @@ def test_trajectory_metrics_and_correlations_on_known_data() -> None:
     r = behaviour_correlations(traj)
     assert r["rho_c1_speed"] > 0.95 and r["rho_c2_time_gap"] > 0.95 and r["rho_c3_accel_std"] < -0.8
     assert trajectory_metrics(pd.DataFrame(rows), min_steps=51).empty
+
+
+def test_shipped_default_scenario_is_the_policy_training_scenario() -> None:
+    """`charsim run` deploys the policy in the scenario it was trained for (no drift)."""
+    from importlib import resources
+
+    from charsim.config import example_scenarios, load_config
+    from charsim.policy.train import load_train_config
+
+    train = load_train_config(Path(str(resources.files("charsim.models") / "policy.train.yaml")))
+    default = load_config(example_scenarios()["default"])
+    assert default.control.controller == "policy"
+    for section in ("control", "reward", "character"):
+        assert getattr(default, section) == getattr(train.scenario, section), section
+    assert default.sim.step_length == train.scenario.sim.step_length
+
+
+def test_model_card_is_built_from_recorded_files(tmp_path: Path, trained: Path) -> None:
+    import shutil
+
+    from charsim.policy.card import build_card, card_markdown, ship
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    with pytest.raises(ModelError, match="eval.json"):
+        build_card(run, "cmd")
+    ev = {"trajectories": 210, "min_steps": 200, "rho_c1_speed": 0.61, "rho_c2_time_gap": 0.35,
+          "rho_c3_accel_std": -0.31, "universality_pairs": 150, "universality_mean_gain": 0.4,
+          "universality_ci95": [0.1, 0.7], "success_rate_controlled": 0.99,
+          "collision_rate_controlled": 0.01, "collision_rate_background": 0.02, "seeds": [1001],
+          "density": 400.0, "bar": {"rho_c1_speed>=0.5": True, "rho_c2_time_gap>=0.3": True,
+                                    "rho_c3_accel_std<=-0.3": True, "universal_ci_above_0": True,
+                                    "success>=0.95": True, "trajectories>=200": True, "pairs>=100": True},
+          "bar_met": True}
+    (run / "eval.json").write_text(json.dumps(ev))
+    card = build_card(run, "charsim train policy ...")
+    summary = json.loads((run / "training.json").read_text())
+    assert card["transitions"] == summary["steps"] == 400
+    assert card["held_out"] == ev and card["seed"] == 0
+    md = card_markdown(card)
+    assert "0.610" in md and "Bar met: yes" in md and "charsim train policy ..." in md
+    dest = tmp_path / "models"
+    dest.mkdir()
+    ship(run, dest, "cmd")
+    assert (dest / "policy.zip").read_bytes() == (run / "policy.zip").read_bytes()
+    assert json.loads((dest / "policy.card.json").read_text())["held_out"]["rho_c1_speed"] == 0.61

@@ -1,4 +1,5 @@
-# Training config of the shipped universal policy (charsim train policy --config ...).
+# Training config of the shipped universal policy: make models runs
+#   charsim train policy --config charsim/models/policy.train.yaml --out runs/models/policy
 scenario:
   name: policy
   net: null
@@ -40,16 +41,16 @@ scenario:
     - speed_linear
     - safety
     - comfort_accel
-    time_gap_ref: 1.5
-    time_gap_max: 6.0
-    jerk_ref: 10.0
+    time_gap_ref: 2.0
+    time_gap_max: 8.0
+    jerk_ref: 5.0
     lane_change_cost: 0.5
     collision_penalty: 10.0
     progress_weight: 0.8
     speed_cost: 0.8
-    follower_weight: 0.25
-    accel_ref: 2.0
-steps: 2200000
+    follower_weight: 0.0
+    accel_ref: 1.5
+steps: 1200000
 slots: 24
 densities:
 - 200.0

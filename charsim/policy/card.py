@@ -41,11 +41,18 @@ def build_card(run: Path, command: str) -> dict[str, Any]:
     train = yaml.safe_load(files["train.yaml"].read_text())
     summary = json.loads(files["training.json"].read_text())
     ev = json.loads(files["eval.json"].read_text())
+    import hashlib
     import os
+    from importlib import resources
 
+    shipped_cfg = Path(str(resources.files("charsim.models") / "policy.train.yaml"))
+    same = shipped_cfg.is_file() and yaml.safe_load(shipped_cfg.read_text()) == train
     return {
         "model": "universal policy (SB3 SAC), charsim " + __version__,
         "command": command,
+        "config": "charsim/models/policy.train.yaml" if same else str(files["train.yaml"]),
+        "config_sha256": hashlib.sha256(files["train.yaml"].read_bytes()).hexdigest(),
+        "config_matches_shipped": bool(same),
         "seed": train["seed"],
         "transitions": summary["steps"],
         "wall_time_min": round(summary["wall_time_s"] / 60.0, 1),
@@ -68,7 +75,8 @@ def card_markdown(card: dict[str, Any]) -> str:
     return f"""# Model card: shipped universal policy
 
 - Model: {card['model']}
-- Command: `{card['command']}`
+- Command: `{card['command']}` (resolved config: `{card['config']}`, identical to the shipped
+  training config: {'yes' if card['config_matches_shipped'] else 'no'})
 - Seed: {card['seed']}; transitions: {card['transitions']:,}; wall time: {card['wall_time_min']} min
   on {card['cpu']} ({card['cpu_count']} cores, torch threads {card['torch_threads']})
 - Training: {card['training']['slots']} vehicles at a time, densities {card['training']['densities']}

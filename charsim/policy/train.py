@@ -79,17 +79,18 @@ class TrainConfig(BaseModel):
 
 
 def default_training_scenario() -> ScenarioConfig:
-    """The scenario the shipped policy is trained on (and deployed with)."""
+    """The scenario the shipped policy is trained on and deployed in.
+
+    Single source: the ``scenario`` of ``charsim/models/policy.train.yaml`` (the shipped
+    ``default`` scenario repeats it; a test keeps the two equal).
+    """
+    from importlib import resources
+
     from charsim.config import build_config
 
-    return build_config({
-        "name": "policy",
-        "sim": {"steps": 3000, "step_length": 0.1},
-        "control": {"controller": "policy", "guard": "junction", "decision_interval": 0.5},
-        "character": {"sigma_low": 0.0, "sigma_high": 0.2},
-        "reward": {"components": ["speed_linear", "safety", "comfort_accel"],
-                   "progress_weight": 0.8, "speed_cost": 0.8, "follower_weight": 0.25},
-    })
+    path = Path(str(resources.files("charsim.models") / "policy.train.yaml"))
+    data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    return build_config(data["scenario"], source=str(path))
 
 
 def load_train_config(path: str | Path | None, **overrides: Any) -> TrainConfig:

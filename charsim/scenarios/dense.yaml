@@ -1,7 +1,50 @@
-# Heavy traffic: the safety term binds.
+# The default scenario in heavy traffic: the safety term binds.
 name: dense
+net: null
+vtypes: null
 sim:
-  steps: 1800        # [steps] = 180 s
+  backend: libsumo
+  gui: false
+  step_length: 0.1
+  steps: 1800
+  seed: 0
+  time_to_teleport: 120.0
+  collision_action: remove
+  traci_port: null
+  num_clients: 1
 demand:
-  density: 900       # [veh/h per entry]
+  density: 900.0
+  total_density: null
   controlled_share: 0.2
+  controlled_count: null
+  max_controlled: null
+  allow_uturn: false
+character:
+  family: truncnorm
+  low: 0.0
+  high: 1.0
+  sigma_low: 0.0
+  sigma_high: 0.2
+  mode: expected
+  resample_s: 5.0
+control:
+  controller: policy
+  model: null
+  guard: full
+  junction_zone: 30.0
+  lane_change_mode: 1
+  decision_interval: 0.5
+reward:
+  components:
+  - speed_linear
+  - safety
+  - comfort_accel
+  time_gap_ref: 2.0
+  time_gap_max: 8.0
+  jerk_ref: 5.0
+  lane_change_cost: 0.5
+  collision_penalty: 10.0
+  progress_weight: 0.8
+  speed_cost: 0.8
+  follower_weight: 0.0
+  accel_ref: 1.5
