@@ -32,6 +32,13 @@ def _one_line(exc: pytest.ExceptionInfo[BaseException]) -> str:
     return msg
 
 
+def _rejected(data: dict) -> str:
+    """The one-line ConfigError message build_config gives for ``data``."""
+    with pytest.raises(ConfigError) as exc:
+        build_config(data)
+    return _one_line(exc)
+
+
 # ---------------------------------------------------------------------------- defaults
 
 
@@ -108,16 +115,12 @@ def test_yaml_values_are_applied(tmp_path: Path) -> None:
 
 
 def test_unknown_top_level_key_is_named() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"simm": {"seed": 1}})
-    msg = _one_line(exc)
+    msg = _rejected({"simm": {"seed": 1}})
     assert "unknown key" in msg and "'simm'" in msg
 
 
 def test_unknown_nested_key_is_named_with_its_section() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"sim": {"stepp_length": 0.1}})
-    msg = _one_line(exc)
+    msg = _rejected({"sim": {"stepp_length": 0.1}})
     assert "sim.stepp_length" in msg
 
 
@@ -181,17 +184,13 @@ def test_binary_file_is_a_config_error_naming_the_file(tmp_path: Path) -> None:
 
 
 def test_negative_density_names_key_and_value() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"demand": {"density": -5}})
-    msg = _one_line(exc)
+    msg = _rejected({"demand": {"density": -5}})
     assert "demand.density" in msg and "-5" in msg
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
 def test_non_finite_density_rejected(value: float) -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"demand": {"density": value}})
-    msg = _one_line(exc)
+    msg = _rejected({"demand": {"density": value}})
     assert "demand.density" in msg
     assert repr(value).lower().lstrip("-") in msg.lower()
 
@@ -210,9 +209,7 @@ def test_nan_total_density_rejected() -> None:
 
 @pytest.mark.parametrize(("low", "high"), [(0.8, 0.2), (0.5, 0.5)])
 def test_character_bounds_low_ge_high(low: float, high: float) -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"character": {"low": low, "high": high}})
-    msg = _one_line(exc)
+    msg = _rejected({"character": {"low": low, "high": high}})
     assert "character" in msg
     assert str(low) in msg and str(high) in msg
 
@@ -224,9 +221,7 @@ def test_character_non_finite_bound_rejected() -> None:
 
 
 def test_sigma_low_above_sigma_high() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"character": {"sigma_low": 0.3, "sigma_high": 0.1}})
-    msg = _one_line(exc)
+    msg = _rejected({"character": {"sigma_low": 0.3, "sigma_high": 0.1}})
     assert "sigma_low=0.3" in msg and "sigma_high=0.1" in msg
 
 
@@ -237,9 +232,7 @@ def test_negative_sigma_low_rejected() -> None:
 
 @pytest.mark.parametrize("value", [0, 0.0, -0.1])
 def test_step_length_must_be_positive(value: float) -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"sim": {"step_length": value}})
-    msg = _one_line(exc)
+    msg = _rejected({"sim": {"step_length": value}})
     assert "sim.step_length" in msg and str(value) in msg
 
 
@@ -250,9 +243,7 @@ def test_step_length_above_one_second_rejected() -> None:
 
 @pytest.mark.parametrize(("interval", "step"), [(0.15, 0.1), (0.05, 0.1), (0.25, 0.2)])
 def test_decision_interval_must_be_multiple_of_step_length(interval: float, step: float) -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"sim": {"step_length": step}, "control": {"decision_interval": interval}})
-    msg = _one_line(exc)
+    msg = _rejected({"sim": {"step_length": step}, "control": {"decision_interval": interval}})
     assert "decision_interval" in msg and str(interval) in msg
     assert "step_length" in msg and str(step) in msg
 
@@ -265,18 +256,14 @@ def test_decision_interval_multiples_accepted(interval: float, step: float, repe
 
 
 def test_gui_needs_traci() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"sim": {"gui": True}})
-    msg = _one_line(exc)
+    msg = _rejected({"sim": {"gui": True}})
     assert "gui" in msg and "traci" in msg
     cfg = build_config({"sim": {"gui": True, "backend": "traci"}})
     assert cfg.sim.gui is True and cfg.sim.backend == "traci"
 
 
 def test_bad_backend_lists_valid_names() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"sim": {"backend": "sumo-rl"}})
-    msg = _one_line(exc)
+    msg = _rejected({"sim": {"backend": "sumo-rl"}})
     assert "sumo-rl" in msg and "libsumo" in msg and "traci" in msg
 
 
@@ -286,16 +273,12 @@ def test_reward_needs_three_components() -> None:
 
 
 def test_time_gap_ref_below_max() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"reward": {"time_gap_ref": 7.0, "time_gap_max": 6.0}})
-    msg = _one_line(exc)
+    msg = _rejected({"reward": {"time_gap_ref": 7.0, "time_gap_max": 6.0}})
     assert "7.0" in msg and "6.0" in msg
 
 
 def test_controlled_share_above_one_rejected() -> None:
-    with pytest.raises(ConfigError) as exc:
-        build_config({"demand": {"controlled_share": 1.5}})
-    msg = _one_line(exc)
+    msg = _rejected({"demand": {"controlled_share": 1.5}})
     assert "demand.controlled_share" in msg and "1.5" in msg
 
 
