@@ -154,7 +154,7 @@ def _recent(xs: list[float], k: int = 100) -> float | None:
 
 
 def save_checkpoint(model: Any, out: Path) -> Path:
-    """Save model + replay buffer under ``out/checkpoints`` (atomically replaced)."""
+    """Save model + replay buffer under ``out/checkpoints`` (atomically replaced) and a snapshot ``step_<n>.zip``."""
     from charsim.io import atomic_path
 
     ck = out / "checkpoints"
@@ -164,6 +164,10 @@ def save_checkpoint(model: Any, out: Path) -> Path:
     with atomic_path(ck / "replay_buffer.pkl", suffix=".pkl") as tmp:
         model.save_replay_buffer(tmp)
     (ck / "steps.txt").write_text(f"{model.num_timesteps}\n")
+    # policy-only snapshot per checkpoint (a few MB): lets one pick a checkpoint by
+    # held-out evaluation instead of trusting the last one
+    with atomic_path(ck / f"step_{model.num_timesteps:08d}.zip", suffix=".zip") as tmp:
+        model.save(tmp, exclude=["replay_buffer"])
     return ck / "latest.zip"
 
 

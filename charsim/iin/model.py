@@ -1,0 +1,215 @@
+"""The Instant Inference Network (paper section 3): LSTM and feed-forward variants.
+
+Input per step: the observer's noisy pair x_t = (õ_t, ã_t) (``obs_dim + act_dim``
+features), standardised with the training data's mean and std (stored in the model).
+Output per step: (ĉ_mu,t, ĉ_sigma,t), ĉ_mu,t in the character box [a, b] (scaled
+sigmoid), ĉ_sigma,t > 0 (softplus + 1e-3; for families whose sigma is derived from mu, e.g.
+Poisson, the derived value). The estimate after t steps is the running average of the
+per-step outputs (paper Algorithm 3); the LSTM carries its hidden state between steps, the
+feed-forward variant sees one pair at a time (paper "Proposed (Feedforward)").
+
+A saved model (:func:`save_iin` / :func:`load_iin`) is one ``iin.pt`` file holding only
+tensors and plain values (loaded with ``weights_only=True``): the weights, the
+architecture, the normalisation, the character space and the obs/action names it was
+trained for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from charsim.character import CharacterSpace
+from charsim.errors import CharsimError, ModelError
+
+FORMAT = "charsim-iin/1"
+MODEL_FILE = "iin.pt"
+SIGMA_MIN = 1e-3  # [-] floor of the inferred c_sigma: the divergences need sigma > 0
+STD_FLOOR = 0.05  # [normalised units] floor of a feature's std (constant features)
+
+Arch = Literal["lstm", "ff"]
+
+
+@dataclass(frozen=True)
+class IINSpec:
+    """Architecture and interface of an IIN (what a saved model must reproduce).
+
+    Attributes:
+        arch: ``lstm`` (many-to-many, carries state) or ``ff`` (one pair at a time).
+        obs_dim: observation features [-]; act_dim: action components [-].
+        hidden: width of the LSTM state / feed-forward layers [units].
+        layers: LSTM layers (ff: hidden layers) [-].
+        family, low, high, sigma_low, sigma_high: the character space it infers.
+        obs_names, action_names: the feature names it was trained on.
+    """
+
+    arch: Arch = "lstm"
+    obs_dim: int = 20
+    act_dim: int = 2
+    hidden: int = 64
+    layers: int = 1
+    family: str = "truncnorm"
+    low: float = 0.0
+    high: float = 1.0
+    sigma_low: float = 0.0
+    sigma_high: float = 0.2
+    obs_names: tuple[str, ...] = field(default_factory=tuple)
+    action_names: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def in_dim(self) -> int:
+        return self.obs_dim + self.act_dim
+
+    def space(self) -> CharacterSpace:
+        return CharacterSpace(family=self.family, low=self.low, high=self.high,
+                              sigma_low=self.sigma_low, sigma_high=self.sigma_high)
+
+
+class IINNet(nn.Module):
+    """Per-step character outputs from a sequence of pairs.
+
+    ``forward(x, state)`` takes x of shape (B, T, in_dim) (raw noisy pairs, normalised
+    inside) and returns (mu, sigma, state) with mu, sigma of shape (B, T, N). For the LSTM
+    ``state`` is the (h, c) tuple of :class:`torch.nn.LSTM`; the feed-forward net ignores it.
+    """
+
+    def __init__(self, spec: IINSpec, x_mean: np.ndarray | None = None,
+                 x_std: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.spec = spec
+        space = spec.space()
+        self.n = space.n
+        self.sigma_derived = space.dist.sigma_derived
+        d = spec.in_dim
+        self.register_buffer("x_mean", torch.as_tensor(
+            np.zeros(d) if x_mean is None else x_mean, dtype=torch.float32).reshape(d))
+        self.register_buffer("x_std", torch.as_tensor(
+            np.ones(d) if x_std is None else x_std, dtype=torch.float32).reshape(d))
+        self.register_buffer("low", torch.tensor(float(spec.low)))
+        self.register_buffer("span", torch.tensor(float(spec.high - spec.low)))
+        h = spec.hidden
+        if spec.arch == "lstm":
+            self.rnn: nn.LSTM | None = nn.LSTM(d, h, num_layers=spec.layers, batch_first=True)
+            self.enc: nn.Module | None = None
+        elif spec.arch == "ff":
+            self.rnn = None
+            mods: list[nn.Module] = []
+            for i in range(max(spec.layers, 1)):
+                mods += [nn.Linear(d if i == 0 else h, h), nn.ReLU()]
+            self.enc = nn.Sequential(*mods)
+        else:
+            raise ModelError(f"IIN arch {spec.arch!r}; valid: lstm, ff")
+        self.head = nn.Sequential(nn.Linear(h, h), nn.ReLU(), nn.Linear(h, 2 * self.n))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.x_mean) / self.x_std
+
+    def outputs(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Head: features (..., hidden) -> (mu, sigma), each (..., N), constrained."""
+        z = self.head(feat)
+        mu = self.low + self.span * torch.sigmoid(z[..., : self.n])
+        if self.sigma_derived:
+            sigma = torch.sqrt(mu)
+        else:
+            sigma = nn.functional.softplus(z[..., self.n:]) + SIGMA_MIN
+        return mu, sigma
+
+    def forward(self, x: torch.Tensor, state: Any = None) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        z = self.normalise(x)
+        if self.rnn is not None:
+            feat, state = self.rnn(z, state)
+        else:
+            assert self.enc is not None
+            feat = self.enc(z)
+        mu, sigma = self.outputs(feat)
+        return mu, sigma, state
+
+
+def running_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean over the time axis of (B, T, K) values, counting only ``mask`` (B, T) steps."""
+    if mask is None:
+        return values.mean(dim=1)
+    m = mask.to(values.dtype).unsqueeze(-1)
+    return (values * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)
+
+
+def save_iin(net: IINNet, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``net`` to ``path`` (a directory gets ``iin.pt``), atomically."""
+    from charsim.io import atomic_path
+
+    path = Path(path)
+    if path.suffix != ".pt":
+        path = path / MODEL_FILE
+    spec = asdict(net.spec)
+    spec["obs_names"] = list(spec["obs_names"])
+    spec["action_names"] = list(spec["action_names"])
+    blob = {"format": FORMAT, "spec": spec, "state_dict": net.state_dict(), "extra": extra or {}}
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(blob, tmp)
+    return path
+
+
+def resolve_model_path(path: str | Path) -> Path:
+    """A model directory or ``iin.pt`` file -> the file; a clear error if it is missing."""
+    p = Path(path)
+    f = p / MODEL_FILE if p.is_dir() else p
+    if not f.exists():
+        hint = f" (no {MODEL_FILE} in that directory)" if p.is_dir() else ""
+        raise ModelError(f"IIN model '{path}' not found{hint}; give a directory made by "
+                         "'charsim train iin' or its iin.pt file")
+    return f
+
+
+def load_iin(path: str | Path) -> IINNet:
+    """Load a saved IIN (eval mode, CPU).
+
+    Raises:
+        ModelError: the file is missing, is not an IIN saved by charsim, or is corrupt.
+    """
+    f = resolve_model_path(path)
+    try:
+        blob = torch.load(f, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several unrelated types for a bad file
+        raise ModelError(f"IIN model '{f}' cannot be read ({type(exc).__name__}); "
+                         "is it an iin.pt written by 'charsim train iin'?") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ModelError(f"'{f}' is not a charsim IIN model (format {FORMAT} expected)")
+    try:
+        spec_d = dict(blob["spec"])
+        spec_d["obs_names"] = tuple(spec_d.get("obs_names", ()))
+        spec_d["action_names"] = tuple(spec_d.get("action_names", ()))
+        spec = IINSpec(**spec_d)
+        net = IINNet(spec)
+    except (KeyError, TypeError, ValueError) as exc:  # CharsimError subclasses pass through
+        raise ModelError(f"IIN model '{f}' has a broken spec ({type(exc).__name__}: {exc})") from None
+    except CharsimError as exc:
+        raise ModelError(f"IIN model '{f}' has a broken spec: {exc}") from None
+    try:
+        net.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise ModelError(f"IIN model '{f}' does not match its own spec: {str(exc).splitlines()[0]}") from None
+    net.extra = blob.get("extra", {})  # type: ignore[attr-defined]
+    net.eval()
+    return net
+
+
+def check_compatible(net: IINNet, obs_dim: int, act_dim: int, source: str = "data") -> None:
+    """Raise a :class:`ModelError` if ``net`` was trained for another observation/action size."""
+    s = net.spec
+    if (s.obs_dim, s.act_dim) != (obs_dim, act_dim):
+        raise ModelError(
+            f"IIN model was trained for {s.obs_dim} observation + {s.act_dim} action features, "
+            f"but the {source} has {obs_dim} + {act_dim}; retrain it on such data "
+            "('charsim train iin')")
+
+
+def shipped_iin_path(arch: Arch = "lstm") -> Path:
+    """The IIN shipped with the package (``charsim/models/iin_<arch>/iin.pt``)."""
+    from importlib import resources
+
+    return Path(str(resources.files("charsim.models") / f"iin_{arch}" / MODEL_FILE))

@@ -1,0 +1,177 @@
+"""Online inference: one batched LSTM step per simulation step for every observed vehicle.
+
+Each vehicle owns a slot in preallocated state tensors (h, c); a step gathers the slots of
+the vehicles seen now, runs one LSTM step on the batch, scatters the new state back and
+adds the per-step output to the vehicle's running sum (paper Algorithm 3: the estimate is
+the running average of per-step outputs; with ``window`` only the last ``window`` outputs
+count). The cost per step is constant in trajectory length and linear in vehicles; the
+hidden state is carried, never recomputed from the trajectory.
+
+A vehicle seen for the first time gets a fresh (zero) state; :meth:`OnlineIIN.finish`
+keeps a leaving vehicle's final estimate and frees its slot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from charsim.iin.model import IINNet
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A vehicle's current character estimate.
+
+    Attributes:
+        mu: ĉ_mu, shape (N,) [-]; sigma: ĉ_sigma, shape (N,) [-].
+        steps: pairs it is based on [steps].
+    """
+
+    mu: np.ndarray
+    sigma: np.ndarray
+    steps: int
+
+
+class OnlineIIN:
+    """Per-vehicle running character estimates from a stream of (õ, ã) pairs.
+
+    Args:
+        net: a trained :class:`IINNet` (lstm or ff).
+        window: average only the last ``window`` per-step outputs [steps]; ``None`` = all.
+        capacity: initial number of vehicle slots (grows by doubling).
+    """
+
+    def __init__(self, net: IINNet, window: int | None = None, capacity: int = 64) -> None:
+        if window is not None and window < 1:
+            raise ValueError(f"online IIN window={window}; need >= 1 steps or None")
+        self.net = net.eval()
+        self.n = net.n
+        self.window = window
+        self.lstm = net.rnn is not None
+        self._slot: dict[str, int] = {}
+        self._free: list[int] = []
+        self._cap = 0
+        self.final: dict[str, Estimate] = {}
+        self._grow(max(int(capacity), 1))
+
+    # ------------------------------------------------------------------ storage
+    def _grow(self, cap: int) -> None:
+        old = self._cap
+        k = 2 * self.n
+        layers = self.net.spec.layers if self.lstm else 1
+        hid = self.net.spec.hidden
+        h = torch.zeros(layers, cap, hid)
+        c = torch.zeros(layers, cap, hid)
+        s = np.zeros((cap, k))
+        cnt = np.zeros(cap, dtype=np.int64)
+        buf = np.zeros((cap, self.window, k)) if self.window else None
+        if old:
+            h[:, :old] = self.h
+            c[:, :old] = self.c
+            s[:old] = self.sums
+            cnt[:old] = self.counts
+            if buf is not None:
+                buf[:old] = self.buf
+        self.h, self.c, self.sums, self.counts, self.buf = h, c, s, cnt, buf
+        self._free.extend(range(cap - 1, old - 1, -1))
+        self._cap = cap
+
+    def _slots(self, ids: list[str]) -> np.ndarray:
+        slot = self._slot
+        out = np.empty(len(ids), dtype=np.int64)
+        for i, vid in enumerate(ids):
+            s = slot.get(vid)
+            if s is None:
+                if not self._free:
+                    self._grow(2 * self._cap)
+                s = self._free.pop()
+                slot[vid] = s
+                self.h[:, s] = 0.0
+                self.c[:, s] = 0.0
+                self.sums[s] = 0.0
+                self.counts[s] = 0
+                self.final.pop(vid, None)
+            out[i] = s
+        return out
+
+    # ------------------------------------------------------------------ stepping
+    @property
+    def active(self) -> list[str]:
+        """Vehicles with a live state."""
+        return list(self._slot)
+
+    def update(self, ids: list[str], pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance the vehicles ``ids`` by one step with their pairs (n, obs_dim + act_dim).
+
+        Returns:
+            (ĉ_mu, ĉ_sigma), each (n, N): the running averages after this step.
+        """
+        n = len(ids)
+        if n == 0:
+            return np.zeros((0, self.n)), np.zeros((0, self.n))
+        if len(set(ids)) != n:
+            raise ValueError("online IIN update got the same vehicle id twice in one step")
+        if np.shape(pairs) != (n, self.net.spec.in_dim):
+            raise ValueError(f"online IIN update got pairs of shape {np.shape(pairs)}; need "
+                             f"({n}, {self.net.spec.in_dim})")
+        slots = self._slots(ids)
+        x = torch.from_numpy(np.ascontiguousarray(pairs, dtype=np.float32)).reshape(n, 1, -1)
+        with torch.inference_mode():
+            if self.lstm:
+                idx = torch.from_numpy(slots)
+                state = (self.h.index_select(1, idx), self.c.index_select(1, idx))
+                mu, sigma, (h2, c2) = self.net(x, state)
+                self.h.index_copy_(1, idx, h2)
+                self.c.index_copy_(1, idx, c2)
+            else:
+                mu, sigma, _ = self.net(x)
+        out = torch.cat([mu[:, 0], sigma[:, 0]], dim=1).numpy().astype(np.float64)
+        if self.window is None:
+            self.sums[slots] += out
+            self.counts[slots] += 1
+            avg = self.sums[slots] / self.counts[slots][:, None]
+        else:
+            w = self.window
+            pos = self.counts[slots] % w
+            full = self.counts[slots] >= w
+            self.sums[slots] += out - np.where(full[:, None], self.buf[slots, pos], 0.0)
+            self.buf[slots, pos] = out
+            self.counts[slots] += 1
+            avg = self.sums[slots] / np.minimum(self.counts[slots], w)[:, None]
+        return avg[:, : self.n], avg[:, self.n:]
+
+    def estimate(self, vid: str) -> Estimate | None:
+        """Current (or final, once it left) estimate of ``vid``; ``None`` if never seen."""
+        s = self._slot.get(vid)
+        if s is None:
+            return self.final.get(vid)
+        cnt = int(self.counts[s])
+        if cnt == 0:
+            return None
+        d = min(cnt, self.window) if self.window else cnt
+        avg = self.sums[s] / d
+        return Estimate(avg[: self.n].copy(), avg[self.n:].copy(), cnt)
+
+    def finish(self, ids: list[str]) -> None:
+        """Vehicles that left: keep their final estimates, free their slots."""
+        for vid in ids:
+            s = self._slot.get(vid)
+            if s is None:
+                continue
+            est = self.estimate(vid)
+            if est is not None:
+                self.final[vid] = est
+            del self._slot[vid]
+            self._free.append(s)
+
+    def estimates(self) -> dict[str, Estimate]:
+        """Every vehicle's estimate: final ones and those still driving."""
+        out = dict(self.final)
+        for vid in self._slot:
+            e = self.estimate(vid)
+            if e is not None:
+                out[vid] = e
+        return out

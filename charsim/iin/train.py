@@ -1,0 +1,314 @@
+"""Train an IIN on recorded trajectories (paper Algorithm 2).
+
+Each batch: windows of ``length`` consecutive steps drawn at random from the training
+trajectories, observer noise N(0, noise) added on the fly (a fresh draw every time the
+window is used), per-step outputs averaged over the window, and the loss between the true
+and the inferred character distribution of the configured family: cross-entropy
+``H(p_true, q)`` (default; true c_sigma may be 0), KL (needs c_sigma > 0), or MSE on
+(c_mu, c_sigma) for deterministic characters (paper Remark 3.2). The feed-forward IIN is
+trained on single pairs (``length = 1``).
+
+The split is by trajectory; validation windows and their noise are drawn once (seeded),
+so the validation loss is comparable between epochs; the best epoch is kept (early
+stopping after ``patience`` epochs without improvement).
+
+Output directory: ``iin.pt`` (best weights), ``train.yaml`` (the config and data path),
+``training.json`` (history, wall time, best validation metrics).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from charsim import seeding
+from charsim.config import _format_validation_error
+from charsim.errors import ConfigError
+from charsim.iin.data import TrajectorySet, read_pairs
+from charsim.iin.model import STD_FLOOR, IINNet, IINSpec, running_average, save_iin
+
+log = logging.getLogger(__name__)
+
+
+class IINTrainConfig(BaseModel):
+    """What ``charsim train iin`` runs."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    arch: Literal["lstm", "ff"] = "lstm"
+    """Network: ``lstm`` (many-to-many) or ``ff`` (one pair at a time)."""
+    hidden: int = Field(64, ge=4, le=1024)
+    """LSTM state / hidden layer width [units]."""
+    layers: int = Field(1, ge=1, le=4)
+    """LSTM layers (ff: hidden layers) [-]."""
+    length: int | None = Field(None, ge=1)
+    """Training window l_train [steps]; ``None`` = 200 for lstm, 1 for ff."""
+    noise: float = Field(0.0, ge=0.0)
+    """sigma_train: observer noise injected on the observations [normalised units]."""
+    noise_action: float | None = Field(None, ge=0.0)
+    """Noise on the actions [normalised units]; ``None`` = ``noise``."""
+    loss: Literal["ce", "kl", "mse"] = "ce"
+    """Training loss: cross-entropy, KL, or MSE of (c_mu, c_sigma)."""
+    lr: float = Field(2e-3, gt=0.0)
+    """Adam step size [-] (cosine-decayed to 5% over ``epochs``)."""
+    batch: int = Field(64, ge=1)
+    """Windows per gradient step [windows]."""
+    epochs: int = Field(30, ge=1)
+    """Maximum epochs [-]."""
+    batches_per_epoch: int = Field(200, ge=1)
+    """Gradient steps per epoch [-]."""
+    patience: int = Field(6, ge=1)
+    """Stop after this many epochs without a better validation loss [-]."""
+    val_fraction: float = Field(0.1, gt=0.0, lt=1.0)
+    """Share of trajectories held out for validation [-]."""
+    val_windows: int = Field(1024, ge=1)
+    """Validation windows (drawn once) [windows]."""
+    seed: int = Field(0, ge=0)
+    """Root seed (split, windows, noise, initial weights)."""
+    threads: int = Field(1, ge=1)
+    """torch CPU threads [-]."""
+    max_minutes: float | None = Field(None, gt=0.0)
+    """Stop after this much wall time [min] (the best epoch so far is kept)."""
+    grad_clip: float = Field(1.0, gt=0.0)
+    """Gradient norm clip [-]."""
+    relabel: float = Field(0.0, ge=0.0, le=1.0)
+    """Share of each batch whose actions are recomputed by the universal policy for a fresh
+    random character (counterfactual relabelling, :mod:`charsim.iin.relabel`) [-]."""
+    policy: str | None = None
+    """Policy that drove the dataset, for ``relabel`` [default: the dataset's, else shipped]."""
+
+    @model_validator(mode="after")
+    def _length(self) -> IINTrainConfig:
+        if self.length is None:
+            self.length = 200 if self.arch == "lstm" else 1
+        return self
+
+    @property
+    def window(self) -> int:
+        assert self.length is not None
+        return self.length
+
+
+def load_iin_train_config(path: str | Path | None, **overrides: Any) -> IINTrainConfig:
+    """Read a YAML training config (or defaults), then apply non-None ``overrides``."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"IIN training config '{p}' not found")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"IIN training config '{p}' is not valid YAML: {str(exc).splitlines()[0]}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"IIN training config '{p}' must be a mapping of fields")
+        data.pop("data", None)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return IINTrainConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, str(path or "IIN training config"))) from None
+
+
+def character_space_of(data: Path) -> dict[str, Any]:
+    """The character section a dataset was generated with (from its metadata)."""
+    from charsim.datasets import read_metadata
+
+    try:
+        meta = read_metadata(data)
+    except Exception:  # a parquet without our metadata: fall back to the defaults
+        meta = {}
+    ch = (meta.get("config") or {}).get("character") or {}
+    return {k: ch[k] for k in ("family", "low", "high", "sigma_low", "sigma_high") if k in ch}
+
+
+def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
+              gen: torch.Generator) -> torch.Tensor:
+    """x + N(0, sigma) per feature (observation and action parts separately)."""
+    if sigma_obs <= 0 and sigma_act <= 0:
+        return x
+    scale = torch.empty(x.shape[-1])
+    scale[:obs_dim] = sigma_obs
+    scale[obs_dim:] = sigma_act
+    return x + torch.randn(x.shape, generator=gen) * scale
+
+
+def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor,
+                sigma: torch.Tensor, loss: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps."""
+    m_t, s_t, _ = net(x)
+    m_hat = running_average(m_t, mask)
+    s_hat = running_average(s_t, mask)
+    if loss == "mse":
+        val = ((m_hat - mu) ** 2).sum(-1) + ((s_hat - sigma) ** 2).sum(-1)
+    elif loss == "kl":
+        val = net.spec.space().dist.torch_kl((mu, sigma), (m_hat, s_hat)).sum(-1)
+    else:
+        val = net.spec.space().dist.torch_cross_entropy((mu, sigma), (m_hat, s_hat)).sum(-1)
+    return val.mean(), m_hat
+
+
+def feature_stats(ts: TrajectorySet, noise_obs: float, noise_act: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the (noisy) training features, std floored at ``STD_FLOOR``."""
+    x = ts.x
+    mean = x.mean(axis=0, dtype=np.float64)
+    var = x.var(axis=0, dtype=np.float64)
+    var[: ts.obs_dim] += noise_obs**2
+    var[ts.obs_dim:] += noise_act**2
+    return mean.astype(np.float32), np.maximum(np.sqrt(var), STD_FLOOR).astype(np.float32)
+
+
+def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
+              report: Callable[[dict[str, Any]], None] | None = None,
+              overwrite: bool = False) -> dict[str, Any]:
+    """Train an IIN on dataset ``data``; write ``out`` (see module docstring).
+
+    Args:
+        report: called after every gradient step with ``{"epoch", "batch", "loss"}`` and
+            after every epoch with ``{"epoch", "val_loss", "val_accuracy", "best"}``.
+
+    Returns:
+        The training summary (also ``out/training.json``); ``"interrupted": true`` after
+        Ctrl-C (the best weights so far are saved).
+    """
+    from charsim.io import check_out_dir, write_json, write_text
+
+    data = Path(data)
+    out = Path(out)
+    check_out_dir(out, overwrite)
+    ts = read_pairs(data)
+    ch = character_space_of(data)
+    if cfg.loss == "kl" and float(ts.sigma.min()) <= 0:
+        raise ConfigError("loss 'kl' needs c_sigma > 0 for every trajectory, but the dataset has "
+                          "c_sigma = 0 (deterministic characters); use loss 'ce' or 'mse'")
+    from charsim.datasets import read_metadata
+
+    try:
+        meta = read_metadata(data)
+    except ConfigError:
+        meta = {}
+    spec = IINSpec(arch=cfg.arch, obs_dim=ts.obs_dim, act_dim=ts.act_dim, hidden=cfg.hidden,
+                   layers=cfg.layers, obs_names=tuple(meta.get("obs_names", ())),
+                   action_names=tuple(meta.get("action_names", ())), **ch)
+    space = spec.space()
+    if cfg.relabel > 0 and not meta:
+        raise ConfigError(f"relabel needs a dataset with charsim metadata; '{data}' has none")
+    train, val = ts.split(cfg.val_fraction, seed=int(seeding.stream(cfg.seed, "iin-split").integers(2**31)))
+    na = cfg.noise if cfg.noise_action is None else cfg.noise_action
+    x_mean, x_std = feature_stats(train, cfg.noise, na)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(seeding.torch_seed(cfg.seed))
+    net = IINNet(spec, x_mean, x_std)
+    relabeller = None
+    if cfg.relabel > 0:
+        from charsim.iin.relabel import relabeller_for
+
+        relabeller = relabeller_for(data, train, meta, cfg.policy)
+    k_relabel = int(round(cfg.relabel * cfg.batch))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    total = cfg.epochs * cfg.batches_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(k / total, 1.0))))
+    rng = seeding.stream(cfg.seed, "iin-windows")
+    gen = torch.Generator().manual_seed(seeding.torch_seed(cfg.seed) % 2**63)
+    # validation windows and noise drawn once
+    vx, vmask, vmu, vsig = val.sample_windows(seeding.stream(cfg.seed, "iin-val"), cfg.val_windows,
+                                              cfg.window)
+    vgen = torch.Generator().manual_seed(1234567 + cfg.seed)
+    vx_t = add_noise(torch.from_numpy(vx), ts.obs_dim, cfg.noise, na, vgen)
+    vmask_t = torch.from_numpy(vmask)
+    vmu_t = torch.from_numpy(vmu).float()
+    vsig_t = torch.from_numpy(vsig).float()
+    prior = space.prior_mean()
+    prior_acc = float(np.mean(space.accuracy(vmu, np.broadcast_to(prior, vmu.shape))))
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "train.yaml", yaml.safe_dump(
+        {"data": str(data), **cfg.model_dump(mode="json")}, sort_keys=False))
+    history: list[dict[str, Any]] = []
+    best = {"val_loss": float("inf"), "epoch": -1, "val_accuracy": None}
+    best_state: dict[str, torch.Tensor] | None = None
+    t0 = time.time()
+    interrupted = False
+    stale = 0
+    stopped = "epochs"
+    try:
+        for epoch in range(cfg.epochs):
+            net.train()
+            losses = []
+            for b in range(cfg.batches_per_epoch):
+                idx, mask, traj = train.sample_index(rng, cfg.batch, cfg.window)
+                x, mu, sig = train.x[idx], train.mu[traj], train.sigma[traj]
+                if relabeller is not None and k_relabel:
+                    m2, s2 = space.sample_params(rng, k_relabel)
+                    mu, sig = mu.copy(), sig.copy()
+                    mu[:k_relabel], sig[:k_relabel] = m2, s2
+                    x[:k_relabel, :, ts.obs_dim:] = relabeller.actions(idx[:k_relabel], m2, s2)
+                xt = add_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
+                loss, _ = window_loss(net, xt, torch.from_numpy(mask), torch.from_numpy(mu).float(),
+                                      torch.from_numpy(sig).float(), cfg.loss)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                sched.step()
+                losses.append(float(loss.detach()))
+                if report is not None:
+                    report({"epoch": epoch, "batch": b, "loss": losses[-1]})
+            net.eval()
+            with torch.inference_mode():
+                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss)
+            vacc = float(np.mean(space.accuracy(vmu, vm.numpy())))
+            rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": float(vl),
+                   "val_accuracy": vacc, "wall_s": round(time.time() - t0, 1)}
+            history.append(rec)
+            if float(vl) < best["val_loss"]:
+                best = {"val_loss": float(vl), "epoch": epoch, "val_accuracy": vacc}
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                save_iin(net, out, extra={"epoch": epoch})
+                stale = 0
+            else:
+                stale += 1
+            if report is not None:
+                report({**rec, "best": best})
+            if stale >= cfg.patience:
+                stopped = "early stopping"
+                break
+            if cfg.max_minutes is not None and time.time() - t0 > 60 * cfg.max_minutes:
+                stopped = "max_minutes"
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+        stopped = "interrupted"
+        log.warning("interrupted in epoch %d; keeping the best epoch so far", len(history))
+    if best_state is None:  # interrupted before the first epoch ended: save what there is
+        save_iin(net, out, extra={"epoch": None})
+    else:
+        net.load_state_dict(best_state)
+    summary = {
+        "data": str(data),
+        "arch": cfg.arch,
+        "trajectories": {"train": len(train), "val": len(val)},
+        "rows": {"train": train.rows, "val": val.rows},
+        "epochs_run": len(history),
+        "stopped": stopped,
+        "interrupted": interrupted,
+        "best_epoch": best["epoch"],
+        "val_loss": best["val_loss"] if best["epoch"] >= 0 else None,
+        "val_accuracy": best["val_accuracy"],
+        "val_prior_accuracy": prior_acc,
+        "wall_time_s": round(time.time() - t0, 1),
+        "seed": cfg.seed,
+        "torch_threads": cfg.threads,
+        "history": history,
+    }
+    write_json(out / "training.json", summary)
+    return summary
