@@ -179,6 +179,41 @@ class RewardConfig(_Model):
         return self
 
 
+class ObserverConfig(_Model):
+    """The observer (meta-agent): noisy sensing of every controlled vehicle's (o_t, a_t)."""
+
+    noise: float = Field(0.0, ge=0.0)
+    """sigma of the Gaussian noise added to each observation feature [normalised units]."""
+    noise_action: float | None = Field(None, ge=0.0)
+    """sigma of the noise on each action component [normalised units]; ``None`` = ``noise``."""
+    sensing_range: float | None = Field(None, gt=0.0)
+    """The observer sees vehicles within this distance of ``position`` [m]; ``None`` = all."""
+    position: tuple[float, float] | None = None
+    """Observer position (x, y) [m] in network coordinates; ``None`` = centre of the network."""
+
+    @field_validator("noise", "noise_action", "sensing_range")
+    @classmethod
+    def _finite(cls, v: float | None) -> float | None:
+        if v is not None and not math.isfinite(v):
+            raise ValueError(f"must be a finite number, got {v}")
+        return v
+
+
+class InferenceConfig(_Model):
+    """Online character inference (the IIN) during a run."""
+
+    enabled: bool = False
+    """Run the observer and the online IIN for every controlled vehicle each step."""
+    model: str | None = None
+    """IIN model (a directory from ``charsim train iin`` or its ``iin.pt``); ``None`` = shipped LSTM."""
+    window: int | None = Field(None, ge=1)
+    """Average only the last ``window`` per-step outputs [steps]; ``None`` = the whole trajectory."""
+    publish: bool = True
+    """Publish estimates as SUMO vehicle parameters ``charsim.c_mu.<j>`` / ``charsim.c_sigma.<j>``."""
+    publish_interval: float = Field(1.0, gt=0.0)
+    """Time between two parameter updates per vehicle [s] (rounded to whole steps)."""
+
+
 class ScenarioConfig(_Model):
     """One scenario: network, demand, characters, control and rewards."""
 
@@ -194,6 +229,8 @@ class ScenarioConfig(_Model):
     character: CharacterConfig = Field(default_factory=CharacterConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
+    observer: ObserverConfig = Field(default_factory=ObserverConfig)
+    inference: InferenceConfig = Field(default_factory=InferenceConfig)
 
     @model_validator(mode="after")
     def _consistent(self) -> ScenarioConfig:

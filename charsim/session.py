@@ -40,6 +40,7 @@ class SessionStep:
 
 Hook = Callable[["Session", SessionStep], None]
 
+INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 _RAW_COLS = ("speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ring")
 
 
@@ -50,10 +51,12 @@ class Session:
         cfg: the scenario.
         controller: a controller object; default: the one named in ``cfg.control``.
         record: keep per-step rows for :meth:`steps_frame` / :meth:`save`.
+        inference: a :class:`~charsim.live.LiveInference` hook; default: built from
+            ``cfg.observer`` / ``cfg.inference`` when ``cfg.inference.enabled``.
     """
 
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
-                 record: bool = True) -> None:
+                 record: bool = True, inference: Any = None) -> None:
         self.cfg = cfg
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
@@ -68,6 +71,13 @@ class Session:
         self._speed_n = 0
         self._return: dict[str, float] = {}
         self._acted: set[str] = set()
+        if inference is None and cfg.inference.enabled:
+            from charsim.live import LiveInference
+
+            inference = LiveInference.from_config(cfg, centre=self.world.centre, record=record)
+        self.inference = inference
+        if inference is not None:
+            self.add_hook(inference)
 
     # ------------------------------------------------------------------ lifecycle
     def add_hook(self, fn: Hook) -> None:
@@ -77,6 +87,8 @@ class Session:
     def start(self) -> Session:
         if not self._started:
             self.controller.reset(self.cfg.sim.seed)
+            if self.inference is not None:
+                self.inference.reset(self.cfg.sim.seed)
             self.world.start()
             self._started = True
         return self
@@ -237,18 +249,37 @@ class Session:
             "mean_speed_controlled_mps": (self._speed_sum / self._speed_n) if self._speed_n else None,
             "obs_names": list(spaces.OBS_NAMES),
             "action_names": list(spaces.ACTION_NAMES),
+            "inference": (self.inference.summary(w, min_steps=INFERENCE_MIN_STEPS)
+                          if self.inference is not None else None),
         }
 
-    def save(self, out: str | Path, overwrite: bool = False) -> Path:
+    def save(self, out: str | Path, overwrite: bool = False, plot: bool = True) -> Path:
         """Write the run directory atomically: config.yaml, steps.parquet,
-        vehicles.parquet, summary.json (``overwrite`` replaces an existing one)."""
+        vehicles.parquet, summary.json; with inference also estimates.parquet (one row per
+        vehicle and step), the final estimates in vehicles.parquet and estimates.png
+        (``overwrite`` replaces an existing directory)."""
         summary = self.summary()
         steps = self.steps_frame()
         vehicles = self.vehicles_frame()
+        live = self.inference
+        if live is not None:
+            acc = live.accuracy_frame(self.world)
+            if not acc.empty:
+                keep = ["vehicle_id", "steps"] + [c for c in acc.columns if "_hat_" in c] \
+                    + ["accuracy", "prior_accuracy"]
+                vehicles = vehicles.merge(acc[keep].rename(columns={"steps": "steps_observed"}),
+                                          on="vehicle_id", how="left")
         with io.staged_dir(out, overwrite=overwrite) as tmp:
             (tmp / "config.yaml").write_text(self.cfg.to_yaml())
             steps.to_parquet(tmp / "steps.parquet", index=False)
             vehicles.to_parquet(tmp / "vehicles.parquet", index=False)
+            if live is not None:
+                est = live.estimates_frame()
+                est.to_parquet(tmp / "estimates.parquet", index=False)
+                if plot and not est.empty:
+                    from charsim.plots import plot_estimates
+
+                    plot_estimates(est, vehicles, tmp / "estimates.png")
             io.write_json(tmp / "summary.json", summary)
         return Path(out)
 

@@ -34,13 +34,14 @@ def _root(
 
 
 def _mount() -> None:
-    from charsim.cli import data, evaluate, net, run, train
+    from charsim.cli import data, evaluate, infer, net, run, train
 
     app.add_typer(net.app, name="net", help="Build and check SUMO networks.")
-    app.add_typer(train.app, name="train", help="Train models: the universal policy.")
+    app.add_typer(train.app, name="train", help="Train models: the universal policy and the IIN.")
     app.add_typer(data.app, name="data", help="Generate trajectory datasets.")
-    app.add_typer(evaluate.app, name="eval", help="Evaluate the policy against its bar.")
+    app.add_typer(evaluate.app, name="eval", help="Evaluate models against their bars: the policy and the IIN.")
     run.register(app)
+    infer.register(app)
 
 
 _mount()

@@ -6,6 +6,8 @@ from datetime import datetime
 from pathlib import Path
 
 import typer
+from rich.console import Group
+from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -55,6 +57,10 @@ def register(app: typer.Typer) -> None:
         backend: str | None = typer.Option(None, "--backend", help="libsumo (in-process) or traci (socket)."),
         gui: bool | None = typer.Option(None, "--gui/--no-gui", help="Open sumo-gui (needs --backend traci and a display)."),
         controller: str | None = typer.Option(None, "--controller", help=f"Who drives the controlled vehicles: {', '.join(_controller_names())}."),
+        noise: float | None = typer.Option(None, "--noise", help="Observer noise on observations and actions [normalised units], >= 0."),
+        inference: bool | None = typer.Option(None, "--inference/--no-inference", help="Run the online IIN on every controlled vehicle [default: the scenario's]."),
+        iin: Path | None = typer.Option(None, "--iin", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
+        window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps] [default: all]."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out directory (only once the new run is complete)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
@@ -83,6 +89,10 @@ def register(app: typer.Typer) -> None:
                 "sim.backend": backend,
                 "sim.gui": gui,
                 "control.controller": controller,
+                "observer.noise": noise,
+                "inference.enabled": inference,
+                "inference.model": str(iin) if iin is not None else None,
+                "inference.window": window,
             },
         )
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
@@ -95,16 +105,26 @@ def register(app: typer.Typer) -> None:
                 TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                 console=console, disable=quiet, transient=False,
             )
-            with progress:
-                task = progress.add_task("run", total=session.total_steps, info="")
-                for st in session.steps():
-                    if st.index % 10 == 0:
-                        c = session.world.counts
-                        progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
-                                        f"ctrl {len(st.observation):3d}  coll {c.collisions}")
-                    progress.advance(task)
+            task = progress.add_task("run", total=session.total_steps, info="")
+            live_view = session.inference is not None
+            if quiet:
+                for _ in session.steps():
+                    pass
+            else:
+                with Live(_view(session, progress, live_view), console=console,
+                          refresh_per_second=4, transient=False) as live:
+                    for st in session.steps():
+                        progress.advance(task)
+                        if st.index % 10 == 0:
+                            c = session.world.counts
+                            progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
+                                            f"ctrl {len(st.observation):3d}  coll {c.collisions}")
+                            live.update(_view(session, progress, live_view))
+                    live.update(_view(session, progress, live_view))
             session.save(out_dir, overwrite=overwrite)
         _print_summary(session.summary(), out_dir)
+        if session.inference is not None:
+            _print_accuracy(session, quiet)
 
     _ = run
 
@@ -123,3 +143,55 @@ def _print_summary(s: dict, out_dir: Path) -> None:
     console.print(t)
     console.print(f"simulated {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall; "
                   f"results in [bold]{out_dir}[/]")
+
+
+LIVE_ROWS = 12
+
+
+def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = False) -> Table:  # noqa: ANN001
+    """True vs inferred character of the controlled vehicles (live or at the end)."""
+    live = session.inference
+    w = session.world
+    n = w.space.n
+    t = Table(title=title, title_justify="left")
+    t.add_column("vehicle", no_wrap=True)
+    t.add_column("steps", justify="right")
+    for j in range(n):
+        t.add_column(f"c{j + 1}", justify="right")
+        t.add_column(f"ĉ{j + 1}", justify="right")
+    t.add_column("acc", justify="right")
+    t.add_column("prior", justify="right")
+    acc = live.accuracy_frame(w)
+    if acc.empty:
+        return t
+    if not final:
+        active = set(live.online.active)
+        acc = acc[acc.vehicle_id.isin(active)]
+    acc = acc.sort_values("steps", ascending=False).head(rows)
+    for r in acc.itertuples(index=False):
+        cells = [str(r.vehicle_id), str(r.steps)]
+        for j in range(n):
+            cells += [f"{getattr(r, f'c_mu_{j + 1}'):.2f}", f"{getattr(r, f'c_mu_hat_{j + 1}'):.2f}"]
+        cells += [f"{r.accuracy:.3f}", f"{r.prior_accuracy:.3f}"]
+        t.add_row(*cells)
+    return t
+
+
+def _view(session, progress: Progress, with_table: bool):  # noqa: ANN001, ANN202
+    if not with_table:
+        return progress
+    return Group(_vehicle_table(session, "controlled vehicles now: true c_mu (c) vs IIN estimate (ĉ)"), progress)
+
+
+def _print_accuracy(session, quiet: bool) -> None:  # noqa: ANN001
+    s = session.summary()["inference"]
+    if not quiet:
+        console.print(_vehicle_table(session, "final estimates (longest observed first)", rows=15,
+                                     final=True))
+    if not s or not s.get("vehicles"):
+        console.print("inference: no vehicle was observed long enough to score")
+        return
+    console.print(
+        f"inference accuracy 1 - ||c_mu - ĉ_mu||²/N over {s['vehicles']} vehicles seen >= "
+        f"{s['min_steps']} steps: [bold]{s['accuracy_mean']:.4f}[/] ± {s['accuracy_std']:.4f} "
+        f"(prior-mean guess {s['prior_accuracy_mean']:.4f}; noise {s['noise']:g})")

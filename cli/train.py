@@ -10,7 +10,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from charsim.cli.common import console, errors_to_exit, fail
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
-                  help="Train models: the universal policy.")
+                  help="Train models: the universal policy and the IIN.")
 
 
 @app.command("policy")
@@ -66,3 +66,63 @@ def policy(
         raise typer.Exit(code=130)
     console.print(f"trained {summary['steps']:,} transitions in {summary['wall_time_s'] / 60:.1f} min; "
                   f"model: [bold]{run_dir / 'policy.zip'}[/]")
+
+
+@app.command("iin")
+@errors_to_exit
+def iin(
+    data: Path = typer.Option(..., "--data", "-d", help="Training dataset (.parquet from 'charsim data generate')."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="IIN training YAML (IINTrainConfig fields); options below override it."),
+    arch: str | None = typer.Option(None, "--arch", help="Network: lstm (many-to-many) or ff (one pair at a time) [default: lstm]."),
+    noise: float | None = typer.Option(None, "--noise", help="sigma_train: observer noise injected while training [normalised units], >= 0 [default: 0]."),
+    length: int | None = typer.Option(None, "--length", "-l", help="Training window l_train [steps], >= 1 [default: 200 lstm, 1 ff]."),
+    loss: str | None = typer.Option(None, "--loss", help="ce (cross-entropy, default), kl, or mse."),
+    hidden: int | None = typer.Option(None, "--hidden", help="LSTM state / layer width [units] [default: 64]."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Maximum epochs, >= 1 [default: 30]."),
+    max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop after this wall time [min] (best epoch kept)."),
+    seed: int | None = typer.Option(None, "--seed", help="Root seed (split, windows, noise, weights) [default: 0]."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Model directory (new or empty) [default: runs/train-iin]."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing non-empty --out."),
+) -> None:
+    """Train an Instant Inference Network (paper Algorithm 2) on a trajectory dataset.
+
+    Windows of --length steps with noise --noise; per-step outputs averaged over the
+    window; loss between the true and inferred character distributions. Split by
+    trajectory, early stopping. Writes OUT/iin.pt (best epoch), OUT/train.yaml and
+    OUT/training.json. Ctrl-C keeps the best epoch so far and exits (code 130).
+    """
+    from charsim.iin.train import load_iin_train_config, train_iin
+
+    cfg = load_iin_train_config(config, arch=arch, noise=noise, length=length, loss=loss,
+                                hidden=hidden, epochs=epochs, max_minutes=max_minutes, seed=seed)
+    if not data.exists():
+        raise fail(f"dataset '{data}' not found; make one with 'charsim data generate'")
+    run_dir = out or Path("runs") / "train-iin"
+    total = cfg.epochs * cfg.batches_per_epoch
+    progress = Progress(
+        TextColumn("[bold]train iin[/]"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} batches"),
+        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+    )
+    with progress:
+        task = progress.add_task("iin", total=total, info="")
+        state = {"val": "-"}
+
+        def report(d: dict) -> None:
+            if "val_loss" in d:
+                b = d["best"]
+                state["val"] = (f"val loss {d['val_loss']:.4f} acc {d['val_accuracy']:.4f} "
+                                f"(best epoch {b['epoch']})")
+                return
+            progress.update(task, completed=d["epoch"] * cfg.batches_per_epoch + d["batch"] + 1,
+                            info=f"epoch {d['epoch']} loss {d['loss']:.4f}  {state['val']}")
+
+        summary = train_iin(data, cfg, run_dir, report=report, overwrite=overwrite)
+    if summary["interrupted"]:
+        console.print(f"interrupted after {summary['epochs_run']} epochs; best epoch kept in "
+                      f"{run_dir / 'iin.pt'}")
+        raise typer.Exit(code=130)
+    acc = summary["val_accuracy"]
+    console.print(f"trained {summary['epochs_run']} epochs ({summary['stopped']}) in "
+                  f"{summary['wall_time_s'] / 60:.1f} min; validation accuracy "
+                  f"{acc:.4f} (prior guess {summary['val_prior_accuracy']:.4f}); "
+                  f"model: [bold]{run_dir / 'iin.pt'}[/]")

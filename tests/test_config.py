@@ -74,7 +74,8 @@ def test_defaults_to_yaml_round_trips(tmp_path: Path) -> None:
     cfg = ScenarioConfig()
     text = cfg.to_yaml()
     data = yaml.safe_load(text)
-    assert set(data) == {"name", "net", "vtypes", "sim", "demand", "character", "control", "reward"}
+    assert set(data) == {"name", "net", "vtypes", "sim", "demand", "character", "control", "reward",
+                         "observer", "inference"}
     assert build_config(data) == cfg
     assert load_config(_write(tmp_path, text)) == cfg
 

@@ -654,6 +654,17 @@ class World:
         """The character currently weighting the vehicle's reward (c̄ or c_t)."""
         return self.agents[vid].weights
 
+    def positions(self, ids: list[str]) -> np.ndarray:
+        """(x, y) positions of vehicles ``ids`` [m], shape (n, 2) (for partial visibility)."""
+        get = self.api.vehicle.getPosition
+        return np.array([get(v) for v in ids], dtype=float).reshape(len(ids), 2)
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """Centre of the network's bounding box (x, y) [m]."""
+        x0, y0, x1, y1 = self.net_info.bbox
+        return (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+
     def set_parameter(self, vid: str, key: str, value: str) -> None:
         """Publish a value as a SUMO vehicle parameter (visible to every TraCI client)."""
         try:

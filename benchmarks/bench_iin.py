@@ -1,0 +1,101 @@
+"""Online IIN cost per vehicle-step: carried state vs recomputing the sequence.
+
+    python benchmarks/bench_iin.py [--model DIR] [--json out.json]
+
+For 1, 10, 100 and 500 vehicles, times one :meth:`OnlineIIN.update` (one batched LSTM
+step for all vehicles, the running average included) and, as the baseline measured in
+the same run, recomputing each vehicle's whole sequence of ``history`` steps with the
+same network (what an IIN without carried state would do every step). One torch thread,
+best of ``repeats`` rounds of ``steps`` steps. Goal: <= 10 us per vehicle-step at 100
+vehicles, and constant in trajectory length (checked by timing the update after 10 and
+after 1000 steps of history).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from charsim.iin.model import IINNet, IINSpec, load_iin, shipped_iin_path
+from charsim.iin.online import OnlineIIN
+
+
+def _net(model: str | None) -> IINNet:
+    path = Path(model) if model else shipped_iin_path("lstm")
+    if path.exists():
+        return load_iin(path)
+    return IINNet(IINSpec()).eval()  # same architecture as the shipped default, untrained
+
+
+def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int) -> float:
+    """Seconds per update of ``n`` vehicles after ``warm`` steps of history."""
+    rng = np.random.default_rng(0)
+    ids = [f"v{i}" for i in range(n)]
+    on = OnlineIIN(net, capacity=n)
+    x = rng.standard_normal((n, net.spec.in_dim)).astype(np.float32)
+    for _ in range(warm):
+        on.update(ids, x)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            on.update(ids, x)
+        best = min(best, (time.perf_counter() - t0) / steps)
+    return best
+
+
+def time_recompute(net: IINNet, n: int, history: int, steps: int, repeats: int) -> float:
+    """Seconds per step when each step reruns the whole ``history`` of ``n`` vehicles."""
+    x = torch.randn(n, history, net.spec.in_dim)
+    best = float("inf")
+    with torch.inference_mode():
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                mu, sg, _ = net(x)
+                _ = mu.mean(dim=1), sg.mean(dim=1)
+            best = min(best, (time.perf_counter() - t0) / steps)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None, help="IIN model [default: shipped LSTM]")
+    ap.add_argument("--history", type=int, default=200, help="trajectory length of the baseline [steps]")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    net = _net(args.model)
+    rows = []
+    print(f"IIN {net.spec.arch} hidden {net.spec.hidden} layers {net.spec.layers}, 1 torch thread; "
+          f"baseline: recompute {args.history} steps")
+    print(f"{'vehicles':>8} {'online us/veh-step':>19} {'after 1000 steps':>17} "
+          f"{'recompute us/veh-step':>22} {'speed-up':>9}")
+    for n in (1, 10, 100, 500):
+        steps = 200 if n <= 100 else 50
+        on = time_online(net, n, steps, warm=10, repeats=args.repeats)
+        on_long = time_online(net, n, steps, warm=1000, repeats=args.repeats)
+        rc = time_recompute(net, n, args.history, max(steps // 20, 3), max(args.repeats // 2, 2))
+        row = {"vehicles": n, "online_us_per_vehicle_step": 1e6 * on / n,
+               "online_after_1000_us_per_vehicle_step": 1e6 * on_long / n,
+               "recompute_us_per_vehicle_step": 1e6 * rc / n, "speedup": rc / on}
+        rows.append(row)
+        print(f"{n:8d} {row['online_us_per_vehicle_step']:19.2f} "
+              f"{row['online_after_1000_us_per_vehicle_step']:17.2f} "
+              f"{row['recompute_us_per_vehicle_step']:22.2f} {row['speedup']:8.1f}x")
+    at100 = next(r for r in rows if r["vehicles"] == 100)
+    ok = at100["online_us_per_vehicle_step"] <= 10.0
+    print(f"goal <= 10 us per vehicle-step at 100 vehicles: "
+          f"{at100['online_us_per_vehicle_step']:.2f} us -> {'met' if ok else 'NOT met'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "goal_met": ok}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""Live character inference in a running session: observer -> online IIN -> sinks.
+
+:class:`LiveInference` is a :class:`~charsim.session.Session` hook. Every simulation step
+it hands the controlled vehicles' (o_t, a_t) to the :class:`~charsim.observer.Observer`,
+feeds the noisy pairs of the vehicles it sees to the :class:`~charsim.iin.OnlineIIN` (one
+batched step), records the running estimates, and every ``publish_interval`` writes them
+into SUMO as vehicle parameters ``charsim.c_mu.<j>``, ``charsim.c_sigma.<j>`` and
+``charsim.steps`` (readable by any TraCI client: ``vehicle.getParameter(vid,
+"charsim.c_mu.1")``). Vehicles that leave keep their final estimate.
+
+    session = Session(cfg)                    # cfg.inference.enabled -> attached for you
+    live = session.inference
+    live.estimates_frame()                    # one row per vehicle and step
+    live.accuracy_frame(session.world)        # final estimate vs truth per vehicle
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from charsim.config import ScenarioConfig
+from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
+from charsim.iin.online import OnlineIIN
+from charsim.observer import Observer
+
+if TYPE_CHECKING:
+    from charsim.session import Session, SessionStep
+
+PARAM_PREFIX = "charsim"
+
+
+def param_keys(n: int) -> list[str]:
+    """SUMO parameter names the estimates are published under."""
+    return ([f"{PARAM_PREFIX}.c_mu.{j + 1}" for j in range(n)]
+            + [f"{PARAM_PREFIX}.c_sigma.{j + 1}" for j in range(n)] + [f"{PARAM_PREFIX}.steps"])
+
+
+class LiveInference:
+    """Observer + online IIN attached to a session.
+
+    Args:
+        net: the IIN.
+        observer: the meta-agent.
+        window: sliding window of the running average [steps]; ``None`` = all.
+        publish_every: publish SUMO parameters every this many steps (0 = never) [steps].
+        record: keep one row per vehicle and step for :meth:`estimates_frame`.
+    """
+
+    def __init__(self, net: IINNet, observer: Observer, window: int | None = None,
+                 publish_every: int = 10, record: bool = True) -> None:
+        self.net = net
+        self.observer = observer
+        self.online = OnlineIIN(net, window=window)
+        self.publish_every = int(publish_every)
+        self.record = record
+        self.keys = param_keys(net.n)
+        self._rows: list[dict[str, np.ndarray]] = []
+        self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.steps_done = 0
+
+    @classmethod
+    def from_config(cls, cfg: ScenarioConfig, centre: tuple[float, float] | None = None,
+                    record: bool = True) -> LiveInference:
+        """Build from a scenario's ``observer`` and ``inference`` sections."""
+        from charsim import spaces
+
+        inf, oc = cfg.inference, cfg.observer
+        net = load_iin(inf.model if inf.model is not None else shipped_iin_path("lstm"))
+        check_compatible(net, spaces.OBS_DIM, spaces.ACTION_DIM, source="simulation")
+        pos = oc.position if oc.position is not None else centre
+        observer = Observer(oc.noise, oc.noise_action, oc.sensing_range,
+                            pos if oc.sensing_range is not None else None, seed=cfg.sim.seed)
+        every = max(1, int(round(inf.publish_interval / cfg.sim.step_length))) if inf.publish else 0
+        return cls(net, observer, window=inf.window, publish_every=every, record=record)
+
+    def reset(self, seed: int) -> None:
+        self.observer.reset(seed)
+
+    # ------------------------------------------------------------------ the hook
+    def __call__(self, session: Session, step: SessionStep) -> None:
+        ob, tr = step.observation, step.transition
+        if len(ob):
+            pos = session.world.positions(ob.ids) if self.observer.needs_positions else None
+            seen = self.observer.observe(ob.ids, ob.obs, tr.actions, pos)
+            if len(seen):
+                mu, sg = self.online.update(seen.ids, seen.pairs())
+                for i, vid in enumerate(seen.ids):
+                    self.last[vid] = (mu[i], sg[i])
+                if self.record:
+                    n = len(seen)
+                    row: dict[str, np.ndarray] = {
+                        "step": np.full(n, step.index, dtype=np.int64),
+                        "time": np.full(n, step.time - session.world.dt),
+                        "vehicle_id": np.array(seen.ids, dtype=object),
+                    }
+                    for j in range(self.net.n):
+                        row[f"c_mu_hat_{j + 1}"] = mu[:, j]
+                    for j in range(self.net.n):
+                        row[f"c_sigma_hat_{j + 1}"] = sg[:, j]
+                    self._rows.append(row)
+                if self.publish_every and step.index % self.publish_every == 0:
+                    self._publish(session, seen.ids, mu, sg)
+            done = [vid for vid, d in zip(tr.ids, tr.done) if d]
+            if done:
+                self.online.finish(done)
+        self.steps_done += 1
+
+    def _publish(self, session: Session, ids: list[str], mu: np.ndarray, sg: np.ndarray) -> None:
+        w = session.world
+        keys = self.keys
+        n = self.net.n
+        for i, vid in enumerate(ids):
+            vals = [*mu[i], *sg[i]]
+            for k in range(2 * n):
+                w.set_parameter(vid, keys[k], f"{vals[k]:.4f}")
+            est = self.online.estimate(vid)
+            w.set_parameter(vid, keys[-1], str(est.steps if est else 0))
+
+    # ------------------------------------------------------------------ results
+    def estimates_frame(self) -> pd.DataFrame:
+        """One row per observed vehicle and step: step, time, vehicle_id, c_mu_hat_*, c_sigma_hat_*."""
+        if not self._rows:
+            cols = ["step", "time", "vehicle_id"] + [f"c_mu_hat_{j + 1}" for j in range(self.net.n)] \
+                + [f"c_sigma_hat_{j + 1}" for j in range(self.net.n)]
+            return pd.DataFrame(columns=cols)
+        return pd.DataFrame({c: np.concatenate([r[c] for r in self._rows]) for c in self._rows[0]})
+
+    def accuracy_frame(self, world: Any) -> pd.DataFrame:
+        """Per controlled vehicle: true c_mu/c_sigma, final estimate, steps seen, paper accuracy
+        1 - ||c_mu - ĉ_mu||^2 / N, and the prior-mean guess's accuracy."""
+        space = world.space
+        prior = space.prior_mean()
+        rows = []
+        for vid, est in self.online.estimates().items():
+            rec = world.records.get(vid)
+            if rec is None or rec.character is None:
+                continue
+            mu = np.asarray(rec.character.mu, dtype=float)
+            sg = np.asarray(rec.character.sigma, dtype=float)
+            row: dict[str, Any] = {"vehicle_id": vid, "steps": est.steps,
+                                   "outcome": rec.outcome if rec.outcome != "running" else "unfinished"}
+            for j in range(space.n):
+                row[f"c_mu_{j + 1}"] = mu[j]
+                row[f"c_mu_hat_{j + 1}"] = est.mu[j]
+            for j in range(space.n):
+                row[f"c_sigma_{j + 1}"] = sg[j]
+                row[f"c_sigma_hat_{j + 1}"] = est.sigma[j]
+            row["accuracy"] = float(space.accuracy(mu, est.mu))
+            row["prior_accuracy"] = float(space.accuracy(mu, prior))
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def summary(self, world: Any, min_steps: int = 1) -> dict[str, Any]:
+        """Overall accuracy of the final estimates (vehicles seen >= ``min_steps``)."""
+        acc = self.accuracy_frame(world)
+        if not acc.empty:
+            acc = acc[acc.steps >= min_steps]
+        if acc.empty:
+            return {"vehicles": 0, "accuracy_mean": None, "prior_accuracy_mean": None}
+        return {
+            "vehicles": int(len(acc)),
+            "min_steps": int(min_steps),
+            "accuracy_mean": float(acc.accuracy.mean()),
+            "accuracy_std": float(acc.accuracy.std(ddof=0)),
+            "prior_accuracy_mean": float(acc.prior_accuracy.mean()),
+            "mean_steps": float(acc.steps.mean()),
+            "noise": self.observer.sigma_obs,
+        }

@@ -1,0 +1,60 @@
+"""``charsim infer``: offline IIN inference on a recorded dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from charsim.cli.common import console, errors_to_exit
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("infer")
+    @errors_to_exit
+    def infer(
+        data: Path = typer.Option(..., "--data", "-d", help="Dataset (.parquet from 'charsim data generate')."),
+        out: Path = typer.Option(..., "--out", "-o", help="Estimates file [.parquet], written atomically."),
+        model: Path | None = typer.Option(None, "--model", "-m", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
+        noise: float = typer.Option(0.0, "--noise", help="Observer noise added to observations and actions [normalised units], >= 0."),
+        noise_action: float | None = typer.Option(None, "--noise-action", help="Noise on the actions [normalised units] [default: --noise]."),
+        window: int | None = typer.Option(None, "--window", help="Average only the last WINDOW per-step outputs [steps] [default: all]."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the observer noise."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    ) -> None:
+        """Infer every vehicle's character, step by step, from a recorded dataset.
+
+        Writes one row per vehicle and step: traj_id, vehicle_id, step, c_mu_hat_1..3,
+        c_sigma_hat_1..3 (running averages from the trajectory's first step, paper
+        Algorithm 3), and prints the accuracy of the final estimates.
+        """
+        import numpy as np
+
+        from charsim.errors import ConfigError
+        from charsim.iin.data import read_pairs
+        from charsim.iin.infer import infer_frame
+        from charsim.iin.model import load_iin, shipped_iin_path
+        from charsim.io import check_out_dir, write_parquet
+
+        if noise < 0 or (noise_action is not None and noise_action < 0):
+            raise ConfigError(f"noise={noise if noise < 0 else noise_action}; need >= 0")
+        if window is not None and window < 1:
+            raise ConfigError(f"window={window}; need >= 1 steps")
+        if out.exists() and not overwrite:
+            raise ConfigError(f"output '{out}' already exists; choose another --out or pass --overwrite")
+        if out.suffix != ".parquet":
+            raise ConfigError(f"output '{out}' must end in .parquet")
+        check_out_dir(out.parent if str(out.parent) else Path("."), overwrite=True)
+        net = load_iin(model if model is not None else shipped_iin_path("lstm"))
+        ts = read_pairs(data)
+        df = infer_frame(net, ts, noise=noise, noise_action=noise_action, seed=seed, window=window)
+        write_parquet(out, df)
+        last = ts.starts + ts.lengths - 1
+        mu_hat = df[[f"c_mu_hat_{j + 1}" for j in range(net.n)]].to_numpy()[last]
+        space = net.spec.space()
+        acc = space.accuracy(ts.mu, mu_hat)
+        prior = space.accuracy(ts.mu, np.broadcast_to(space.prior_mean(), ts.mu.shape))
+        console.print(f"{len(ts)} trajectories, {len(df):,} rows -> [bold]{out}[/]; accuracy of the "
+                      f"final estimates {acc.mean():.4f} (prior-mean guess {prior.mean():.4f})")
+
+    _ = infer

@@ -1,0 +1,261 @@
+"""Online inference in a live simulation, and the IIN commands of the CLI.
+
+A tiny IIN is trained once per module on a short policy dataset (seconds); the live
+tests check the per-step records against offline inference on the same pairs, the SUMO
+parameters, partial visibility and final estimates; the CLI tests run ``train iin``,
+``infer``, ``eval iin`` and ``run`` with inference through CliRunner.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from charsim import datasets
+from charsim.cli.app import app
+from charsim.config import example_scenarios, load_config, override
+from charsim.iin.data import pairs_from_frame, read_pairs
+from charsim.iin.infer import infer_sequences
+from charsim.iin.model import IINNet, IINSpec, load_iin, save_iin
+from charsim.iin.train import IINTrainConfig, train_iin
+from charsim.session import Session
+
+runner = CliRunner()
+TINY = IINTrainConfig(hidden=16, length=30, epochs=2, batches_per_epoch=15, batch=16,
+                      val_windows=32, patience=5, lr=5e-3)
+
+
+def default_cfg(**dotted: object):  # noqa: ANN201
+    return override(load_config(example_scenarios()["default"]), **dotted)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "d.parquet"
+    datasets.generate(default_cfg(), episodes=2, seed=3, out=out, episode_s=40.0, min_steps=20,
+                      density=[600.0])
+    return out
+
+
+@pytest.fixture(scope="module")
+def model(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("iin") / "m"
+    train_iin(dataset, TINY, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def live_run(model: Path):  # noqa: ANN201
+    cfg = default_cfg(**{"sim.steps": 300, "sim.seed": 4, "inference.enabled": True,
+                         "inference.model": str(model), "inference.publish_interval": 0.1})
+    session = Session(cfg)
+    published: dict[str, float] = {}
+    with session:
+        for st in session.steps():
+            if st.index == 250:
+                live = session.inference
+                for vid in live.online.active[:3]:
+                    published[vid] = float(session.world.api.vehicle.getParameter(vid, "charsim.c_mu.1"))
+                expected = {vid: float(live.last[vid][0][0]) for vid in published}
+    return session, published, expected
+
+
+def test_live_estimates_equal_offline_inference_on_the_same_pairs(live_run) -> None:  # noqa: ANN001
+    session, _, _ = live_run
+    steps = session.steps_frame()
+    est = session.inference.estimates_frame()
+    assert len(est) == len(steps) > 100  # noise 0, no range: every controlled vehicle-step
+    df = steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0])
+    ts = pairs_from_frame(df)
+    mu, sg = infer_sequences(session.inference.net, ts)
+    off = pd.DataFrame({"vehicle_id": np.repeat(ts.vehicle_id, ts.lengths), "step": ts.steps,
+                        "mu1": mu[:, 0], "sg3": sg[:, 2]})
+    m = est.merge(off, on=["vehicle_id", "step"])
+    assert len(m) == len(est)
+    np.testing.assert_allclose(m.c_mu_hat_1, m.mu1, atol=1e-5)
+    np.testing.assert_allclose(m.c_sigma_hat_3, m.sg3, atol=1e-5)
+
+
+def test_estimates_are_published_as_sumo_parameters(live_run) -> None:  # noqa: ANN001
+    _, published, expected = live_run
+    assert published
+    for vid, v in published.items():
+        assert v == pytest.approx(expected[vid], abs=1e-4)
+
+
+def test_estimates_stay_in_the_box_and_final_ones_are_kept(live_run) -> None:  # noqa: ANN001
+    session, _, _ = live_run
+    est = session.inference.estimates_frame()
+    mu = est[[f"c_mu_hat_{j}" for j in (1, 2, 3)]].to_numpy()
+    assert mu.min() >= 0.0 and mu.max() <= 1.0
+    assert est[[f"c_sigma_hat_{j}" for j in (1, 2, 3)]].to_numpy().min() > 0
+    acc = session.inference.accuracy_frame(session.world)
+    n_seen = est.groupby("vehicle_id").size()
+    assert set(acc.vehicle_id) == set(n_seen.index)
+    assert (acc.set_index("vehicle_id").steps == n_seen.reindex(acc.vehicle_id).to_numpy()).all()
+    # accuracy column is the paper's formula on the final estimate
+    r = acc.iloc[0]
+    want = 1 - sum((r[f"c_mu_{j}"] - r[f"c_mu_hat_{j}"]) ** 2 for j in (1, 2, 3)) / 3
+    assert r.accuracy == pytest.approx(want)
+    s = session.summary()["inference"]
+    assert s["vehicles"] == int((acc.steps >= 50).sum())
+
+
+def test_partial_visibility_sees_only_vehicles_in_range(model: Path) -> None:
+    cfg = default_cfg(**{"sim.steps": 200, "sim.seed": 4, "inference.enabled": True,
+                         "inference.model": str(model), "observer.sensing_range": 40.0})
+    session = Session(cfg)
+    rows_seen = 0
+    with session:
+        for st in session.steps():
+            ob = st.observation
+            if len(ob):
+                pos = session.world.positions(ob.ids)
+                centre = np.array(session.world.centre)
+                inside = {v for v, p in zip(ob.ids, pos) if np.hypot(*(p - centre)) <= 40.0}
+                rows_seen += len(inside)
+    est = session.inference.estimates_frame()
+    assert len(est) == rows_seen
+    assert len(est) < len(session.steps_frame())
+
+
+def test_observer_noise_changes_estimates_and_is_seeded(model: Path) -> None:
+    def run(noise: float, seed: int) -> pd.DataFrame:
+        cfg = default_cfg(**{"sim.steps": 120, "sim.seed": seed, "inference.enabled": True,
+                             "inference.model": str(model), "observer.noise": noise})
+        s = Session(cfg)
+        with s:
+            s.run()
+        return s.inference.estimates_frame()
+
+    a, b, c = run(0.1, 4), run(0.1, 4), run(0.0, 4)
+    pd.testing.assert_frame_equal(a, b)
+    assert not np.allclose(a.c_mu_hat_1, c.c_mu_hat_1)
+
+
+# ---------------------------------------------------------------------------- CLI
+
+
+def test_cli_run_with_inference_writes_estimates_plot_and_accuracy(model: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", "--steps", "150", "--seed", "2", "--inference", "--iin", str(model),
+                              "--noise", "0.05", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert {"estimates.parquet", "estimates.png", "summary.json", "steps.parquet"} <= {p.name for p in out.iterdir()}
+    assert (out / "estimates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["inference"]["noise"] == 0.05
+    veh = pd.read_parquet(out / "vehicles.parquet")
+    assert {"c_mu_hat_1", "accuracy", "prior_accuracy"} <= set(veh.columns)
+    assert "prior-mean guess" in res.output or "no vehicle was observed" in res.output
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--noise", "-1"], "noise"),
+    (["--iin", "/nonexistent/iin"], "/nonexistent/iin"),
+    (["--window", "0"], "window"),
+])
+def test_cli_run_bad_inference_input(args: list[str], named: str, tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    res = runner.invoke(app, ["run", "--steps", "5", "--inference", "--out", str(out), *args])
+    assert res.exit_code == 2
+    assert named in res.output and "Traceback" not in res.output
+    assert not out.exists()
+
+
+def test_cli_train_iin_infer_and_eval(dataset: Path, tmp_path: Path) -> None:
+    m = tmp_path / "m"
+    res = runner.invoke(app, ["train", "iin", "--data", str(dataset), "--hidden", "8", "--length", "20",
+                              "--epochs", "1", "--out", str(m)])
+    assert res.exit_code == 0, res.output
+    assert {"iin.pt", "train.yaml", "training.json"} == {p.name for p in m.iterdir()}
+    est = tmp_path / "est.parquet"
+    res = runner.invoke(app, ["infer", "--model", str(m), "--data", str(dataset), "--out", str(est)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_parquet(est)
+    assert list(df.columns) == (["traj_id", "vehicle_id", "step"] + [f"c_mu_hat_{j}" for j in (1, 2, 3)]
+                                + [f"c_sigma_hat_{j}" for j in (1, 2, 3)])
+    assert len(df) == len(pd.read_parquet(dataset, columns=["step"]))
+    rep = tmp_path / "rep.json"
+    res = runner.invoke(app, ["eval", "iin", "--model", str(m), "--data", str(dataset), "--n", "40",
+                              "--lengths", "5,20", "--noises", "0,0.1", "--robust-length", "20",
+                              "--out", str(rep)])
+    assert res.exit_code == 0, res.output
+    r = json.loads(rep.read_text())
+    assert [c["l"] for c in r["by_length"]] == [5, 20]
+    assert [c["noise"] for c in r["robustness"]] == [0.0, 0.1]
+    assert all(c["n"] == 40 for c in r["by_length"])
+
+
+def test_cli_iin_bad_input(dataset: Path, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    save_iin(IINNet(IINSpec(obs_dim=19)), other)
+    cases = [
+        (["train", "iin", "--data", str(dataset), "--noise", "-1", "--out", str(tmp_path / "a")], "noise"),
+        (["train", "iin", "--data", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "b")], "missing.parquet"),
+        (["train", "iin", "--data", str(dataset), "--arch", "cnn", "--out", str(tmp_path / "c")], "arch"),
+        (["infer", "--model", str(other), "--data", str(dataset), "--out", str(tmp_path / "e.parquet")], "19"),
+        (["infer", "--model", str(tmp_path / "nope"), "--data", str(dataset), "--out", str(tmp_path / "f.parquet")], "nope"),
+        (["infer", "--data", str(dataset), "--noise", "-0.5", "--out", str(tmp_path / "g.parquet")], "noise"),
+        (["eval", "iin", "--data", str(dataset), "--lengths", "0", "--model", str(other)], "--lengths"),
+    ]
+    for args, named in cases:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert named in res.output, (args, res.output)
+        assert len(res.output.strip().splitlines()) == 1, res.output
+    for name in ("a", "b", "c", "e.parquet", "f.parquet", "g.parquet"):
+        assert not (tmp_path / name).exists(), name
+
+
+def test_dataset_pairs_are_what_the_session_observed(dataset: Path) -> None:
+    ts = read_pairs(dataset)
+    df = pd.read_parquet(dataset)
+    one = df[df.traj_id == ts.traj_id[0]].sort_values("step")
+    np.testing.assert_array_equal(ts.x[: ts.lengths[0], :20], one[[f"obs_{j}" for j in range(20)]].to_numpy(np.float32))
+    np.testing.assert_array_equal(ts.x[: ts.lengths[0], 20:], one[["act_0", "act_1"]].to_numpy(np.float32))
+    assert ts.mu[0].tolist() == one[["c_mu_1", "c_mu_2", "c_mu_3"]].iloc[0].tolist()
+
+
+def test_saved_model_reloads_with_identical_outputs(model: Path) -> None:
+    net = load_iin(model)
+    x = torch.randn(2, 7, net.spec.in_dim)
+    a = net(x)[0]
+    b = load_iin(model / "iin.pt")(x)[0]
+    assert torch.equal(a, b)
+
+
+def test_relabelling_with_the_true_character_reproduces_the_recorded_actions(dataset: Path) -> None:
+    from charsim.datasets import read_metadata
+    from charsim.iin.relabel import relabeller_for
+
+    ts = read_pairs(dataset)
+    rl = relabeller_for(dataset, ts, read_metadata(dataset), None)
+    rng = np.random.default_rng(0)
+    idx, mask, traj = ts.sample_index(rng, 32, 40)
+    a = rl.actions(idx, ts.mu[traj], ts.sigma[traj])
+    np.testing.assert_allclose(a, ts.x[idx][:, :, 20:], atol=1e-5)
+    # another character gives other actions: the policy's actions carry the character
+    other = rl.actions(idx, 1.0 - ts.mu[traj], ts.sigma[traj])
+    assert np.abs(other[:, :, 0] - a[:, :, 0]).mean() > 0.02
+
+
+def test_relabel_training_runs_and_rejects_non_policy_data(dataset: Path, tmp_path: Path) -> None:
+    cfg = TINY.model_copy(update={"relabel": 0.5, "epochs": 1})
+    s = train_iin(dataset, cfg, tmp_path / "m")
+    assert s["epochs_run"] == 1 and (tmp_path / "m" / "iin.pt").is_file()
+    df = pd.read_parquet(dataset)
+    plain = tmp_path / "plain.parquet"
+    df.to_parquet(plain)  # same rows, no charsim metadata: the policy is unknown
+    from charsim.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="metadata"):
+        train_iin(plain, cfg, tmp_path / "m2")
+    assert not (tmp_path / "m2").exists()
