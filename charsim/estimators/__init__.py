@@ -1,0 +1,1 @@
+"""Character estimators behind one interface: LSTM / feed-forward IIN, IRC, variational inference."""

@@ -1,0 +1,1 @@
+"""Evaluation: the paper reproduction (``charsim eval paper``) and sweeps over traffic densities."""
