@@ -1,0 +1,90 @@
+"""The IIN (paper Section 3) behind the estimator interface: LSTM and feed-forward.
+
+The estimate of a window is the running average of the network's per-step outputs over
+its valid steps (paper Algorithm 3), exactly :func:`charsim.iin.infer.window_estimates`.
+Online, the LSTM carries its (h, c) state between :meth:`IINEstimator.step` calls (windows
+without a pair at a step keep their state), so the cost per step is one cell update for
+the whole batch, independent of how long the vehicles have been observed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from charsim.estimators.base import Estimator, register_estimator
+from charsim.iin.infer import window_estimates
+from charsim.iin.model import IINNet, load_iin, shipped_iin_path
+
+
+@register_estimator("iin")
+class IINEstimator(Estimator):
+    """A trained IIN as an estimator (paper "Proposed (LSTM)" / "Proposed (Feedforward)").
+
+    Args:
+        model: an :class:`IINNet`, a model directory or ``iin.pt``; ``None`` = the shipped
+            IIN of ``arch``.
+        arch: which shipped IIN when ``model`` is ``None`` (``lstm`` or ``ff``).
+        chunk: windows per forward pass (bounds memory) [windows].
+    """
+
+    name = "iin"
+    online = True
+
+    def __init__(self, model: IINNet | str | Path | None = None, arch: str = "lstm",
+                 chunk: int = 256) -> None:
+        if isinstance(model, IINNet):
+            self.net = model.eval()
+        else:
+            self.net = load_iin(model if model is not None else shipped_iin_path(arch))  # type: ignore[arg-type]
+        self.space = self.net.spec.space()
+        self.in_dim = self.net.spec.in_dim
+        self.chunk = int(chunk)
+        self.lstm = self.net.rnn is not None
+        self.label = "Proposed (LSTM)" if self.lstm else "Proposed (Feedforward)"
+        self.complexity = "O(l d^2)" if self.lstm else "O(d^2)"
+        self._state: Any = None
+        self._sums: torch.Tensor | None = None
+        self._counts: torch.Tensor | None = None
+
+    def _estimate(self, x: np.ndarray, mask: np.ndarray,
+                  decision: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        mu, sigma = window_estimates(self.net, x, mask, chunk=self.chunk)
+        return mu, sigma, {}
+
+    # ---- online ---------------------------------------------------------------------------
+
+    def reset(self, batch: int) -> None:
+        if batch < 1:
+            raise ValueError(f"batch={batch}; need >= 1 windows")
+        self._state = None
+        self._sums = torch.zeros(int(batch), 2 * self.net.n, dtype=torch.float64)
+        self._counts = torch.zeros(int(batch), 1, dtype=torch.float64)
+
+    def step(self, x_t: Any, valid: Any = None,
+             decision: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        if self._sums is None or self._counts is None:
+            raise RuntimeError("call reset(batch) before step()")
+        b = len(self._sums)
+        xt = torch.as_tensor(np.asarray(x_t, dtype=np.float32))
+        if xt.shape != (b, self.in_dim):
+            raise ValueError(f"step input has shape {tuple(xt.shape)}; need (B, D) = {(b, self.in_dim)}")
+        v = torch.ones(b, dtype=torch.bool) if valid is None else torch.as_tensor(np.asarray(valid, dtype=bool))
+        with torch.inference_mode():
+            mu_t, sg_t, state = self.net(xt[:, None, :], self._state)
+            if self.lstm:
+                if self._state is None:
+                    self._state = tuple(torch.where(v[None, :, None], s, torch.zeros_like(s)) for s in state)
+                else:
+                    self._state = tuple(torch.where(v[None, :, None], s, s0)
+                                        for s, s0 in zip(state, self._state))
+            vals = torch.cat([mu_t[:, 0], sg_t[:, 0]], dim=-1).double()
+            vm = v[:, None].double()
+            self._sums += vals * vm
+            self._counts += vm
+        avg = (self._sums / self._counts.clamp_min(1.0)).numpy()
+        n = self.net.n
+        return avg[:, :n].copy(), avg[:, n:].copy()
