@@ -157,3 +157,178 @@ def _float_list(text: str, opt: str) -> list[float]:
     if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
         raise ValueError(f"{opt} {text!r}; need a non-empty list of finite numbers >= 0")
     return vals
+
+
+@app.command("densities")
+@errors_to_exit
+def densities(
+    densities_: str | None = typer.Option(None, "--densities", help="Arrival rates to sweep [veh/h per entry], comma list [default: 200,400,800,1200]."),
+    noise: str | None = typer.Option(None, "--noise", "--noises", help="Observer noise levels [normalised units], comma list [default: 0]."),
+    seeds: str | None = typer.Option(None, "--seeds", help="Simulation root seeds, comma list [default: 1001]."),
+    net: list[str] | None = typer.Option(None, "--net", metavar="<path>", help="SUMO network (.net.xml); repeat for several; 'default' = the scenario's [default: the scenario's]."),
+    steps: int | None = typer.Option(None, "--steps", help="Simulation steps per cell [steps] [default: the scenario's]."),
+    config: str | None = typer.Option(None, "--config", "-c", help="Base scenario YAML or shipped name [default: default]."),
+    policy_: Path | None = typer.Option(None, "--policy", help="policy.zip driving the controlled vehicles [default: the shipped policy]."),
+    iin_: Path | None = typer.Option(None, "--iin", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
+    min_steps: int | None = typer.Option(None, "--min-steps", help="Shortest observation counted in the accuracy [steps] [default: 50]."),
+    quantiles: int | None = typer.Option(None, "--quantiles", help="Bins per character component in the behaviour table [default: 4]."),
+    warmup: float | None = typer.Option(None, "--warmup", help="Simulated time left out of the traffic measures [s] [default: 0]."),
+    sweep: Path | None = typer.Option(None, "--sweep", help="Sweep YAML (densities, noises, seeds, nets, steps, scenario, policy, iin, ...); options override its keys."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Sweep directory [default: runs/densities-<timestamp>]; rerun with the same one to resume."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Cells run in parallel [processes] (local), or CPUs of a local Ray instance."),
+    backend: str = typer.Option("local", "--backend", help="local (processes on this machine) or ray."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address (with --backend ray) [default: start a local instance]."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Empty an --out that holds another sweep (or other files) and start over."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
+) -> None:
+    """Sweep densities x noise x seeds x nets: IIN accuracy and traffic measures per cell.
+
+    Each cell is a fresh simulation with the policy and the online IIN. Every finished
+    cell is written at once to OUT/cells/; the end combines them into OUT/results.parquet
+    (+ .csv), OUT/quantiles.parquet, OUT/vehicles.parquet, OUT/SUMMARY.md and plots.
+    """
+    from datetime import datetime
+
+    from charsim.evaluation.densities import run_sweep, sweep_from
+
+    nets = None
+    if net:
+        nets = [None if n == "default" else n for n in net]
+    spec = sweep_from(
+        sweep,
+        densities=_float_list(densities_, "--densities") if densities_ is not None else None,
+        noises=_float_list(noise, "--noise") if noise is not None else None,
+        seeds=_int_list(seeds, "--seeds", low=0) if seeds is not None else None,
+        nets=nets, steps=steps, scenario=config,
+        policy=str(policy_) if policy_ is not None else None,
+        iin=str(iin_) if iin_ is not None else None,
+        min_steps=min_steps, quantiles=quantiles,
+        warmup_s=float(warmup) if warmup is not None else None,
+    )
+    out_dir = out or Path("runs") / datetime.now().strftime("densities-%Y%m%d-%H%M%S")
+    progress = Progress(TextColumn("[bold]eval densities[/]"), BarColumn(),
+                        TextColumn("{task.completed}/{task.total} cells"), TextColumn("{task.fields[info]}"),
+                        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet)
+    task = None
+
+    def on_progress(done: int, total: int, cell: str | None) -> None:
+        nonlocal task
+        if task is None:
+            task = progress.add_task("cells", total=total, info=f"{done} already done" if done else "")
+            progress.start()
+        progress.update(task, completed=done, info=cell or "")
+
+    try:
+        res = run_sweep(spec, out_dir, workers=workers, backend=backend, address=address,
+                        overwrite=overwrite, progress=on_progress)
+    finally:
+        if task is not None:
+            progress.stop()
+    r = res.results
+    from rich.markup import escape
+
+    t = Table(title=f"density sweep — {len(r)} cells", caption=escape(
+        "density [veh/h per entry]; acc / prior: accuracy of the IIN / of the prior guess; "
+        "speed [m/s]; thru: throughput [veh/h]; coll/tp: collisions/teleports"), show_edge=False)
+    for c in ("density", "noise", "seed", "net", "acc", "prior", "speed", "thru", "coll/tp"):
+        t.add_column(c, justify="left" if c == "net" else "right",
+                     overflow="fold" if c == "net" else "ellipsis", no_wrap=c != "net")
+
+    def f(v: float, d: int = 3) -> str:
+        return "-" if v != v else f"{v:.{d}f}"  # NaN: no vehicle scored
+
+    for row in r.itertuples(index=False):
+        t.add_row(f"{row.density:g}", f"{row.noise:g}", str(row.seed), row.net, f(row.accuracy_mean),
+                  f(row.prior_accuracy_mean), f(row.mean_speed_mps, 2), f(row.throughput_veh_h, 0),
+                  f"{row.collisions}/{row.teleports}")
+    console.print(t)
+    console.print(f"ran {res.ran} cells, skipped {res.skipped} already finished, in {res.wall_time_s:.1f} s; "
+                  f"results in [bold]{out_dir}[/] (SUMMARY.md, results.parquet)")
+
+
+@app.command("paper")
+@errors_to_exit
+def paper(
+    train: Path | None = typer.Option(None, "--train", help="Dataset the variant IINs are trained on (.parquet) [default: generated]."),
+    held_out: Path | None = typer.Option(None, "--held-out", help="Held-out dataset every method is scored on, seed not used in training [default: generated]."),
+    lstm: Path | None = typer.Option(None, "--lstm", help="LSTM IIN of Table 1 / Figure 4 [default: the shipped one; --quick: trained]."),
+    ff: Path | None = typer.Option(None, "--ff", help="Feed-forward IIN [default: the shipped one; --quick: trained]."),
+    policy_model: Path | None = typer.Option(None, "--policy", help="Universal policy for IRC/VI [default: the data's, else shipped]."),
+    quick: bool = typer.Option(False, "--quick", help="Small version of everything (a few minutes); not comparable to the paper."),
+    out: Path = typer.Option(Path("paper_report"), "--out", "-o", help="Report directory (must be new or empty)."),
+    seed: int = typer.Option(0, "--seed", help="Root seed (windows, noise, generated data, training), >= 0."),
+    n: int | None = typer.Option(None, "--n", help="Inferences per cell [windows] [default: 1000; --quick: 200]."),
+    noise: float | None = typer.Option(None, "--noise", help="Test noise sigma_test of Table 1, Figures 3-5 [normalised units] [default: 0]."),
+    train_minutes: float | None = typer.Option(None, "--train-minutes", help="Budget of each IIN the report trains [min] [default: 10; --quick: 0.5]."),
+    iin_config: Path | None = typer.Option(None, "--iin-config", help="YAML base config of the IINs the report trains (as 'charsim train iin --config')."),
+    irc_k: int | None = typer.Option(None, "--irc-k", help="IRC gradient-ascent iterations k [default: 100; --quick: 30]."),
+    workers: int | None = typer.Option(None, "--workers", help="Processes generating datasets [default: 1]."),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads for training and inference (timings are per this), >= 1."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out (only once the new report is complete)."),
+) -> None:
+    """Reproduce the paper: Table 1 (LSTM/FF IIN vs IRC vs VI) and Figures 2-5 into --out.
+
+    Writes REPORT.md, the PNG figures and CSV/parquet of every number.
+    """
+    import math
+
+    from charsim.evaluation.paper import make_config, quick_config
+    from charsim.iin.train import load_iin_train_config
+
+    import torch
+
+    if seed < 0:
+        raise ValueError(f"--seed {seed}; need an integer >= 0")
+    if threads < 1:
+        raise ValueError(f"--threads {threads}; need an integer >= 1")
+    overrides = {"seed": seed, "n": n, "noise": noise, "train_minutes": train_minutes, "irc_k": irc_k,
+                 "workers": workers}
+    checks = {"--n": (n, "an integer >= 2", lambda v: v >= 2),
+              "--noise": (noise, "a finite number >= 0", lambda v: math.isfinite(v) and v >= 0),
+              "--train-minutes": (train_minutes, "a finite number > 0", lambda v: math.isfinite(v) and v > 0),
+              "--irc-k": (irc_k, "an integer >= 1", lambda v: v >= 1),
+              "--workers": (workers, "an integer >= 1", lambda v: v >= 1)}
+    for opt, (v, valid, ok) in checks.items():  # name the option, before any work starts
+        if v is not None and not ok(v):
+            raise ValueError(f"{opt} {v}; need {valid}")
+    cfg = quick_config(**overrides) if quick else make_config({k: v for k, v in overrides.items() if v is not None})
+    base = load_iin_train_config(iin_config) if iin_config is not None else None
+    torch.set_num_threads(threads)
+    argv = ["charsim eval paper"] + [f"{o} {v}" for o, v in (
+        ("--train", train), ("--held-out", held_out), ("--lstm", lstm), ("--ff", ff), ("--policy", policy_model),
+        ("--n", n), ("--noise", noise), ("--train-minutes", train_minutes), ("--iin-config", iin_config),
+        ("--irc-k", irc_k), ("--workers", workers)) if v is not None] + (["--quick"] if quick else []) + [
+        f"--seed {seed}", f"--threads {threads}", f"--out {out}"]
+    progress = Progress(TextColumn("[bold]eval paper[/]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                        TextColumn("{task.fields[stage]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+    from charsim.evaluation.paper import paper_report
+
+    task = None
+
+    def on_progress(stage: str, done: int, total: int) -> None:
+        nonlocal task
+        if task is None:  # started by the first job: input errors print one line, no bar
+            task = progress.add_task("paper", total=total, stage=stage)
+            progress.start()
+        progress.update(task, completed=done, total=total, stage=stage)
+
+    try:
+        summary = paper_report(out, cfg, train=train, held_out=held_out, lstm=lstm, ff=ff, policy=policy_model,
+                               train_config=base, command=" ".join(argv), overwrite=overwrite,
+                               progress=on_progress)
+    finally:
+        if task is not None:
+            progress.stop()
+    t = Table(title="Table 1 (ours) — accuracy mean ± 3 std, paper beside")
+    for c in ("method", "l", "accuracy", "paper", "s/inference", "latency (B=1)"):
+        t.add_column(c, justify="left" if c == "method" else "right")
+    for r in summary["table1"]:
+        if not r["in_paper"]:
+            continue
+        p = "" if r["paper_accuracy_mean"] is None else f"{r['paper_accuracy_mean']:.4f} ± {r['paper_accuracy_pm']:.4f}"
+        t.add_row(r["method"], str(r["l"]), f"{r['accuracy_mean']:.4f} ± {r['accuracy_3std']:.4f}", p,
+                  f"{r['seconds_per_inference']:.2e} s", f"{r['latency_s']:.2e} s")
+    console.print(t)
+    for k, v in summary["goals"].items():
+        console.print(f"  {_ok(v)}  {k}")
+    console.print(f"report in [bold]{out}[/] (REPORT.md) after {summary['wall_time_s']:.0f} s")
