@@ -86,7 +86,10 @@ class LiveInference:
             pos = session.world.positions(ob.ids) if self.observer.needs_positions else None
             seen = self.observer.observe(ob.ids, ob.obs, tr.actions, pos)
             if len(seen):
-                mu, sg = self.online.update(seen.ids, seen.pairs())
+                dec = None
+                if self.net.spec.uses_decisions and step.decided is not None:
+                    dec = step.decided[seen.index]
+                mu, sg = self.online.update(seen.ids, seen.pairs(), dec)
                 for i, vid in enumerate(seen.ids):
                     self.last[vid] = (mu[i], sg[i])
                 if self.record:

@@ -36,6 +36,7 @@ class SessionStep:
     time: float  # [s] simulation time after the step
     observation: Observation  # o_t of the vehicles that acted
     transition: Transition  # a_t, rewards, outcomes
+    decided: np.ndarray | None = None  # (n,) bool: the vehicle chose a new action this step
 
 
 Hook = Callable[["Session", SessionStep], None]
@@ -123,12 +124,17 @@ class Session:
         t0 = time.perf_counter()
         w = self.world
         ob = w.observe()
+        decided = np.zeros(len(ob), dtype=bool)
         if len(ob):
             if w.step_count % self.cfg.action_repeat == 0:
                 due = ob
+                decided[:] = True
             else:
                 new = [v for v in ob.ids if v not in self._acted]
                 due = ob.subset(new) if new else None
+                if new:
+                    fresh = set(new)
+                    decided[:] = [v in fresh for v in ob.ids]
             if due is not None:
                 actions = np.asarray(self.controller.act(due), dtype=np.float32)
                 w.act(due.ids, actions)
@@ -138,7 +144,7 @@ class Session:
             if d:
                 self._acted.discard(vid)
         self._wall += time.perf_counter() - t0
-        step = SessionStep(self._index, w.time, ob, tr)
+        step = SessionStep(self._index, w.time, ob, tr, decided)
         self._index += 1
         if len(ob):
             self._speed_sum += float(ob.raw["speed"].sum())

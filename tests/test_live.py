@@ -259,3 +259,41 @@ def test_relabel_training_runs_and_rejects_non_policy_data(dataset: Path, tmp_pa
     with pytest.raises(ConfigError, match="metadata"):
         train_iin(plain, cfg, tmp_path / "m2")
     assert not (tmp_path / "m2").exists()
+
+
+def test_decision_flags_and_encoder_live_equals_offline(dataset: Path, tmp_path: Path) -> None:
+    """A net that takes the decision flags (and a per-step encoder) gets the session's own
+    decision schedule live, and the same flags offline (from step % repeat and first rows)."""
+    torch.set_num_threads(1)
+    cfg = TINY.model_copy(update={"decision_input": True, "encoder": 1})
+    train_iin(dataset, cfg, tmp_path / "m")
+    net = load_iin(tmp_path / "m")
+    meta = datasets.read_metadata(dataset)
+    repeat = round(meta["decision_interval_s"] / meta["step_length_s"])
+    assert net.spec.decision_repeat == repeat == 5 and net.spec.encoder == 1
+    x = torch.zeros(2, 4, net.spec.in_dim)
+    with pytest.raises(ValueError, match="decision"):
+        net(x)
+    # the flag is an input: flipping it changes the outputs
+    a = net(x, decision=torch.ones(2, 4, dtype=torch.bool))[0]
+    b = net(x, decision=torch.zeros(2, 4, dtype=torch.bool))[0]
+    assert not torch.allclose(a, b)
+    scen = default_cfg(**{"sim.steps": 200, "sim.seed": 5, "inference.enabled": True,
+                          "inference.model": str(tmp_path / "m")})
+    seen: set[str] = set()
+    with Session(scen) as session:
+        for st in session.steps():
+            ids = st.observation.ids
+            if len(ids):
+                assert st.decided is not None and len(st.decided) == len(ids)
+                want = [st.index % repeat == 0 or v not in seen for v in ids]
+                assert st.decided.tolist() == want
+                seen.update(ids)
+        steps = session.steps_frame()
+        est = session.inference.estimates_frame()
+    ts = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
+    mu, _ = infer_sequences(net, ts)
+    off = pd.DataFrame({"vehicle_id": np.repeat(ts.vehicle_id, ts.lengths), "step": ts.steps, "mu": mu[:, 0]})
+    m = est.merge(off, on=["vehicle_id", "step"])
+    assert len(m) == len(est) > 100
+    np.testing.assert_allclose(m["c_mu_hat_1"], m["mu"], atol=1e-5)

@@ -52,7 +52,9 @@ class IINEstimator(Estimator):
 
     def _estimate(self, x: np.ndarray, mask: np.ndarray,
                   decision: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-        mu, sigma = window_estimates(self.net, x, mask, chunk=self.chunk)
+        if self.net.spec.uses_decisions and decision is None:
+            raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B, L)")
+        mu, sigma = window_estimates(self.net, x, mask, chunk=self.chunk, decision=decision)
         return mu, sigma, {}
 
     # ---- online ---------------------------------------------------------------------------
@@ -74,7 +76,12 @@ class IINEstimator(Estimator):
             raise ValueError(f"step input has shape {tuple(xt.shape)}; need (B, D) = {(b, self.in_dim)}")
         v = torch.ones(b, dtype=torch.bool) if valid is None else torch.as_tensor(np.asarray(valid, dtype=bool))
         with torch.inference_mode():
-            mu_t, sg_t, state = self.net(xt[:, None, :], self._state)
+            dec = None
+            if self.net.spec.uses_decisions:
+                if decision is None:
+                    raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
+                dec = torch.as_tensor(np.asarray(decision, dtype=bool)).reshape(b, 1)
+            mu_t, sg_t, state = self.net(xt[:, None, :], self._state, decision=dec)
             if self.lstm:
                 if self._state is None:
                     self._state = tuple(torch.where(v[None, :, None], s, torch.zeros_like(s)) for s in state)

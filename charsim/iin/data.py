@@ -59,6 +59,15 @@ class TrajectorySet:
     def rows(self) -> int:
         return int(self.lengths.sum())
 
+    def decision_flags(self, repeat: int) -> np.ndarray:
+        """Per row: did the driver choose a new action there? (bool, (rows,)): its first
+        step, and every ``repeat``-th simulation step (the session's schedule)."""
+        flags = np.zeros(len(self.x), dtype=bool)
+        flags[self.starts] = True
+        if repeat > 0:
+            flags |= (self.steps % int(repeat)) == 0
+        return flags
+
     def subset(self, which: np.ndarray) -> TrajectorySet:
         """The trajectories at positions ``which`` (rows are copied contiguously)."""
         which = np.asarray(which, dtype=np.int64)

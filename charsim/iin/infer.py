@@ -52,12 +52,14 @@ def infer_sequences(net: IINNet, ts: TrajectorySet, x: np.ndarray | None = None,
     mu_out = np.zeros((len(x), n))
     sg_out = np.zeros((len(x), n))
     order = np.argsort(ts.lengths, kind="stable")
+    flags = ts.decision_flags(net.spec.decision_repeat) if net.spec.uses_decisions else None
     with torch.inference_mode():
         for k in range(0, len(order), batch):
             which = order[k:k + batch]
             L = int(ts.lengths[which].max())
             idx, mask = ts.window_index(which, np.zeros(len(which), dtype=np.int64), L)
-            mu_t, sg_t, _ = net(torch.from_numpy(x[idx]))
+            dec = torch.from_numpy(flags[idx]) if flags is not None else None
+            mu_t, sg_t, _ = net(torch.from_numpy(x[idx]), decision=dec)
             vals = torch.cat([mu_t, sg_t], dim=-1).double()
             csum = torch.cumsum(vals, dim=1)
             steps = torch.arange(1, L + 1, dtype=torch.float64)[None, :, None]
@@ -94,14 +96,20 @@ def infer_frame(net: IINNet, ts: TrajectorySet, noise: float = 0.0, noise_action
 
 
 def window_estimates(net: IINNet, x: np.ndarray, mask: np.ndarray | None = None,
-                     chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Estimates at the end of each window (B, L, D): averages of the per-step outputs."""
+                     chunk: int = 256, decision: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates at the end of each window (B, L, D): averages of the per-step outputs.
+
+    ``decision`` (B, L): the decision flags, for a net that takes them."""
     mus, sgs = [], []
+    if net.spec.uses_decisions and decision is None:
+        raise ValueError("this IIN takes decision flags; pass decision (B, L)")
     with torch.inference_mode():
         for k in range(0, len(x), chunk):
             xt = torch.from_numpy(np.ascontiguousarray(x[k:k + chunk]))
             m = None if mask is None else torch.from_numpy(mask[k:k + chunk])
-            mu_t, sg_t, _ = net(xt)
+            dec = (torch.from_numpy(np.ascontiguousarray(decision[k:k + chunk]))
+                   if net.spec.uses_decisions else None)
+            mu_t, sg_t, _ = net(xt, decision=dec)
             mus.append(running_average(mu_t, m).numpy())
             sgs.append(running_average(sg_t, m).numpy())
     return np.concatenate(mus).astype(np.float64), np.concatenate(sgs).astype(np.float64)
@@ -148,12 +156,15 @@ def evaluate(net: IINNet, ts: TrajectorySet, lengths: list[int], n: int = 2000,
     check_compatible(net, ts.obs_dim, ts.act_dim)
     space = net.spec.space()
     na = noise if noise_action is None else noise_action
+    flags = ts.decision_flags(net.spec.decision_repeat) if net.spec.uses_decisions else None
     res = []
     for ln in lengths:
         rng = seeding.stream(seed, f"iin-eval-{ln}")
-        x, mask, mu, sigma = ts.sample_windows(rng, n, ln, min_length=ln)
+        idx, mask, traj = ts.sample_index(rng, n, ln, min_length=ln)
+        x, mu, sigma = ts.x[idx], ts.mu[traj], ts.sigma[traj]
+        dec = flags[idx] if flags is not None else None
         gen = torch.Generator().manual_seed(seeding.torch_seed(seed) % 2**63 + ln)
         xt = add_noise(torch.from_numpy(x), ts.obs_dim, noise, na, gen).numpy()
-        m_hat, s_hat = window_estimates(net, xt, mask)
+        m_hat, s_hat = window_estimates(net, xt, mask, decision=dec)
         res.append({"l": int(ln), "noise": float(noise), **score(space, mu, m_hat, sigma, s_hat)})
     return res

@@ -46,6 +46,16 @@ class IINSpec:
         layers: LSTM layers (ff: hidden layers) [-].
         family, low, high, sigma_low, sigma_high: the character space it infers.
         obs_names, action_names: the feature names it was trained on.
+        decision_repeat: 0, or the simulation steps per driver decision of the data it
+            was trained on [steps]; then the net gets one more input per step, the flag
+            d_t = 1 where the driver chose a new action (``step % repeat == 0`` or its
+            first step) and 0 where it held the previous one. The observer knows the
+            decision schedule (it is part of the universal policy it models), and the
+            flag tells the net which pairs (o_t, a_t) are a choice made from o_t.
+        encoder: LSTM only: ReLU layers of width ``hidden`` applied to every step's input
+            before the LSTM [-] (0 = the input goes straight into the LSTM, as in the paper).
+            Inverting the policy at one step is a nonlinear map, which the LSTM's linear
+            input gates learn slowly; the per-step encoder gives it one.
     """
 
     arch: Arch = "lstm"
@@ -60,10 +70,17 @@ class IINSpec:
     sigma_high: float = 0.2
     obs_names: tuple[str, ...] = field(default_factory=tuple)
     action_names: tuple[str, ...] = field(default_factory=tuple)
+    decision_repeat: int = 0
+    encoder: int = 0
 
     @property
     def in_dim(self) -> int:
+        """Features of one pair (õ_t, ã_t) [-] (the decision flag is not counted)."""
         return self.obs_dim + self.act_dim
+
+    @property
+    def uses_decisions(self) -> bool:
+        return self.decision_repeat > 0
 
     def space(self) -> CharacterSpace:
         return CharacterSpace(family=self.family, low=self.low, high=self.high,
@@ -93,14 +110,21 @@ class IINNet(nn.Module):
         self.register_buffer("low", torch.tensor(float(spec.low)))
         self.register_buffer("span", torch.tensor(float(spec.high - spec.low)))
         h = spec.hidden
+        d_net = d + (1 if spec.uses_decisions else 0)
         if spec.arch == "lstm":
-            self.rnn: nn.LSTM | None = nn.LSTM(d, h, num_layers=spec.layers, batch_first=True)
+            pre: list[nn.Module] = []
+            for i in range(spec.encoder):
+                pre += [nn.Linear(d_net if i == 0 else h, h), nn.ReLU()]
+            self.pre: nn.Module | None = nn.Sequential(*pre) if pre else None
+            self.rnn: nn.LSTM | None = nn.LSTM(h if pre else d_net, h, num_layers=spec.layers,
+                                               batch_first=True)
             self.enc: nn.Module | None = None
         elif spec.arch == "ff":
+            self.pre = None
             self.rnn = None
             mods: list[nn.Module] = []
             for i in range(max(spec.layers, 1)):
-                mods += [nn.Linear(d if i == 0 else h, h), nn.ReLU()]
+                mods += [nn.Linear(d_net if i == 0 else h, h), nn.ReLU()]
             self.enc = nn.Sequential(*mods)
         else:
             raise ModelError(f"IIN arch {spec.arch!r}; valid: lstm, ff")
@@ -119,9 +143,18 @@ class IINNet(nn.Module):
             sigma = nn.functional.softplus(z[..., self.n:]) + SIGMA_MIN
         return mu, sigma
 
-    def forward(self, x: torch.Tensor, state: Any = None) -> tuple[torch.Tensor, torch.Tensor, Any]:
+    def forward(self, x: torch.Tensor, state: Any = None,
+                decision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        """x (B, T, in_dim) raw pairs; ``decision`` (B, T) flags, needed iff
+        ``spec.decision_repeat > 0`` (see :class:`IINSpec`)."""
         z = self.normalise(x)
+        if self.spec.uses_decisions:
+            if decision is None:
+                raise ValueError("this IIN was trained with decision flags; pass decision (B, T)")
+            z = torch.cat([z, torch.as_tensor(decision).to(z.dtype).reshape(*z.shape[:-1], 1)], dim=-1)
         if self.rnn is not None:
+            if self.pre is not None:
+                z = self.pre(z)
             feat, state = self.rnn(z, state)
         else:
             assert self.enc is not None

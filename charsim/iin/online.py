@@ -103,8 +103,10 @@ class OnlineIIN:
         """Vehicles with a live state."""
         return list(self._slot)
 
-    def update(self, ids: list[str], pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance the vehicles ``ids`` by one step with their pairs (n, obs_dim + act_dim).
+    def update(self, ids: list[str], pairs: np.ndarray,
+               decision: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Advance the vehicles ``ids`` by one step with their pairs (n, obs_dim + act_dim)
+        (and, for a net that takes them, their decision flags (n,)).
 
         Returns:
             (ĉ_mu, ĉ_sigma), each (n, N): the running averages after this step.
@@ -117,17 +119,22 @@ class OnlineIIN:
         if np.shape(pairs) != (n, self.net.spec.in_dim):
             raise ValueError(f"online IIN update got pairs of shape {np.shape(pairs)}; need "
                              f"({n}, {self.net.spec.in_dim})")
+        dec = None
+        if self.net.spec.uses_decisions:
+            if decision is None or np.shape(decision) != (n,):
+                raise ValueError(f"this IIN takes decision flags; need decision of shape ({n},)")
+            dec = torch.from_numpy(np.asarray(decision, dtype=bool)).reshape(n, 1)
         slots = self._slots(ids)
         x = torch.from_numpy(np.ascontiguousarray(pairs, dtype=np.float32)).reshape(n, 1, -1)
         with torch.inference_mode():
             if self.lstm:
                 idx = torch.from_numpy(slots)
                 state = (self.h.index_select(1, idx), self.c.index_select(1, idx))
-                mu, sigma, (h2, c2) = self.net(x, state)
+                mu, sigma, (h2, c2) = self.net(x, state, decision=dec)
                 self.h.index_copy_(1, idx, h2)
                 self.c.index_copy_(1, idx, c2)
             else:
-                mu, sigma, _ = self.net(x)
+                mu, sigma, _ = self.net(x, decision=dec)
         out = torch.cat([mu[:, 0], sigma[:, 0]], dim=1).numpy().astype(np.float64)
         if self.window is None:
             self.sums[slots] += out

@@ -84,6 +84,12 @@ class IINTrainConfig(BaseModel):
     random character (counterfactual relabelling, :mod:`charsim.iin.relabel`) [-]."""
     policy: str | None = None
     """Policy that drove the dataset, for ``relabel`` [default: the dataset's, else shipped]."""
+    encoder: int = Field(0, ge=0, le=4)
+    """LSTM only: per-step ReLU layers before the LSTM [-] (see :class:`IINSpec`)."""
+    decision_input: bool = False
+    """Give the net the decision flag of every step (did the driver choose a new action
+    here, or hold the last one?) as one more input; needs a dataset with charsim metadata
+    (its decision interval) [-]."""
 
     @model_validator(mode="after")
     def _length(self) -> IINTrainConfig:
@@ -130,6 +136,15 @@ def character_space_of(data: Path) -> dict[str, Any]:
     return {k: ch[k] for k in ("family", "low", "high", "sigma_low", "sigma_high") if k in ch}
 
 
+def decision_repeat_of(meta: dict[str, Any], data: Path | str = "dataset") -> int:
+    """Simulation steps per decision of a dataset, from its metadata."""
+    try:
+        return max(1, int(round(float(meta["decision_interval_s"]) / float(meta["step_length_s"]))))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        raise ConfigError(f"decision_input needs the dataset's decision interval; '{data}' has no "
+                          "charsim metadata (decision_interval_s, step_length_s)") from None
+
+
 def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
               gen: torch.Generator) -> torch.Tensor:
     """x + N(0, sigma) per feature (observation and action parts separately)."""
@@ -142,9 +157,10 @@ def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
 
 
 def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor,
-                sigma: torch.Tensor, loss: str) -> tuple[torch.Tensor, torch.Tensor]:
+                sigma: torch.Tensor, loss: str,
+                decision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps."""
-    m_t, s_t, _ = net(x)
+    m_t, s_t, _ = net(x, decision=decision)
     m_hat = running_average(m_t, mask)
     s_hat = running_average(s_t, mask)
     if loss == "mse":
@@ -195,9 +211,13 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
         meta = read_metadata(data)
     except ConfigError:
         meta = {}
+    repeat = 0
+    if cfg.decision_input:
+        repeat = decision_repeat_of(meta, data)
     spec = IINSpec(arch=cfg.arch, obs_dim=ts.obs_dim, act_dim=ts.act_dim, hidden=cfg.hidden,
                    layers=cfg.layers, obs_names=tuple(meta.get("obs_names", ())),
-                   action_names=tuple(meta.get("action_names", ())), **ch)
+                   action_names=tuple(meta.get("action_names", ())), decision_repeat=repeat,
+                   encoder=cfg.encoder if cfg.arch == "lstm" else 0, **ch)
     space = spec.space()
     if cfg.relabel > 0 and not meta:
         raise ConfigError(f"relabel needs a dataset with charsim metadata; '{data}' has none")
@@ -220,8 +240,10 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     rng = seeding.stream(cfg.seed, "iin-windows")
     gen = torch.Generator().manual_seed(seeding.torch_seed(cfg.seed) % 2**63)
     # validation windows and noise drawn once
-    vx, vmask, vmu, vsig = val.sample_windows(seeding.stream(cfg.seed, "iin-val"), cfg.val_windows,
-                                              cfg.window)
+    vidx, vmask, vtraj = val.sample_index(seeding.stream(cfg.seed, "iin-val"), cfg.val_windows, cfg.window)
+    vx, vmu, vsig = val.x[vidx], val.mu[vtraj], val.sigma[vtraj]
+    tflags = train.decision_flags(repeat) if repeat else None
+    vdec_t = torch.from_numpy(val.decision_flags(repeat)[vidx]) if repeat else None
     vgen = torch.Generator().manual_seed(1234567 + cfg.seed)
     vx_t = add_noise(torch.from_numpy(vx), ts.obs_dim, cfg.noise, na, vgen)
     vmask_t = torch.from_numpy(vmask)
@@ -253,8 +275,9 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                     mu[:k_relabel], sig[:k_relabel] = m2, s2
                     x[:k_relabel, :, ts.obs_dim:] = relabeller.actions(idx[:k_relabel], m2, s2)
                 xt = add_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
+                dec = torch.from_numpy(tflags[idx]) if tflags is not None else None
                 loss, _ = window_loss(net, xt, torch.from_numpy(mask), torch.from_numpy(mu).float(),
-                                      torch.from_numpy(sig).float(), cfg.loss)
+                                      torch.from_numpy(sig).float(), cfg.loss, dec)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -265,7 +288,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                     report({"epoch": epoch, "batch": b, "loss": losses[-1]})
             net.eval()
             with torch.inference_mode():
-                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss)
+                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t)
             vacc = float(np.mean(space.accuracy(vmu, vm.numpy())))
             rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": float(vl),
                    "val_accuracy": vacc, "wall_s": round(time.time() - t0, 1)}
