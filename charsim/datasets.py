@@ -341,6 +341,9 @@ def generate(
 
     base = cfg.model_dump(mode="json")
     base["sim"]["steps"] = n_sim
+    # a dataset records the exact (o, a) pairs; live inference would only cost time (and
+    # must not need a trained IIN to make the data the IIN is trained on)
+    base.setdefault("inference", {})["enabled"] = False
     if mode is not None:
         base["character"]["mode"] = mode
     if net is not None:

@@ -342,3 +342,13 @@ def test_cli_help_lists_options_with_units() -> None:
                 "--controller", "--workers", "--config", "--min-steps", "--out"):
         assert opt in res.output
     assert "[veh/h per entry]" in res.output and "[s]" in res.output
+
+
+def test_live_inference_is_off_while_generating(frame: pd.DataFrame, tmp_path: Path) -> None:
+    """A scenario with the online IIN on (and a model that does not exist) still makes the
+    same dataset: generating data never runs, or needs, an IIN."""
+    cfg = override(base_cfg(), **{"inference.enabled": True, "inference.model": str(tmp_path / "none")})
+    out = tmp_path / "b.parquet"
+    generate(cfg, episodes=3, seed=5, out=out, density=DENSITIES, episode_s=EPISODE_S)
+    assert_frame_equal(pd.read_parquet(out), frame)
+    assert read_metadata(out)["config"]["inference"]["enabled"] is False
