@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test install clean nets bench models
+.PHONY: demo test install clean nets bench models models-policy models-iin
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -38,14 +38,33 @@ nets: $(STAMP)
 # seeds and ship it with its model card (about an hour on 2 cores).
 POLICY_RUN := runs/models/policy
 POLICY_CMD := charsim train policy --config charsim/models/policy.train.yaml --out $(POLICY_RUN)
-models: $(STAMP)
+models: models-policy models-iin
+
+models-policy: $(STAMP)
 	rm -rf $(POLICY_RUN)
 	$(VENV)/bin/$(POLICY_CMD)
 	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy.zip --out $(POLICY_RUN)/eval.json
 	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
+# Then the IINs on datasets of the shipped policy: training (120 episodes, seed 1) and
+# held-out (30 episodes, seed 9001, never used in training); about 35 min on 2 cores.
+IIN_DATA  := runs/models/data
+DATA_OPTS := --density 200,400,600,800 --min-steps 10 --workers 2 --overwrite -q
+models-iin: $(STAMP)
+	$(VENV)/bin/charsim data generate -n 120 --seed 1 $(DATA_OPTS) -o $(IIN_DATA)/train.parquet
+	$(VENV)/bin/charsim data generate -n 30 --seed 9001 $(DATA_OPTS) -o $(IIN_DATA)/held.parquet
+	for a in lstm ff; do \
+	  rm -rf runs/models/iin_$$a && \
+	  $(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_$$a.train.yaml --out runs/models/iin_$$a && \
+	  $(VENV)/bin/charsim eval iin --data $(IIN_DATA)/held.parquet --model runs/models/iin_$$a --out runs/models/iin_$$a/eval.json && \
+	  $(VPY) -m charsim.iin.card runs/models/iin_$$a charsim/models/iin_$$a \
+	    "charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_$$a.train.yaml --out runs/models/iin_$$a" \
+	  || exit 1; \
+	done
+
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_world.py
+	$(VPY) benchmarks/bench_iin.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info runs .pytest_cache
