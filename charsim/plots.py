@@ -48,7 +48,10 @@ def plot_estimates(estimates: pd.DataFrame, vehicles: pd.DataFrame, path: str | 
         ax.set_xlabel("time observed [s]")
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("estimate ĉ_mu (dashed: true c_mu)")
-    axes[0, -1].legend(fontsize=7, loc="best")
+    if chosen:
+        axes[0, -1].legend(fontsize=7, loc="best")
+    else:  # a run too short for any controlled vehicle: the file is still there, and says so
+        axes[0, 0].text(0.5, 0.5, "no vehicle observed", transform=axes[0, 0].transAxes, ha="center")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

@@ -282,7 +282,7 @@ class Session:
             if live is not None:
                 est = live.estimates_frame()
                 est.to_parquet(tmp / "estimates.parquet", index=False)
-                if plot and not est.empty:
+                if plot:
                     from charsim.plots import plot_estimates
 
                     plot_estimates(est, vehicles, tmp / "estimates.png")

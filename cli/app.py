@@ -39,7 +39,7 @@ def _mount() -> None:
     app.add_typer(net.app, name="net", help="Build and check SUMO networks.")
     app.add_typer(train.app, name="train", help="Train models: the universal policy and the IIN.")
     app.add_typer(data.app, name="data", help="Generate trajectory datasets.")
-    app.add_typer(evaluate.app, name="eval", help="Evaluate models against their bars: the policy and the IIN.")
+    app.add_typer(evaluate.app, name="eval", help="Evaluate: the policy and IIN bars, the paper reproduction, density sweeps.")
     run.register(app)
     infer.register(app)
 

@@ -26,7 +26,8 @@ from charsim.config import ScenarioConfig, example_scenarios, load_config, overr
 from charsim.controllers import CONTROLLERS
 from charsim.errors import CharsimError
 
-RUN_FILES = {"config.yaml", "steps.parquet", "vehicles.parquet", "summary.json"}
+RUN_FILES = {"config.yaml", "steps.parquet", "vehicles.parquet", "summary.json",
+             "estimates.parquet", "estimates.png"}  # the shipped scenarios run the online IIN
 STEP_COLUMNS = (
     ["step", "time", "vehicle_id"]
     + [f"c_mu_{j}" for j in (1, 2, 3)]
@@ -157,7 +158,7 @@ def base_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run_ok(tmp_path_factory.mktemp("base") / "run", "--steps", "200", "--seed", "3")
 
 
-def test_run_writes_the_four_files(base_run: Path) -> None:
+def test_run_writes_the_run_files(base_run: Path) -> None:
     assert {p.name for p in base_run.iterdir()} == RUN_FILES
     # staged and renamed: no temporary sibling left next to the run directory
     assert [p.name for p in base_run.parent.iterdir()] == ["run"]

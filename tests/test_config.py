@@ -369,7 +369,12 @@ def test_shipped_scenarios_hold_their_documented_values() -> None:
     traci = load_config(ex["traci"])
     assert traci.sim.backend == "traci" and traci.sim.steps == 600
     default = load_config(ex["default"])
-    assert default.sim.steps == 1200 and default.sim.seed == 0
+    assert default.sim.steps == 3000 and default.sim.seed == 0
+    # every shipped scenario runs the shipped LSTM IIN on a noiseless observer that sees all
+    for name in ("default", "dense", "traci"):
+        cfg = load_config(ex[name])
+        assert cfg.inference.enabled and cfg.inference.model is None
+        assert cfg.observer.noise == 0.0 and cfg.observer.sensing_range is None
 
 
 # ---------------------------------------------------------------------------- character space

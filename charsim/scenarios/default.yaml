@@ -8,7 +8,7 @@ sim:
   backend: libsumo
   gui: false
   step_length: 0.1
-  steps: 1200
+  steps: 3000
   seed: 0
   time_to_teleport: 120.0
   collision_action: remove
@@ -50,3 +50,16 @@ reward:
   speed_cost: 0.8
   follower_weight: 0.0
   accel_ref: 1.5
+# The observer (meta-agent) and the online IIN: every controlled vehicle's character is
+# inferred live from noisy (o, a) pairs and published as SUMO parameters charsim.c_mu.j.
+observer:
+  noise: 0.0
+  noise_action: null
+  sensing_range: null
+  position: null
+inference:
+  enabled: true
+  model: null
+  window: null
+  publish: true
+  publish_interval: 1.0

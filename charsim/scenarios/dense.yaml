@@ -48,3 +48,16 @@ reward:
   speed_cost: 0.8
   follower_weight: 0.0
   accel_ref: 1.5
+# The observer (meta-agent) and the online IIN: every controlled vehicle's character is
+# inferred live from noisy (o, a) pairs and published as SUMO parameters charsim.c_mu.j.
+observer:
+  noise: 0.0
+  noise_action: null
+  sensing_range: null
+  position: null
+inference:
+  enabled: true
+  model: null
+  window: null
+  publish: true
+  publish_interval: 1.0
