@@ -286,34 +286,42 @@ def build_config(data: dict[str, Any] | None = None, source: str = "config") -> 
         raise ConfigError(_format_validation_error(exc, source)) from None
 
 
+def read_yaml_mapping(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """Read a YAML file that must hold a mapping (an empty file is ``{}``), not yet validated.
+
+    Raises:
+        ConfigError: ``"<what> '<path>' ..."``: missing, a directory, not UTF-8, unreadable,
+            malformed YAML (with its line) or not a mapping.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} '{p}' is a directory; give a .yaml file")
+    if not p.is_file():
+        raise ConfigError(f"{what} '{p}' does not exist")
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} '{p}' is not UTF-8 text") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} '{p}' cannot be read: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{what} '{p}' is not valid YAML{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} '{p}' must hold a mapping of keys, got {type(data).__name__}")
+    return data
+
+
 def load_config(path: str | Path) -> ScenarioConfig:
     """Load and validate a scenario YAML file.
 
     Raises:
         ConfigError: missing file, malformed YAML, not a mapping, unknown key or bad value.
     """
-    p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"config file '{p}' is a directory; give a .yaml file")
-    if not p.is_file():
-        raise ConfigError(f"config file '{p}' does not exist")
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise ConfigError(f"config file '{p}' is not UTF-8 text") from None
-    except OSError as exc:
-        raise ConfigError(f"config file '{p}' cannot be read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"config file '{p}' is not valid YAML{where}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(
-            f"config file '{p}' must hold a mapping of keys, got {type(data).__name__}"
-        )
-    return build_config(data, source=str(p))
+    return build_config(read_yaml_mapping(path, "config file"), source=str(Path(path)))
 
 
 def override(cfg: ScenarioConfig, **dotted: Any) -> ScenarioConfig:

@@ -70,11 +70,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from charsim import __version__, io
-from charsim.config import ScenarioConfig, _format_validation_error, build_config
+from charsim.config import ScenarioConfig, _format_validation_error, build_config, read_yaml_mapping
 from charsim.errors import ConfigError
 from charsim.registry import Registry
 
@@ -253,27 +252,7 @@ def load_sweep_data(path: str | Path) -> dict[str, Any]:
     Raises:
         ConfigError: missing file, not UTF-8, malformed YAML or not a mapping.
     """
-    p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"sweep file '{p}' is a directory; give a .yaml file")
-    if not p.is_file():
-        raise ConfigError(f"sweep file '{p}' does not exist")
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise ConfigError(f"sweep file '{p}' is not UTF-8 text") from None
-    except OSError as exc:
-        raise ConfigError(f"sweep file '{p}' cannot be read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"sweep file '{p}' is not valid YAML{where}") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"sweep file '{p}' must hold a mapping of keys, "
-                          f"got {type(data).__name__}")
-    return data
+    return read_yaml_mapping(path, "sweep file")
 
 
 def sweep_from(path: str | Path | None = None, **overrides: Any) -> SweepSpec:

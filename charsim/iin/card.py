@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +18,7 @@ import yaml
 from charsim import __version__
 from charsim.errors import ModelError
 from charsim.io import atomic_path, write_json, write_text
-from charsim.policy.card import _cpu
+from charsim.policy.card import _cpu, ship_main
 
 
 def build_card(run: Path, command: str) -> dict[str, Any]:
@@ -112,11 +111,4 @@ def ship(run: str | Path, dest: str | Path, command: str) -> Path:
 
 
 if __name__ == "__main__":  # pragma: no cover - exercised by `make models`
-    if len(sys.argv) != 4:
-        sys.stderr.write("usage: python -m charsim.iin.card RUN_DIR DEST_DIR 'COMMAND'\n")
-        sys.exit(2)
-    try:
-        ship(sys.argv[1], sys.argv[2], sys.argv[3])
-    except ModelError as exc:
-        sys.stderr.write(f"error: {exc}\n")
-        sys.exit(2)
+    ship_main(ship, "charsim.iin.card")

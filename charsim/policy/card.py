@@ -12,6 +12,7 @@ import json
 import platform
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -111,12 +112,17 @@ def ship(run: str | Path, dest: str | Path, command: str) -> Path:
     return dest / "policy.zip"
 
 
-if __name__ == "__main__":  # pragma: no cover - exercised by `make models`
+def ship_main(ship_fn: Callable[[str, str, str], Path], module: str) -> None:  # pragma: no cover
+    """``python -m MODULE RUN_DIR DEST_DIR 'COMMAND'``: ship with a card, exit 2 on bad input."""
     if len(sys.argv) != 4:
-        sys.stderr.write("usage: python -m charsim.policy.card RUN_DIR DEST_DIR 'COMMAND'\n")
+        sys.stderr.write(f"usage: python -m {module} RUN_DIR DEST_DIR 'COMMAND'\n")
         sys.exit(2)
     try:
-        ship(sys.argv[1], sys.argv[2], sys.argv[3])
+        ship_fn(sys.argv[1], sys.argv[2], sys.argv[3])
     except ModelError as exc:
         sys.stderr.write(f"error: {exc}\n")
         sys.exit(2)
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised by `make models`
+    ship_main(ship, "charsim.policy.card")
