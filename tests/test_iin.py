@@ -662,3 +662,26 @@ def test_train_into_a_non_empty_directory(tmp_path: Path) -> None:
     # with overwrite it trains there
     train_iin(path, TINY, out, overwrite=True)
     assert (out / "iin.pt").is_file()
+
+
+def test_mixed_window_lengths(trained: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """length_min: each batch draws its length from [length_min, length]; validation stays
+    at length; length_min > length is refused naming both."""
+    from charsim.iin.data import TrajectorySet
+
+    seen: list[int] = []
+    orig = TrajectorySet.sample_index
+
+    def spy(self, rng, batch, length, min_length=1):  # noqa: ANN001, ANN202
+        seen.append(int(length))
+        return orig(self, rng, batch, length, min_length)
+
+    monkeypatch.setattr(TrajectorySet, "sample_index", spy)
+    cfg = IINTrainConfig(hidden=8, length=20, length_min=3, epochs=1, batches_per_epoch=40,
+                         batch=8, val_windows=16)
+    train_iin(trained["data"], cfg, tmp_path / "m")
+    val, batches = seen[0], seen[1:]
+    assert val == 20 and len(batches) == 40
+    assert min(batches) >= 3 and max(batches) <= 20 and len(set(batches)) > 5
+    with pytest.raises(ConfigError, match="length_min=30 > length=20"):
+        load_iin_train_config(None, length=20, length_min=30)

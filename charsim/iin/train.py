@@ -51,6 +51,10 @@ class IINTrainConfig(BaseModel):
     """LSTM layers (ff: hidden layers) [-]."""
     length: int | None = Field(None, ge=1)
     """Training window l_train [steps]; ``None`` = 200 for lstm, 1 for ff."""
+    length_min: int | None = Field(None, ge=1)
+    """If set, every batch draws its window length uniformly from [length_min, length]
+    (the running average is then trained for short windows too); validation stays at
+    ``length`` [steps]."""
     noise: float = Field(0.0, ge=0.0)
     """sigma_train: observer noise injected on the observations [normalised units]."""
     noise_action: float | None = Field(None, ge=0.0)
@@ -95,6 +99,9 @@ class IINTrainConfig(BaseModel):
     def _length(self) -> IINTrainConfig:
         if self.length is None:
             self.length = 200 if self.arch == "lstm" else 1
+        if self.length_min is not None and self.length_min > self.length:
+            raise ValueError(f"length_min={self.length_min} > length={self.length}; "
+                             "need length_min <= length")
         return self
 
     @property
@@ -267,7 +274,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
             net.train()
             losses = []
             for b in range(cfg.batches_per_epoch):
-                idx, mask, traj = train.sample_index(rng, cfg.batch, cfg.window)
+                ln = cfg.window if cfg.length_min is None else int(rng.integers(cfg.length_min, cfg.window + 1))
+                idx, mask, traj = train.sample_index(rng, cfg.batch, ln)
                 x, mu, sig = train.x[idx], train.mu[traj], train.sigma[traj]
                 if relabeller is not None and k_relabel:
                     m2, s2 = space.sample_params(rng, k_relabel)
