@@ -48,6 +48,21 @@ def _check_int(name: str, v: Any, low: int) -> int:
     return int(v)
 
 
+def _policy_fit_setup(est: Estimator, *, k: Any, lr: Any, samples: Any, chunk: Any, seed: Any,
+                      likelihood: PolicyLikelihood | None, policy: Any, space: CharacterSpace | None,
+                      noise_obs: float, noise_act: float | None, model_noise: float, mode: str) -> None:
+    """What IRC and VI share: checked iteration settings and the policy likelihood."""
+    est.k = _check_int("k", k, 1)
+    est.lr = _check_pos("lr", lr)
+    est.samples = _check_int("samples", samples, 1)
+    est.chunk = _check_int("chunk", chunk, 1)
+    est.seed = _check_int("seed", seed, 0)
+    est.lik = likelihood if likelihood is not None else PolicyLikelihood(
+        policy, space, noise_obs, noise_act, model_noise, mode)
+    est.space = est.lik.space
+    est.in_dim = est.lik.in_dim
+
+
 def _check_pos(name: str, v: Any) -> float:
     try:
         f = float(v)
@@ -89,17 +104,11 @@ class IRC(Estimator):
                  lr: float = 0.1, samples: int = 16, mode: str = "expected", segment: int = 10,
                  model_noise: float = 0.05, restarts: int = 1, chunk: int = 128, seed: int = 0,
                  likelihood: PolicyLikelihood | None = None) -> None:
-        self.k = _check_int("k", k, 1)
-        self.lr = _check_pos("lr", lr)
-        self.samples = _check_int("samples", samples, 1)
         self.segment = _check_int("segment", segment, 1)
         self.restarts = _check_int("restarts", restarts, 1)
-        self.chunk = _check_int("chunk", chunk, 1)
-        self.seed = _check_int("seed", seed, 0)
-        self.lik = likelihood if likelihood is not None else PolicyLikelihood(
-            policy, space, noise_obs, noise_act, model_noise, mode)
-        self.space = self.lik.space
-        self.in_dim = self.lik.in_dim
+        _policy_fit_setup(self, k=k, lr=lr, samples=samples, chunk=chunk, seed=seed,
+                          likelihood=likelihood, policy=policy, space=space, noise_obs=noise_obs,
+                          noise_act=noise_act, model_noise=model_noise, mode=mode)
         if self.lik.mode == "sampled":
             check_reparam(self.space, "IRC on sampled-mode data")
         sp = self.space

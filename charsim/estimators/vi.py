@@ -45,7 +45,7 @@ import torch
 from charsim.character import CharacterSpace, TruncNormFamily
 from charsim.errors import ConfigError
 from charsim.estimators.base import Estimator, register_estimator
-from charsim.estimators.irc import _check_int, _check_pos
+from charsim.estimators.irc import _policy_fit_setup
 from charsim.estimators.likelihood import DecisionGroups, PolicyLikelihood, segment_sum
 from charsim.estimators.reparam import truncnorm_rsample
 
@@ -98,15 +98,9 @@ class VI(Estimator):
         self.online = per == "point"
         self.label = "VI" if per == "point" else "VI (trajectory)"
         self.complexity = "O(d^2)" if per == "point" else "O(k l d^2)"
-        self.k = _check_int("k", k, 1)
-        self.lr = _check_pos("lr", lr)
-        self.samples = _check_int("samples", samples, 1)
-        self.chunk = _check_int("chunk", chunk, 1)
-        self.seed = _check_int("seed", seed, 0)
-        self.lik = likelihood if likelihood is not None else PolicyLikelihood(
-            policy, space, noise_obs, noise_act, model_noise, mode)
-        self.space = self.lik.space
-        self.in_dim = self.lik.in_dim
+        _policy_fit_setup(self, k=k, lr=lr, samples=samples, chunk=chunk, seed=seed,
+                          likelihood=likelihood, policy=policy, space=space, noise_obs=noise_obs,
+                          noise_act=noise_act, model_noise=model_noise, mode=mode)
         sp = self.space
         self.q_family = TruncNormFamily(sp.low, sp.high)
         self._lo, self._span = sp.low, sp.high - sp.low

@@ -118,6 +118,16 @@ cells already finished) and after every cell that finishes."""
 
 
 # ---------------------------------------------------------------------------- the spec
+# per list: (what one value is called, is it valid, what is valid)
+_RANGES = {
+    "densities": ("density {} veh/h per entry", lambda d: math.isfinite(d) and d >= 0,
+                  "need a finite number >= 0"),
+    "noises": ("noise {}", lambda s: math.isfinite(s) and s >= 0,
+               "need a finite number >= 0 [normalised units]"),
+    "seeds": ("seed {}", lambda s: 0 <= s <= 2**31 - 1, "need an integer in [0, 2147483647]"),
+}
+
+
 class SweepSpec(BaseModel):
     """What to sweep (validated; unknown keys rejected). YAML keys = these fields.
 
@@ -162,30 +172,13 @@ class SweepSpec(BaseModel):
             seen.add(x)
         return v
 
-    @field_validator("densities")
+    @field_validator("densities", "noises", "seeds")
     @classmethod
-    def _densities(cls, v: list[float]) -> list[float]:
-        for d in v:
-            if not math.isfinite(d) or d < 0:
-                raise ValueError(f"density {d} veh/h per entry is invalid; "
-                                 "need a finite number >= 0")
-        return v
-
-    @field_validator("noises")
-    @classmethod
-    def _noises(cls, v: list[float]) -> list[float]:
-        for s in v:
-            if not math.isfinite(s) or s < 0:
-                raise ValueError(f"noise {s} is invalid; "
-                                 "need a finite number >= 0 [normalised units]")
-        return v
-
-    @field_validator("seeds")
-    @classmethod
-    def _seeds(cls, v: list[int]) -> list[int]:
-        for s in v:
-            if not 0 <= s <= 2**31 - 1:
-                raise ValueError(f"seed {s} is invalid; need an integer in [0, 2147483647]")
+    def _in_range(cls, v: list[Any], info: Any) -> list[Any]:
+        what, ok, valid = _RANGES[info.field_name]
+        for x in v:
+            if not ok(x):
+                raise ValueError(f"{what.format(x)} is invalid; {valid}")
         return v
 
     @field_validator("warmup_s")
