@@ -63,6 +63,31 @@ def _policy_fit_setup(est: Estimator, *, k: Any, lr: Any, samples: Any, chunk: A
     est.in_dim = est.lik.in_dim
 
 
+def ascend_keep_best(th: torch.Tensor, objective: Any, k: int,
+                     lr: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """k Adam steps maximising ``objective(i, th)`` (one value per unit, shape ``th.shape[:-1]``).
+
+    Returns (best scored parameters, their objective, history (k, *units)); the final step's
+    parameters are never scored, so the best scored iterate is what counts."""
+    units = th.shape[:-1]
+    opt = torch.optim.Adam([th], lr=lr)
+    hist = torch.empty(k, *units, dtype=torch.float64)
+    best = torch.full(units, -math.inf, dtype=torch.float64)
+    best_th = th.detach().clone()
+    for i in range(k):
+        val = objective(i, th)
+        opt.zero_grad(set_to_none=True)
+        (-val.sum()).backward()
+        with torch.no_grad():
+            v = val.detach()
+            hist[i] = v
+            better = v > best
+            best = torch.where(better, v, best)
+            best_th = torch.where(better[..., None], th.detach(), best_th)
+        opt.step()
+    return best_th, best, hist
+
+
 def _check_pos(name: str, v: Any) -> float:
     try:
         f = float(v)
@@ -165,23 +190,12 @@ class IRC(Estimator):
         th = init.expand(r, b, 2 * n).clone().requires_grad_(True)
         z_all = (torch.randn(self.k + 1, self.samples, r, 1, n, generator=gen, dtype=torch.float64)
                  if self.lik.mode == "sampled" else None)
-        opt = torch.optim.Adam([th], lr=self.lr)
-        hist = torch.empty(self.k, r, b, dtype=torch.float64)
-        best = torch.full((r, b), -math.inf, dtype=torch.float64)
-        best_th = th.detach().clone()
-        for i in range(self.k):
-            mu, sigma = self.params(th[..., :n], th[..., n:])
-            ll = self.objective(g, mu, sigma, None if z_all is None else z_all[i])
-            opt.zero_grad(set_to_none=True)
-            (-ll.sum()).backward()
-            with torch.no_grad():
-                llv = ll.detach()
-                hist[i] = llv
-                better = llv > best
-                best = torch.where(better, llv, best)
-                best_th = torch.where(better[..., None], th.detach(), best_th)
-            opt.step()
-        # the final step's parameters were never scored; the best scored iterate is returned
+
+        def loglik(i: int, t: torch.Tensor) -> torch.Tensor:
+            return self.objective(g, *self.params(t[..., :n], t[..., n:]),
+                                  None if z_all is None else z_all[i])
+
+        best_th, best, hist = ascend_keep_best(th, loglik, self.k, self.lr)
         pick = torch.argmax(best, dim=0)  # best restart per window
         ar = torch.arange(b)
         th_b = best_th[pick, ar]

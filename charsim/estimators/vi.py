@@ -45,7 +45,7 @@ import torch
 from charsim.character import CharacterSpace, TruncNormFamily
 from charsim.errors import ConfigError
 from charsim.estimators.base import Estimator, register_estimator
-from charsim.estimators.irc import _policy_fit_setup
+from charsim.estimators.irc import _policy_fit_setup, ascend_keep_best
 from charsim.estimators.likelihood import DecisionGroups, PolicyLikelihood, segment_sum
 from charsim.estimators.reparam import truncnorm_rsample
 
@@ -147,21 +147,7 @@ class VI(Estimator):
         th = th0.expand(units, 2 * n).clone().requires_grad_(True)
         gen = torch.Generator().manual_seed(self.seed)
         z_all = torch.randn(self.k, self.samples, 1, n, generator=gen, dtype=torch.float64)
-        opt = torch.optim.Adam([th], lr=self.lr)
-        hist = torch.empty(self.k, units, dtype=torch.float64)
-        best = torch.full((units,), -math.inf, dtype=torch.float64)
-        best_th = th.detach().clone()
-        for i in range(self.k):
-            e = self.elbo(g, th, z_all[i])
-            opt.zero_grad(set_to_none=True)
-            (-e.sum()).backward()
-            with torch.no_grad():
-                ev = e.detach()
-                hist[i] = ev
-                better = ev > best
-                best = torch.where(better, ev, best)
-                best_th = torch.where(better[:, None], th.detach(), best_th)
-            opt.step()
+        best_th, _, hist = ascend_keep_best(th, lambda i, t: self.elbo(g, t, z_all[i]), self.k, self.lr)
         with torch.no_grad():
             m, s = self.q_params(best_th)
         m_np, s_np = m.numpy(), s.numpy()
