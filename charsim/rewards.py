@@ -41,6 +41,7 @@ class RewardInputs:
         lane_changed: 1 if the vehicle changed lane during the step, else 0.
         progress: distance driven during the step [m].
         failed: 1 on collision or teleport, else 0.
+        gap_leader: bumper-to-bumper gap to the leader [m] (NaN if none in range).
     """
 
     speed: FloatArray
@@ -53,6 +54,7 @@ class RewardInputs:
     lane_changed: FloatArray
     progress: FloatArray
     failed: FloatArray
+    gap_leader: FloatArray | None = None
 
 
 RewardFn = Callable[[RewardInputs, RewardConfig], FloatArray]
@@ -96,6 +98,25 @@ def safety_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
     """
     wf = cfg.follower_weight
     return (1.0 - wf) * _log_gap(x.time_gap_leader, cfg) + wf * _log_gap(x.time_gap_follower, cfg)
+
+
+@REWARDS.register("safety_headway")
+def safety_headway_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
+    """R2' = ln(r) / ln(r_max), r = gap / (s0 + v tau_ref) clipped to [0.1, r_max].
+
+    The IDM-style desired gap s* = s0 + v tau_ref (s0 = ``reward.standstill_gap``,
+    tau_ref = ``reward.time_gap_ref``, r_max = ``time_gap_max / time_gap_ref``): 0 at the
+    desired gap, 1 at r_max times it (or with nobody in range), down to about -1.7 when
+    tailgating. Unlike the pure time gap it does not saturate at low speed, where
+    gap / speed is large for every driver: a safety-minded driver also keeps a longer
+    standstill gap in a queue, so the weight shows in slow traffic too.
+    """
+    if x.gap_leader is None:
+        raise ValueError("safety_headway needs RewardInputs.gap_leader")
+    r_max = cfg.time_gap_max / cfg.time_gap_ref
+    desired = cfg.standstill_gap + np.maximum(x.speed, 0.0) * cfg.time_gap_ref
+    r = np.fmax(np.fmin(x.gap_leader / desired, r_max), 0.1)  # fmin: NaN (nobody) -> r_max
+    return np.log(r) / np.log(r_max)
 
 
 @REWARDS.register("comfort")

@@ -38,6 +38,23 @@ def test_safety_reward_is_log_time_gap_without_saturation_below_max() -> None:
     assert r[5] == r[6] == 1.0  # beyond tau_max and "nobody" are a free road
 
 
+def test_safety_headway_uses_idm_desired_gap_and_does_not_saturate_when_slow() -> None:
+    cfg = RewardConfig(time_gap_ref=2.0, time_gap_max=8.0, standstill_gap=4.0)  # r_max = 4
+    v = np.array([0.0, 0.0, 0.0, 10.0, 10.0, 10.0, 10.0])
+    gap = np.array([4.0, 16.0, 1.0, 24.0, 96.0, 500.0, np.nan])  # desired: 4 m, 24 m
+    r = REWARDS.get("safety_headway")(_inputs(7, speed=v, gap_leader=gap), cfg)
+    np.testing.assert_allclose(r, [0.0, 1.0, -1.0, 0.0, 1.0, 1.0, 1.0], atol=1e-12)
+    # standing in a queue: a longer gap is always worth more (the time gap is inf there)
+    g = np.linspace(0.5, 16.0, 20)
+    assert np.all(np.diff(REWARDS.get("safety_headway")(_inputs(20, speed=np.zeros(20), gap_leader=g), cfg)) > 0)
+    # at equal gap, more speed is less safe
+    rs = REWARDS.get("safety_headway")(_inputs(3, speed=[5.0, 10.0, 15.0], gap_leader=[30.0] * 3), cfg)
+    assert rs[0] > rs[1] > rs[2]
+    assert rs.min() >= np.log(0.1) / np.log(4.0)
+    with pytest.raises(ValueError, match="gap_leader"):
+        REWARDS.get("safety_headway")(_inputs(1), cfg)
+
+
 def test_comfort_reward_squared_jerk_and_lane_change() -> None:
     r = REWARDS.get("comfort")(_inputs(4, accel=[0.0, 0.5, 2.0, 0.0], lane_changed=[0, 0, 0, 1]), CFG)
     np.testing.assert_allclose(r, [0.0, -(5.0 / 10.0) ** 2, -1.0, -CFG.lane_change_cost])
@@ -75,5 +92,5 @@ def test_comfort_accel_penalises_acceleration_itself() -> None:
 
 
 def test_unknown_component_lists_valid_names() -> None:
-    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, speed, speed_linear"):
+    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, safety_headway, speed, speed_linear"):
         REWARDS.get("sped")

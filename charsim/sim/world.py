@@ -454,6 +454,7 @@ class World:
             dt=dt, time_gap_leader=now("time_gap_leader"),
             time_gap_follower=now("time_gap_follower"), lane_changed=np.abs(lane_change).astype(float),
             progress=np.maximum(now("route_pos") - prev.raw["route_pos"], 0.0), failed=failed,
+            gap_leader=now("gap_leader"),
         )
         comps = reward_components(inputs, self.cfg.reward)
         weights = np.array([a.weights for a in agents], dtype=float).reshape(n, self.space.n)
