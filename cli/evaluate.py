@@ -36,17 +36,14 @@ def policy(
     from charsim.io import write_json
     from charsim.policy.controller import PolicyController
     from charsim.policy.evaluate import evaluate_policy
-    from charsim.policy.train import default_training_scenario
+    from charsim.policy.train import training_scenario_of
 
-    cfg = resolve_config(config) if config else default_training_scenario()
+    cfg = resolve_config(config) if config else training_scenario_of(model)
     cfg = override(cfg, **{"demand.density": density if density is not None else 400.0,
                            "demand.controlled_share": controlled_share,
                            "sim.steps": steps, "control.controller": "policy",
                            "control.model": str(model) if model else None})
-    try:
-        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds {seeds!r} is not a comma list of integers") from None
+    seed_list = _seed_list(seeds)
     ctrl = PolicyController(model)
     progress = Progress(TextColumn("[bold]{task.fields[stage]}[/]"), BarColumn(),
                         TextColumn("{task.completed}/{task.total} simulations"), TimeElapsedColumn(),
@@ -55,6 +52,7 @@ def policy(
         task = progress.add_task("eval", total=3 * len(seed_list), stage="eval")
         rep = evaluate_policy(cfg, ctrl, seed_list, min_steps=min_steps,
                               progress=lambda st, k, n: progress.update(task, completed=k, stage=st))
+    rep["model"] = str(model) if model is not None else "(shipped)"
     t = Table(title=f"universal policy — density {rep['density']:g} veh/h per entry")
     t.add_column("measure")
     t.add_column("value", justify="right")
@@ -75,6 +73,61 @@ def policy(
         write_json(out, rep)
     else:
         console.print_json(json.dumps(rep))
+
+
+@app.command("checkpoints")
+@errors_to_exit
+def checkpoints(
+    run: Path = typer.Argument(..., help="Policy training run directory (with checkpoints/step_*.zip)."),
+    seeds: str = typer.Option("2001,2002,2003,2004", "--seeds", help="Validation seeds: not used in training, and not the held-out seeds of the model card."),
+    density: float = typer.Option(400.0, "--density", help="Arrivals per entry [veh/h per entry]."),
+    controlled_share: float = typer.Option(0.5, "--controlled-share", help="Share of inserted vehicles driven by the policy [0..1]."),
+    steps: int = typer.Option(3000, "--steps", help="Simulation steps per seed [steps]."),
+    workers: int = typer.Option(1, "--workers", "-w", help="Candidates evaluated in parallel (processes)."),
+) -> None:
+    """Measure every checkpoint of a policy run on validation seeds; keep the best.
+
+    Writes RUN/selection.json and RUN/policy_selected.zip (what `make models` ships).
+    """
+    from charsim.policy.select import candidates, select_checkpoint
+
+    if not run.is_dir():
+        raise ValueError(f"run directory '{run}' does not exist")
+    seed_list = _seed_list(seeds)
+    if density <= 0:
+        raise ValueError(f"--density {density}; need > 0 veh/h per entry")
+    if not 0.0 < controlled_share <= 1.0:
+        raise ValueError(f"--controlled-share {controlled_share}; need a share in (0, 1]")
+    n = len(candidates(run))
+    progress = Progress(TextColumn("[bold]checkpoints[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} candidates"),
+                        TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+    with progress:
+        task = progress.add_task("sel", total=n)
+        res = select_checkpoint(run, seed_list, density=density, controlled_share=controlled_share,
+                                steps=steps, workers=workers,
+                                progress=lambda k, tot: progress.update(task, completed=k))
+    t = Table(title=f"checkpoints of {run} on validation seeds {res['seeds']}")
+    for c in ("transitions", "rho c1 speed", "rho c2 gap", "rho c3 accel", "gain c vs c' [95% CI]", "success", "score"):
+        t.add_column(c, justify="right")
+    for r in res["candidates"]:
+        lo, hi = r["universality_ci95"]
+        mark = " *" if r["transitions"] == res["chosen"] else ""
+        t.add_row(f"{r['transitions']:,}{mark}", f"{r['rho_c1_speed']:.3f}", f"{r['rho_c2_time_gap']:.3f}",
+                  f"{r['rho_c3_accel_std']:.3f}", f"{r['universality_mean_gain']:.2f} [{lo:.2f}, {hi:.2f}]",
+                  f"{r['success_rate_controlled']:.3f}", f"{r['score']:+.3f}")
+    console.print(t)
+    console.print(f"chosen: {res['chosen']:,} transitions -> {run / 'policy_selected.zip'} "
+                  f"({res['wall_time_s'] / 60:.1f} min)")
+
+
+def _seed_list(seeds: str) -> list[int]:
+    try:
+        out = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds {seeds!r} is not a comma list of integers") from None
+    if not out:
+        raise ValueError(f"--seeds {seeds!r}; need at least one seed")
+    return out
 
 
 def _ok(flag: bool) -> str:

@@ -259,7 +259,11 @@ def test_model_card_is_built_from_recorded_files(tmp_path: Path, trained: Path) 
           "density": 400.0, "bar": {"rho_c1_speed>=0.5": True, "rho_c2_time_gap>=0.3": True,
                                     "rho_c3_accel_std<=-0.3": True, "universal_ci_above_0": True,
                                     "success>=0.95": True, "trajectories>=200": True, "pairs>=100": True},
-          "bar_met": True}
+          "bar_met": True, "model": str(run / "other.zip")}
+    (run / "eval.json").write_text(json.dumps(ev))
+    with pytest.raises(ModelError, match="not the shipped"):  # measured another file
+        build_card(run, "cmd")
+    ev["model"] = str(run / "policy.zip")
     (run / "eval.json").write_text(json.dumps(ev))
     card = build_card(run, "charsim train policy ...")
     summary = json.loads((run / "training.json").read_text())
@@ -272,3 +276,74 @@ def test_model_card_is_built_from_recorded_files(tmp_path: Path, trained: Path) 
     ship(run, dest, "cmd")
     assert (dest / "policy.zip").read_bytes() == (run / "policy.zip").read_bytes()
     assert json.loads((dest / "policy.card.json").read_text())["held_out"]["rho_c1_speed"] == 0.61
+
+
+def test_eval_uses_the_models_own_training_scenario(trained: Path, tmp_path: Path) -> None:
+    """A run's policy (or one of its checkpoints) is scored with the reward it was trained for."""
+    import shutil
+
+    from charsim.policy.train import training_scenario_of
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    data = yaml.safe_load((run / "train.yaml").read_text())
+    data["scenario"]["reward"]["components"] = ["speed_linear", "safety_headway", "comfort_accel"]
+    (run / "train.yaml").write_text(yaml.safe_dump(data))
+    ck = sorted((run / "checkpoints").glob("step_*.zip"))[0]
+    for model in (run / "policy.zip", ck):
+        assert training_scenario_of(model).reward.components[1] == "safety_headway"
+    assert training_scenario_of(None) == default_training_scenario()
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(run / "policy.zip", lone / "policy.zip")
+    assert training_scenario_of(lone / "policy.zip") == default_training_scenario()
+
+
+def test_checkpoint_selection_measures_every_snapshot_and_ships_the_best(trained: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from charsim.policy.card import build_card, shipped_file
+    from charsim.policy.select import candidates, score, select_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    cands = candidates(run)
+    assert [n for n, _ in cands] == [200, 400] and cands[-1][1] == run / "policy.zip"
+    res = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, workers=2)
+    rows = {r["transitions"]: r for r in res["candidates"]}
+    assert set(rows) == {200, 400}
+    for r in rows.values():
+        assert r["score"] == pytest.approx(score(r))
+        assert -1.0 <= r["rho_c1_speed"] <= 1.0 and r["trajectories"] > 0
+    pool = [r for r in rows.values() if r["eligible"]] or list(rows.values())
+    assert res["chosen"] == max(pool, key=lambda r: (r["score"], r["transitions"]))["transitions"]
+    chosen = rows[res["chosen"]]["path"]
+    assert (run / "policy_selected.zip").read_bytes() == Path(chosen).read_bytes()
+    assert json.loads((run / "selection.json").read_text())["chosen"] == res["chosen"]
+    # workers=1 measures the same numbers (each simulation is seeded)
+    res1 = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, workers=1)
+    assert [r["rho_c1_speed"] for r in res1["candidates"]] == [r["rho_c1_speed"] for r in res["candidates"]]
+    # the card ships the selected file and says so
+    assert shipped_file(run) == run / "policy_selected.zip"
+    runner = CliRunner()
+    out = runner.invoke(app, ["eval", "policy", "--model", str(run / "policy_selected.zip"), "--seeds", "5",
+                              "--steps", "600", "--min-steps", "20", "--out", str(run / "eval.json")])
+    assert out.exit_code == 0, out.output
+    card = build_card(run, "cmd")
+    assert card["selection"]["chosen"] == res["chosen"]
+    assert card["total_time_min"] >= card["wall_time_min"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ModelError, match="no policy checkpoints"):
+        candidates(empty)
+
+
+def test_cli_checkpoints_bad_input(tmp_path: Path) -> None:
+    runner = CliRunner()
+    res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path / "nope")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path), "--seeds", "a,b"])
+    assert res.exit_code == 2 and "comma list of integers" in res.output
+    res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path)])
+    assert res.exit_code == 2 and "no policy checkpoints" in res.output
+    assert not (tmp_path / "selection.json").exists()

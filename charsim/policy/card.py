@@ -1,9 +1,12 @@
 """Ship a trained policy with its model card: ``python -m charsim.policy.card RUN DEST``.
 
-Copies ``RUN/policy.zip`` to ``DEST/policy.zip`` and writes ``DEST/policy.card.json`` and
-``DEST/policy.card.md`` from what the run recorded (``train.yaml``, ``training.json``) and
-what ``charsim eval policy --out RUN/eval.json`` measured on held-out seeds. Nothing is
-typed in by hand: every number comes from those files.
+Copies the run's policy to ``DEST/policy.zip`` — ``RUN/policy_selected.zip`` when
+``charsim eval checkpoints RUN`` chose a checkpoint (``RUN/selection.json``), else
+``RUN/policy.zip`` — and writes ``DEST/policy.card.json`` and ``DEST/policy.card.md`` from
+what the run recorded (``train.yaml``, ``training.json``, ``selection.json``) and what
+``charsim eval policy --model <that file> --out RUN/eval.json`` measured on held-out seeds
+(the card refuses an eval.json of another file). Nothing is typed in by hand: every number
+comes from those files.
 """
 
 from __future__ import annotations
@@ -33,15 +36,27 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
+def shipped_file(run: Path) -> Path:
+    """The policy a run ships: the selected checkpoint if there was a selection."""
+    return run / ("policy_selected.zip" if (run / "selection.json").is_file() else "policy.zip")
+
+
 def build_card(run: Path, command: str) -> dict[str, Any]:
     """The model card of training run ``run`` (needs train.yaml, training.json, eval.json)."""
-    files = {name: run / name for name in ("train.yaml", "training.json", "eval.json", "policy.zip")}
+    policy = shipped_file(run)
+    files = {name: run / name for name in ("train.yaml", "training.json", "eval.json")}
+    files[policy.name] = policy
     for name, p in files.items():
         if not p.is_file():
             raise ModelError(f"cannot write a model card: '{p}' is missing ({name})")
     train = yaml.safe_load(files["train.yaml"].read_text())
     summary = json.loads(files["training.json"].read_text())
     ev = json.loads(files["eval.json"].read_text())
+    evaluated = ev.get("model")
+    if evaluated is None or Path(evaluated).resolve() != policy.resolve():
+        raise ModelError(f"cannot write a model card: '{files['eval.json']}' measured {evaluated!r}, "
+                         f"not the shipped '{policy}'; run charsim eval policy --model {policy}")
+    sel = json.loads((run / "selection.json").read_text()) if (run / "selection.json").is_file() else None
     import hashlib
     import os
     from importlib import resources
@@ -57,6 +72,9 @@ def build_card(run: Path, command: str) -> dict[str, Any]:
         "seed": train["seed"],
         "transitions": summary["steps"],
         "wall_time_min": round(summary["wall_time_s"] / 60.0, 1),
+        "selection": None if sel is None else {
+            k: sel[k] for k in ("seeds", "rule", "chosen", "candidates", "wall_time_s", "workers")},
+        "total_time_min": round((summary["wall_time_s"] + (sel["wall_time_s"] if sel else 0.0)) / 60.0, 1),
         "cpu": _cpu(),
         "cpu_count": os.cpu_count(),
         "torch_threads": summary.get("torch_threads"),
@@ -83,7 +101,7 @@ def card_markdown(card: dict[str, Any]) -> str:
 - Training: {card['training']['slots']} vehicles at a time, densities {card['training']['densities']}
   veh/h per entry, SAC {card['training']['sac']}
 
-## Held-out evaluation
+{_selection_md(card)}## Held-out evaluation
 
 Seeds {ev['seeds']} (never used in training), {ev['density']:g} veh/h per entry,
 {ev['trajectories']} trajectories of >= {ev['min_steps']} steps.
@@ -101,12 +119,34 @@ Bar met: {'yes' if ev['bar_met'] else 'no'}. Reproduce with `make models`.
 """
 
 
+def _selection_md(card: dict[str, Any]) -> str:
+    sel = card.get("selection")
+    if not sel:
+        return ""
+    rows = "\n".join(
+        f"| {r['transitions']:,}{' (chosen)' if r['transitions'] == sel['chosen'] else ''} | "
+        f"{r['rho_c1_speed']:.3f} | {r['rho_c2_time_gap']:.3f} | {r['rho_c3_accel_std']:.3f} | "
+        f"{r['universality_mean_gain']:.2f} [{r['universality_ci95'][0]:.2f}, {r['universality_ci95'][1]:.2f}] | "
+        f"{r['success_rate_controlled']:.3f} | {r['score']:+.3f} |" for r in sel["candidates"])
+    return f"""## Checkpoint selection
+
+`charsim eval checkpoints` measured every checkpoint on validation seeds {sel['seeds']} (neither
+training nor held-out seeds) in {sel['wall_time_s'] / 60:.1f} min ({sel['workers']} workers); rule: {sel['rule']}.
+Training + selection: {card['total_time_min']} min.
+
+| transitions | rho c1 speed | rho c2 time gap | rho c3 accel std | gain c vs c' [95% CI] | success | score |
+|---|---|---|---|---|---|---|
+{rows}
+
+"""
+
+
 def ship(run: str | Path, dest: str | Path, command: str) -> Path:
     """Copy the policy into ``dest`` with its card (atomically)."""
     run, dest = Path(run), Path(dest)
     card = build_card(run, command)
     with atomic_path(dest / "policy.zip", suffix=".zip") as tmp:
-        shutil.copyfile(run / "policy.zip", tmp)
+        shutil.copyfile(shipped_file(run), tmp)
     write_json(dest / "policy.card.json", card)
     write_text(dest / "policy.card.md", card_markdown(card))
     return dest / "policy.zip"

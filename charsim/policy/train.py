@@ -93,6 +93,27 @@ def default_training_scenario() -> ScenarioConfig:
     return build_config(data["scenario"], source=str(path))
 
 
+def training_scenario_of(model: str | Path | None) -> ScenarioConfig:
+    """The scenario a policy was trained in: ``train.yaml`` of its run directory.
+
+    Looks next to ``model`` (``RUN/policy.zip``) and one level up (a checkpoint
+    ``RUN/checkpoints/step_*.zip``); the shipped policy (``None``) and a policy.zip
+    without its run directory get :func:`default_training_scenario`. The reward the
+    policy was trained for is what its returns must be scored with.
+    """
+    from charsim.config import build_config
+
+    if model is not None:
+        here = Path(model).resolve().parent
+        for d in (here, here.parent):
+            f = d / "train.yaml"
+            if f.is_file():
+                data = yaml.safe_load(f.read_text(encoding="utf-8"))
+                if isinstance(data, dict) and isinstance(data.get("scenario"), dict):
+                    return build_config(data["scenario"], source=str(f))
+    return default_training_scenario()
+
+
 def load_train_config(path: str | Path | None, **overrides: Any) -> TrainConfig:
     """Training config from YAML (or defaults) with ``None``-skipping overrides."""
     data: dict[str, Any] = {}
