@@ -40,13 +40,10 @@ POLICY_RUN := runs/models/policy
 POLICY_CMD := charsim train policy --config charsim/models/policy.train.yaml --out $(POLICY_RUN)
 models: models-policy models-iin
 
-# Train, pick the best checkpoint on validation seeds 2001-2004, measure it on the
-# held-out seeds 1001-1008 and ship it with its card (about 35 min on 2 cores).
 models-policy: $(STAMP)
 	rm -rf $(POLICY_RUN)
 	$(VENV)/bin/$(POLICY_CMD)
-	$(VENV)/bin/charsim eval checkpoints $(POLICY_RUN) --seeds 2001,2002,2003,2004 --workers 2
-	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy_selected.zip --out $(POLICY_RUN)/eval.json
+	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy.zip --out $(POLICY_RUN)/eval.json
 	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
 # Then the IINs on datasets of the shipped policy: training (120 episodes, seed 1) and

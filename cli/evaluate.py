@@ -318,6 +318,7 @@ def paper(
     workers: int | None = typer.Option(None, "--workers", help="Processes generating datasets [default: 1]."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads for training and inference (timings are per this), >= 1."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out (only once the new report is complete)."),
+    table1_only: bool = typer.Option(False, "--table1-only", help="Table 1 and Figure 4 only: skip Figures 2, 3, 5 (their IIN trainings)."),
 ) -> None:
     """Reproduce the paper: Table 1 (LSTM/FF IIN vs IRC vs VI) and Figures 2-5 into --out.
 
@@ -335,7 +336,7 @@ def paper(
     if threads < 1:
         raise ValueError(f"--threads {threads}; need an integer >= 1")
     overrides = {"seed": seed, "n": n, "noise": noise, "train_minutes": train_minutes, "irc_k": irc_k,
-                 "workers": workers}
+                 "workers": workers, "figures": False if table1_only else None}
     checks = {"--n": (n, "an integer >= 2", lambda v: v >= 2),
               "--noise": (noise, "a finite number >= 0", lambda v: math.isfinite(v) and v >= 0),
               "--train-minutes": (train_minutes, "a finite number > 0", lambda v: math.isfinite(v) and v > 0),
@@ -350,7 +351,8 @@ def paper(
     argv = ["charsim eval paper"] + [f"{o} {v}" for o, v in (
         ("--train", train), ("--held-out", held_out), ("--lstm", lstm), ("--ff", ff), ("--policy", policy_model),
         ("--n", n), ("--noise", noise), ("--train-minutes", train_minutes), ("--iin-config", iin_config),
-        ("--irc-k", irc_k), ("--workers", workers)) if v is not None] + (["--quick"] if quick else []) + [
+        ("--irc-k", irc_k), ("--workers", workers)) if v is not None] + (["--quick"] if quick else []) + (
+        ["--table1-only"] if table1_only else []) + [
         f"--seed {seed}", f"--threads {threads}", f"--out {out}"]
     progress = Progress(TextColumn("[bold]eval paper[/]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                         TextColumn("{task.fields[stage]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console)

@@ -167,7 +167,19 @@ def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], tmp_path: Pat
     out.mkdir()
     (out / "stale.txt").write_text("from an earlier run")
     res = runner.invoke(app, ["eval", "paper", "--quick", "--train", str(data["train"]), "--held-out",
-                              str(data["held"]), "--n", "10", "--out", str(out), "--overwrite"])
+                              str(data["held"]), "--n", "10", "--out", str(out), "--overwrite", "--table1-only",
+                              "--noise", "0.1"])
     assert res.exit_code == 0, res.output
     assert not (out / "stale.txt").exists() and (out / "REPORT.md").is_file()
-    assert (pd.read_csv(out / "table1.csv").n == 10).all()
+    t1 = pd.read_csv(out / "table1.csv")
+    assert (t1.n == 10).all()
+    # --table1-only: every method of Table 1 (no l_train = l rows: those come from Figure 3), no figures 2, 3, 5
+    assert set(t1.method) == {"Proposed (LSTM)", "IRC", "Proposed (Feedforward)", "VI", "VI (trajectory)"}
+    assert (out / "fig4_true_vs_inferred.png").is_file()
+    assert not any((out / f"{f}.png").exists() for f in ("fig2_robustness", "fig3_length", "fig5_families"))
+    assert pd.read_csv(out / "fig2_robustness.csv").empty and pd.read_csv(out / "fig5_families.csv").empty
+    assert {p.name for p in (out / "models").iterdir()} == {"lstm", "ff"}  # only the two Table 1 IINs
+    md = (out / "REPORT.md").read_text()
+    assert "--table1-only" in md and "sigma_test = 0.1" in md and "## Figure 2" not in md
+    est = pd.read_parquet(out / "estimates.parquet")
+    assert set(est.experiment) == {"table1"} and (est.noise == 0.1).all()

@@ -102,6 +102,9 @@ class PaperConfig(BaseModel):
     """Table 1 window lengths l for the LSTM IIN and IRC [steps]."""
     noise: float = Field(0.0, ge=0.0)
     """Test noise sigma_test of Table 1 and Figures 3–5 [normalised units]."""
+    figures: bool = True
+    """Figures 2, 3 and 5 (they train ten IINs and generate family data); ``False``: Table 1
+    and Figure 4 only (minutes), e.g. to compare the methods at another noise level."""
     sigma_train: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
     """Figure 2: training noise levels [normalised units]."""
     sigma_test: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
@@ -365,8 +368,9 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
     if held_out is not None:  # readable, with pairs, characters and long enough trajectories
         h0 = _Held(Path(held_out))
         h0.need(max(cfg.lengths), "Table 1")
-        h0.need(max(cfg.l_test), "Figure 3")
-        h0.need(cfg.robust_length, "Figure 2")
+        if cfg.figures:
+            h0.need(max(cfg.l_test), "Figure 3")
+            h0.need(cfg.robust_length, "Figure 2")
         for arch, net in nets.items():
             if net is not None:
                 check_compatible(net, h0.ts.obs_dim, h0.ts.act_dim, source=f"held-out dataset '{held_out}'")
@@ -424,8 +428,9 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
         for net in (lstm_net, ff_net):
             check_compatible(net, held.ts.obs_dim, held.ts.act_dim, source=f"held-out dataset '{held_out}'")
         held.need(max(cfg.lengths), "Table 1")
-        held.need(max(cfg.l_test), "Figure 3")
-        held.need(cfg.robust_length, "Figure 2")
+        if cfg.figures:
+            held.need(max(cfg.l_test), "Figure 3")
+            held.need(cfg.robust_length, "Figure 2")
         if policy is None:
             policy = ((held.meta.get("config") or {}).get("control") or {}).get("model")
         space = held.space
@@ -473,7 +478,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
         # -- Figure 2: robustness, accuracy over sigma_test per sigma_train (l = robust_length)
         f2_rows = []
         rl = cfg.robust_length
-        for st in cfg.sigma_train:
+        for st in cfg.sigma_train if cfg.figures else ():
             net = get_iin(f"lstm_l{rl}_s{st:g}", train, arch="lstm", length=rl, noise=st)
             est = IINEstimator(net)
             for se in cfg.sigma_test:
@@ -484,11 +489,11 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                               sigma_train=st)
                 est_frames.append(df)
                 f2_rows.append({"sigma_train": st, "sigma_test": se, "l": rl, **_stats(df["accuracy"].to_numpy())})
-        fig2 = pd.DataFrame(f2_rows)
+        fig2 = pd.DataFrame(f2_rows, columns=None if f2_rows else ["sigma_train", "sigma_test", "l"])
 
         # -- Figure 3: accuracy over l_test per l_train (sigma = 0)
         f3_rows = []
-        for lt in cfg.l_train:
+        for lt in cfg.l_train if cfg.figures else ():
             net = get_iin(f"lstm_l{lt}_s0", train, arch="lstm", length=lt, noise=0.0)
             est = IINEstimator(net)
             for le in cfg.l_test:
@@ -498,7 +503,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                 df = _records("fig3", est.label, held, traj, res.mu, res.sigma, space, l=le, noise=0.0, l_train=lt)
                 est_frames.append(df)
                 f3_rows.append({"l_train": lt, "l_test": le, **_stats(df["accuracy"].to_numpy())})
-        fig3 = pd.DataFrame(f3_rows)
+        fig3 = pd.DataFrame(f3_rows, columns=None if f3_rows else ["l_train", "l_test"])
         # Table 1's own setting, l_train = l_test, where Figure 3 trained such an IIN (extra rows:
         # the main LSTM above is one network for every l, as deployed online)
         for r in f3_rows:
@@ -518,7 +523,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
 
         # -- Figure 5: the LSTM IIN on other character families
         f5_acc, f5_est = [], []
-        for fam in cfg.families:
+        for fam in cfg.families if cfg.figures else ():
             lo, hi = FAMILY_BOX[fam]
             scn = _family_scenario(base_scn, fam, lo, hi)
             tick(f"Figure 5: generate {fam} data")
@@ -539,7 +544,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                 est_frames.append(df)
                 f5_est.append(df)
                 f5_acc.append({"family": fam, "l": le, **_stats(df["accuracy"].to_numpy())})
-        fig5 = pd.DataFrame(f5_acc)
+        fig5 = pd.DataFrame(f5_acc, columns=None if f5_acc else ["family", "l"])
         fig5_bins = (binned(pd.concat(f5_est, ignore_index=True), space.n, cfg.bins,
                             min(FAMILY_BOX[f][0] for f in cfg.families),
                             max(FAMILY_BOX[f][1] for f in cfg.families), ["family", "l"])
@@ -557,10 +562,11 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
             write_parquet(tmp / f"{name}.parquet", df)
             write_text(tmp / f"{name}.csv", df.to_csv(index=False))
         write_parquet(tmp / "estimates.parquet", estimates)
-        pp.fig2(fig2, tmp / "fig2_robustness.png")
-        pp.fig3(fig3, tmp / "fig3_length.png")
+        if cfg.figures:
+            pp.fig2(fig2, tmp / "fig2_robustness.png")
+            pp.fig3(fig3, tmp / "fig3_length.png")
+            pp.fig5(fig5_bins, tmp / "fig5_families.png", space.n)
         pp.fig4(fig4, tmp / "fig4_true_vs_inferred.png", space.n)
-        pp.fig5(fig5_bins, tmp / "fig5_families.png", space.n)
         goals = _goals(table1)
         env = {"python": sys.version.split()[0], "torch": torch.__version__, "torch_threads": torch_threads,
                "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
@@ -596,6 +602,8 @@ def _plan(cfg: PaperConfig, gen_train: bool, gen_held: bool, nets: dict[str, IIN
     jobs += ["train"] * sum(1 for v in nets.values() if v is None)
     jobs += ["t1"] * (2 + 4 * len(cfg.lengths))
     keys = {f"l{cfg.robust_length}_s{s:g}" for s in cfg.sigma_train} | {f"l{lt}_s0" for lt in cfg.l_train}
+    if not cfg.figures:
+        return jobs + ["write"]
     jobs += ["train"] * len(keys)
     jobs += ["f2"] * len(cfg.sigma_train) * len(cfg.sigma_test) + ["f3"] * len(cfg.l_train) * len(cfg.l_test)
     jobs += ["f5"] * len(cfg.families) * (2 + len(cfg.family_lengths))
@@ -699,24 +707,28 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
         f"l={ln}: {irc.at[ln, 'seconds_per_inference'] / lstm.at[ln, 'seconds_per_inference']:.0f}x / "
         f"{irc.at[ln, 'latency_s'] / lstm.at[ln, 'latency_s']:.0f}x" for ln in lstm.index) + "; the paper: "
         f"{PAPER_RUNTIME_S['IRC'] / PAPER_RUNTIME_S['Proposed (LSTM)']:.0f}x.", ""]
-    lines += ["## Figure 2: robustness to observation noise", "",
+    if not cfg.figures:
+        lines += ["Figures 2, 3 and 5 were not run (`--table1-only`).", ""]
+    fig23 = ["## Figure 2: robustness to observation noise", "",
               f"Accuracy over sigma_test for IINs trained at several sigma_train (l_train = l_test = "
               f"{cfg.robust_length}); bands: ± 3 std.", "", "![Figure 2](fig2_robustness.png)", "",
               _pivot_md(f2, "sigma_train", "sigma_test"), "",
               "## Figure 3: trajectory length", "",
               "Accuracy over l_test for IINs trained at several l_train (sigma = 0); bands: ± 3 std.", "",
-              "![Figure 3](fig3_length.png)", "", _pivot_md(f3, "l_train", "l_test"), "",
-              "## Figure 4: true vs inferred character", "",
+              "![Figure 3](fig3_length.png)", "", _pivot_md(f3, "l_train", "l_test"), ""]
+    lines += fig23 if cfg.figures else []
+    lines += ["## Figure 4: true vs inferred character", "",
               f"Mean inferred ĉ_mu per bin of the true c_mu (± 3 std bands): LSTM IIN at l = {max(cfg.lengths)}, "
               "feed-forward IIN and VI at l = 1 (the Table 1 inferences); dotted: the diagonal.", "",
-              "![Figure 4](fig4_true_vs_inferred.png)", "",
-              "## Figure 5: other character families", "",
+              "![Figure 4](fig4_true_vs_inferred.png)", ""]
+    fig5_md = ["## Figure 5: other character families", "",
               "The LSTM IIN trained and tested on each family (boxes: " + ", ".join(
                   f"{f} [{FAMILY_BOX[f][0]:g}, {FAMILY_BOX[f][1]:g}]" for f in cfg.families) + f"; l_train = "
               f"{cfg.family_l_train}); circles/solid: l_test = {min(cfg.family_lengths)}, squares/dotted: "
               f"l_test = {max(cfg.family_lengths)}.", "", "![Figure 5](fig5_families.png)", "",
-              _pivot_md(f5, "family", "l") if len(f5) else "", "",
-              "## How these numbers were made", "",
+              _pivot_md(f5, "family", "l") if len(f5) else "", ""]
+    lines += fig5_md if cfg.figures else []
+    lines += ["## How these numbers were made", "",
               "- Windows: trajectories drawn uniformly from the held-out set, a random start where the whole window "
               "fits; every method sees the same windows and noise draw. l = 1: single decision steps.",
               "- IRC: maximum likelihood of the observed actions under the universal policy over (c_mu, c_sigma), "
