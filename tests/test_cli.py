@@ -22,6 +22,7 @@ from typer.testing import CliRunner, Result
 
 import charsim
 from charsim.cli.app import app
+from charsim import spaces
 from charsim.config import ScenarioConfig, example_scenarios, load_config, override
 from charsim.controllers import CONTROLLERS
 from charsim.errors import CharsimError
@@ -33,13 +34,13 @@ STEP_COLUMNS = (
     + [f"c_mu_{j}" for j in (1, 2, 3)]
     + [f"c_sigma_{j}" for j in (1, 2, 3)]
     + [f"c_{j}" for j in (1, 2, 3)]
-    + [f"obs_{j}" for j in range(20)]
+    + [f"obs_{j}" for j in range(spaces.OBS_DIM)]
     + ["act_0", "act_1", "speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ring",
        "lane_change", "collision", "teleport"]
     + [f"r_{c}" for c in load_config(example_scenarios()["default"]).reward.components]
     + ["reward"]
 )
-OBS_COLUMNS = [f"obs_{j}" for j in range(20)]
+OBS_COLUMNS = [f"obs_{j}" for j in range(spaces.OBS_DIM)]
 SUMMARY_KEYS = {
     "inserted", "inserted_controlled", "arrived", "arrived_controlled", "collisions",
     "collisions_controlled", "teleports", "teleports_controlled", "mean_speed_controlled_mps",
