@@ -13,6 +13,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
+import yaml
 from typer.testing import CliRunner
 
 from charsim import datasets
@@ -162,13 +163,15 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(data: dict[str, Path], 
         assert not any(p.name.startswith(".rep") for p in tmp_path.iterdir()), args
 
 
-def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], tmp_path: Path) -> None:
+def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], report: tuple[Path, str],
+                                           tmp_path: Path) -> None:
     out = tmp_path / "old"
     out.mkdir()
     (out / "stale.txt").write_text("from an earlier run")
-    res = runner.invoke(app, ["eval", "paper", "--quick", "--train", str(data["train"]), "--held-out",
-                              str(data["held"]), "--n", "10", "--out", str(out), "--overwrite", "--table1-only",
-                              "--noise", "0.1"])
+    models = report[0] / "models"  # given IINs and --table1-only: no training data is needed or generated
+    res = runner.invoke(app, ["eval", "paper", "--quick", "--held-out", str(data["held"]), "--lstm",
+                              str(models / "lstm"), "--ff", str(models / "ff"), "--n", "10", "--out", str(out),
+                              "--overwrite", "--table1-only", "--noise", "0.1"])
     assert res.exit_code == 0, res.output
     assert not (out / "stale.txt").exists() and (out / "REPORT.md").is_file()
     t1 = pd.read_csv(out / "table1.csv")
@@ -178,7 +181,8 @@ def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], tmp_path: Pat
     assert (out / "fig4_true_vs_inferred.png").is_file()
     assert not any((out / f"{f}.png").exists() for f in ("fig2_robustness", "fig3_length", "fig5_families"))
     assert pd.read_csv(out / "fig2_robustness.csv").empty and pd.read_csv(out / "fig5_families.csv").empty
-    assert {p.name for p in (out / "models").iterdir()} == {"lstm", "ff"}  # only the two Table 1 IINs
+    assert not any((out / "models").iterdir())  # nothing trained
+    assert yaml.safe_load((out / "config.yaml").read_text())["train"] == "(not needed)"
     md = (out / "REPORT.md").read_text()
     assert "--table1-only" in md and "sigma_test = 0.1" in md and "## Figure 2" not in md
     est = pd.read_parquet(out / "estimates.parquet")

@@ -377,7 +377,9 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
     if train is not None:
         read_pairs(train)
 
-    plan = _plan(cfg, train is None, held_out is None, nets)
+    # training data is needed by the figures and by a Table 1 IIN that is not given
+    need_train = cfg.figures or any(net is None for net in nets.values())
+    plan = _plan(cfg, train is None and need_train, held_out is None, nets)
     job = {"done": 0}
 
     def tick(stage: str) -> None:
@@ -391,7 +393,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
         work.mkdir()
         data_info: dict[str, Any] = {}
         base_scn = _base_scenario(train or held_out)
-        if train is None:
+        if train is None and need_train:
             tick("generate training data")
             train = _generate(base_scn, cfg, cfg.episodes, cfg.seed, work / "train.parquet")
             data_info["train_generated"] = {"episodes": cfg.episodes, "seed": cfg.seed}
@@ -399,7 +401,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
             tick("generate held-out data")
             held_out = _generate(base_scn, cfg, cfg.held_out_episodes, cfg.seed + 1, work / "held_out.parquet")
             data_info["held_out_generated"] = {"episodes": cfg.held_out_episodes, "seed": cfg.seed + 1}
-        train, held_out = Path(train), Path(held_out)
+        train, held_out = (Path(train) if train is not None else None), Path(held_out)
         trained: dict[str, dict[str, Any]] = {}
 
         def get_iin(key: str, data: Path, **upd: Any) -> IINNet:
@@ -571,7 +573,8 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
         env = {"python": sys.version.split()[0], "torch": torch.__version__, "torch_threads": torch_threads,
                "machine": platform.machine(), "processor": platform.processor() or platform.machine()}
         resolved = {"command": command, "paper": cfg.model_dump(mode="json"),
-                    "train": str(train) if "train_generated" not in data_info else "(generated)",
+                    "train": ("(generated)" if "train_generated" in data_info else
+                              str(train) if train is not None else "(not needed)"),
                     "held_out": str(held_out) if "held_out_generated" not in data_info else "(generated)",
                     "lstm": str(lstm) if lstm else ("(shipped)" if "lstm" not in trained else "(trained: models/lstm)"),
                     "ff": str(ff) if ff else ("(shipped)" if "ff" not in trained else "(trained: models/ff)"),
