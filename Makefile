@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test install clean nets bench models models-policy models-iin
+.PHONY: demo test install clean nets bench models models-policy models-iin paper-noise
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -61,6 +61,13 @@ models-iin: $(STAMP)
 	    "charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_$$a.train.yaml --out runs/models/iin_$$a" \
 	  || exit 1; \
 	done
+
+# Table 1 with a noisy meta-agent (sigma_test = 0.1) and IINs trained at that noise, on
+# the datasets of models-iin (about 8 min): reports/paper_noise0.1/REPORT.md
+paper-noise: $(STAMP)
+	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_lstm.train.yaml --noise 0.1 --epochs 20 --out runs/models/iin_lstm_noise0.1 --overwrite
+	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_ff.train.yaml --noise 0.1 --out runs/models/iin_ff_noise0.1 --overwrite
+	$(VENV)/bin/charsim eval paper --table1-only --noise 0.1 --held-out $(IIN_DATA)/held.parquet --lstm runs/models/iin_lstm_noise0.1 --ff runs/models/iin_ff_noise0.1 --out reports/paper_noise0.1 --overwrite
 
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_world.py
