@@ -16,6 +16,7 @@ best score among all.
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 from collections.abc import Callable
@@ -40,8 +41,6 @@ def candidates(run: str | Path) -> list[tuple[int, Path]]:
             out[int(m.group(1))] = p
     final = run / "policy.zip"
     if final.is_file():
-        import json
-
         summary = run / "training.json"
         steps = json.loads(summary.read_text())["steps"] if summary.is_file() else max(out, default=0) + 1
         out[int(steps)] = final  # the final policy replaces a snapshot at the same step
