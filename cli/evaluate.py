@@ -61,6 +61,8 @@ def policy(
     t.add_row("trajectories (>= min steps)", str(rep["trajectories"]), _ok(b["trajectories>=200"]) + " >= 200")
     t.add_row("rho(c1, mean speed)", f"{rep['rho_c1_speed']:.3f}", _ok(b["rho_c1_speed>=0.5"]) + " >= 0.5")
     t.add_row("rho(c2, mean time gap)", f"{rep['rho_c2_time_gap']:.3f}", _ok(b["rho_c2_time_gap>=0.3"]) + " >= 0.3")
+    if "rho_c2_time_gap_all" in rep:
+        t.add_row("  same, stopped steps too", f"{rep['rho_c2_time_gap_all']:.3f}", "(reported only)")
     t.add_row("rho(c3, accel std)", f"{rep['rho_c3_accel_std']:.3f}", _ok(b["rho_c3_accel_std<=-0.3"]) + " <= -0.3")
     lo, hi = rep["universality_ci95"]
     t.add_row("return gain c vs c' (pairs)", f"{rep['universality_mean_gain']:.3f} [{lo:.3f}, {hi:.3f}] ({rep['universality_pairs']})",
@@ -84,6 +86,8 @@ def checkpoints(
     controlled_share: float = typer.Option(0.5, "--controlled-share", help="Share of inserted vehicles driven by the policy [0..1]."),
     steps: int = typer.Option(3000, "--steps", help="Simulation steps per seed [steps]."),
     workers: int = typer.Option(1, "--workers", "-w", help="Candidates evaluated in parallel (processes)."),
+    min_transitions: int = typer.Option(0, "--min-transitions", help="Skip snapshots with fewer transitions [-]."),
+    finalists: int | None = typer.Option(None, "--finalists", help="Run the universality test (2 sims per seed) only for this many best by behaviour [default: all]."),
 ) -> None:
     """Measure every checkpoint of a policy run on validation seeds; keep the best.
 
@@ -98,22 +102,31 @@ def checkpoints(
         raise ValueError(f"--density {density}; need > 0 veh/h per entry")
     if not 0.0 < controlled_share <= 1.0:
         raise ValueError(f"--controlled-share {controlled_share}; need a share in (0, 1]")
-    n = len(candidates(run))
-    progress = Progress(TextColumn("[bold]checkpoints[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} candidates"),
+    if min_transitions < 0:
+        raise ValueError(f"--min-transitions {min_transitions}; need >= 0")
+    if finalists is not None and finalists < 1:
+        raise ValueError(f"--finalists {finalists}; need >= 1")
+    n_c = len([c for c in candidates(run) if c[0] >= min_transitions]) or 1
+    n = n_c + (n_c if finalists is None else min(finalists, n_c))
+    progress = Progress(TextColumn("[bold]checkpoints[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} measurements"),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console)
     with progress:
         task = progress.add_task("sel", total=n)
         res = select_checkpoint(run, seed_list, density=density, controlled_share=controlled_share,
-                                steps=steps, workers=workers,
+                                steps=steps, workers=workers, min_transitions=min_transitions,
+                                finalists=finalists,
                                 progress=lambda k, tot: progress.update(task, completed=k))
     t = Table(title=f"checkpoints of {run} on validation seeds {res['seeds']}")
     for c in ("transitions", "rho c1 speed", "rho c2 gap", "rho c3 accel", "gain c vs c' [95% CI]", "success", "score"):
         t.add_column(c, justify="right")
     for r in res["candidates"]:
-        lo, hi = r["universality_ci95"]
         mark = " *" if r["transitions"] == res["chosen"] else ""
+        gain = "—"
+        if r["universality_ci95"] is not None:
+            lo, hi = r["universality_ci95"]
+            gain = f"{r['universality_mean_gain']:.2f} [{lo:.2f}, {hi:.2f}]"
         t.add_row(f"{r['transitions']:,}{mark}", f"{r['rho_c1_speed']:.3f}", f"{r['rho_c2_time_gap']:.3f}",
-                  f"{r['rho_c3_accel_std']:.3f}", f"{r['universality_mean_gain']:.2f} [{lo:.2f}, {hi:.2f}]",
+                  f"{r['rho_c3_accel_std']:.3f}", gain,
                   f"{r['success_rate_controlled']:.3f}", f"{r['score']:+.3f}")
     console.print(t)
     console.print(f"chosen: {res['chosen']:,} transitions -> {run / 'policy_selected.zip'} "

@@ -225,7 +225,31 @@ def test_trajectory_metrics_and_correlations_on_known_data() -> None:
     assert len(traj) == 60
     r = behaviour_correlations(traj)
     assert r["rho_c1_speed"] > 0.95 and r["rho_c2_time_gap"] > 0.95 and r["rho_c3_accel_std"] < -0.8
+    assert r["rho_c2_time_gap_all"] == pytest.approx(r["rho_c2_time_gap"])  # nobody stopped
     assert trajectory_metrics(pd.DataFrame(rows), min_steps=51).empty
+
+
+def test_time_gap_counts_moving_steps_only() -> None:
+    """A queue (v < 1 m/s: gap / 0.1 m/s = 30-50 s) does not swamp the car-following gap."""
+    rng = np.random.default_rng(1)
+    rows = []
+    for k in range(40):
+        c = rng.uniform(0, 1, 3)
+        queued = int(rng.integers(0, 30))  # steps waiting at the entry: traffic, not character
+        for t in range(60):
+            stopped = t < queued
+            v = 0.1 if stopped else 8.0
+            tg = rng.uniform(30, 50) if stopped else 1 + 3 * c[1]
+            rows.append({"vehicle_id": f"rl_{k}", "step": t, "c_mu_1": c[0], "c_mu_2": c[1], "c_mu_3": c[2],
+                         "c_sigma_1": 0.0, "c_sigma_2": 0.0, "c_sigma_3": 0.0, "speed": v,
+                         "gap_leader": tg * max(v, 0.1), "time_gap_leader": tg, "accel": rng.normal()})
+    traj = trajectory_metrics(pd.DataFrame(rows))
+    moving = traj.set_index("vehicle_id").mean_time_gap
+    want = pd.Series({f"rl_{k}": 1 + 3 * float(traj.c_mu_2[k]) for k in range(40)})
+    assert np.allclose(moving.loc[want.index], want)
+    r = behaviour_correlations(traj)
+    assert r["rho_c2_time_gap"] == pytest.approx(1.0)
+    assert r["rho_c2_time_gap_all"] < 0.6  # the all-steps mean mostly measures the queueing time
 
 
 def test_shipped_default_scenario_is_the_policy_training_scenario() -> None:
@@ -320,9 +344,24 @@ def test_checkpoint_selection_measures_every_snapshot_and_ships_the_best(trained
     chosen = rows[res["chosen"]]["path"]
     assert (run / "policy_selected.zip").read_bytes() == Path(chosen).read_bytes()
     assert json.loads((run / "selection.json").read_text())["chosen"] == res["chosen"]
+    assert all(r["finalist"] and r["universality_ci95"] is not None for r in rows.values())
     # workers=1 measures the same numbers (each simulation is seeded)
     res1 = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, workers=1)
     assert [r["rho_c1_speed"] for r in res1["candidates"]] == [r["rho_c1_speed"] for r in res["candidates"]]
+    # one finalist: only the best by behaviour gets the (costlier) universality test
+    res2 = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, finalists=1)
+    fin = [r for r in res2["candidates"] if r["finalist"]]
+    assert len(fin) == 1 and fin[0]["transitions"] == max(rows.values(), key=lambda r: (r["score"], r["transitions"]))["transitions"]
+    assert res2["chosen"] == fin[0]["transitions"]
+    other = [r for r in res2["candidates"] if not r["finalist"]][0]
+    assert other["universality_ci95"] is None and not other["eligible"]
+    assert other["rho_c1_speed"] == rows[other["transitions"]]["rho_c1_speed"]
+    # skip the early snapshots
+    res3 = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, min_transitions=300)
+    assert [r["transitions"] for r in res3["candidates"]] == [400] and res3["chosen"] == 400
+    with pytest.raises(ModelError, match=">= 1000 transitions"):
+        select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, min_transitions=1000)
+    res = select_checkpoint(run, [5], density=700.0, steps=600, min_steps=20, workers=2)  # back to the full one
     # the card ships the selected file and says so
     assert shipped_file(run) == run / "policy_selected.zip"
     runner = CliRunner()
@@ -347,3 +386,7 @@ def test_cli_checkpoints_bad_input(tmp_path: Path) -> None:
     res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path)])
     assert res.exit_code == 2 and "no policy checkpoints" in res.output
     assert not (tmp_path / "selection.json").exists()
+    res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path), "--finalists", "0"])
+    assert res.exit_code == 2 and "--finalists 0" in res.output
+    res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path), "--min-transitions", "-5"])
+    assert res.exit_code == 2 and "--min-transitions -5" in res.output

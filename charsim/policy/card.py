@@ -109,14 +109,29 @@ Seeds {ev['seeds']} (never used in training), {ev['density']:g} veh/h per entry,
 | measure | value | bar | |
 |---|---|---|---|
 | Spearman rho(c_mu_1 speed weight, mean speed) | {ev['rho_c1_speed']:.3f} | >= 0.5 | {ok('rho_c1_speed>=0.5')} |
-| Spearman rho(c_mu_2 safety weight, mean time gap) | {ev['rho_c2_time_gap']:.3f} | >= 0.3 | {ok('rho_c2_time_gap>=0.3')} |
-| Spearman rho(c_mu_3 comfort weight, accel std) | {ev['rho_c3_accel_std']:.3f} | <= -0.3 | {ok('rho_c3_accel_std<=-0.3')} |
+| Spearman rho(c_mu_2 safety weight, mean time gap while moving) | {ev['rho_c2_time_gap']:.3f} | >= 0.3 | {ok('rho_c2_time_gap>=0.3')} |
+{_all_steps_row(ev)}| Spearman rho(c_mu_3 comfort weight, accel std) | {ev['rho_c3_accel_std']:.3f} | <= -0.3 | {ok('rho_c3_accel_std<=-0.3')} |
 | return gain, conditioned on c vs random c' ({ev['universality_pairs']} pairs) | {ev['universality_mean_gain']:.3f} [95% CI {lo:.3f}, {hi:.3f}] | CI > 0 | {ok('universal_ci_above_0')} |
 | controlled vehicles reaching their exit without crash/teleport | {ev['success_rate_controlled']:.3f} | >= 0.95 | {ok('success>=0.95')} |
 | collision rate: policy / SUMO's own drivers | {ev['collision_rate_controlled']:.3f} / {ev['collision_rate_background']:.3f} | | |
 
 Bar met: {'yes' if ev['bar_met'] else 'no'}. Reproduce with `make models`.
 """
+
+
+def _all_steps_row(ev: dict[str, Any]) -> str:
+    """The time-gap correlation over every step (stopped ones too), for comparison."""
+    if "rho_c2_time_gap_all" not in ev:
+        return ""
+    return (f"| same, time gap over every step (stopped too, gap / 0.1 m/s) | "
+            f"{ev['rho_c2_time_gap_all']:.3f} | (reported only) | |\n")
+
+
+def _gain(r: dict[str, Any]) -> str:
+    if r.get("universality_ci95") is None:
+        return "— (not a finalist)"
+    lo, hi = r["universality_ci95"]
+    return f"{r['universality_mean_gain']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
 def _selection_md(card: dict[str, Any]) -> str:
@@ -126,11 +141,11 @@ def _selection_md(card: dict[str, Any]) -> str:
     rows = "\n".join(
         f"| {r['transitions']:,}{' (chosen)' if r['transitions'] == sel['chosen'] else ''} | "
         f"{r['rho_c1_speed']:.3f} | {r['rho_c2_time_gap']:.3f} | {r['rho_c3_accel_std']:.3f} | "
-        f"{r['universality_mean_gain']:.2f} [{r['universality_ci95'][0]:.2f}, {r['universality_ci95'][1]:.2f}] | "
+        f"{_gain(r)} | "
         f"{r['success_rate_controlled']:.3f} | {r['score']:+.3f} |" for r in sel["candidates"])
     return f"""## Checkpoint selection
 
-`charsim eval checkpoints` measured every checkpoint on validation seeds {sel['seeds']} (neither
+`charsim eval checkpoints` measured the checkpoints on validation seeds {sel['seeds']} (neither
 training nor held-out seeds) in {sel['wall_time_s'] / 60:.1f} min ({sel['workers']} workers); rule: {sel['rule']}.
 Training + selection: {card['total_time_min']} min.
 

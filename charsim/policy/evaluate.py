@@ -5,6 +5,11 @@ Three measurements on fresh simulations (seeds not used in training):
 1. **Character shows in behaviour** (deployed setting, observed every 0.1 s step):
    Spearman rho between c_mu_1 and a trajectory's mean speed, c_mu_2 and its mean time gap
    to the leader, c_mu_3 and its acceleration std, over trajectories of >= ``min_steps``.
+   The time gap gap/v is a car-following measure: it is averaged over the steps with a
+   leader within 100 m while the vehicle moves (v >= ``MOVING_SPEED``). At a standstill
+   gap/v is undefined (gap / 0.1 m/s = 30-50 s in a queue) and such steps would make the
+   mean a measure of queueing time; the all-steps mean is reported beside it
+   (``rho_c2_time_gap_all``).
 2. **The policy is universal**: each vehicle drives twice in the same traffic stream (same
    seed, same route, same true character c): once conditioned on c, once on a random other
    character c'. Both runs are scored with c's own reward (the training objective: the
@@ -25,32 +30,44 @@ from scipy import stats
 
 from charsim import seeding
 from charsim.config import ScenarioConfig
+from charsim.evaluation.densities import GAP_RANGE_M, MOVING_MPS
 from charsim.types import Observation
+
+
+MOVING_SPEED = MOVING_MPS
+"""Slowest speed at which a step's time gap gap/v counts in ``mean_time_gap`` [m/s]; the
+same rule as the traffic measures of ``charsim eval densities``."""
 
 
 def trajectory_metrics(steps: pd.DataFrame, min_steps: int = 1) -> pd.DataFrame:
     """One row per controlled vehicle: character and behaviour summaries.
 
     Columns: vehicle_id, c_mu_1..3, c_sigma_1..3, n_steps, mean_speed [m/s],
-    mean_time_gap [s] (steps with a leader within 100 m), accel_std [m/s^2].
+    mean_time_gap [s] (steps with a leader within 100 m while moving at >= ``MOVING_SPEED``),
+    mean_time_gap_all [s] (every step with a leader within 100 m), accel_std [m/s^2].
     """
     if steps.empty:
         return pd.DataFrame()
     df = steps.copy()
-    df["tg"] = df["time_gap_leader"].where(df["gap_leader"] <= 100.0)
+    near = df["gap_leader"] <= GAP_RANGE_M
+    df["tg_all"] = df["time_gap_leader"].where(near)
+    df["tg"] = df["time_gap_leader"].where(near & (df["speed"] >= MOVING_SPEED))
     keys = ["vehicle_id"] + [f"c_mu_{j}" for j in (1, 2, 3)] + [f"c_sigma_{j}" for j in (1, 2, 3)]
     g = df.groupby(keys, sort=False)
     out = g.agg(n_steps=("step", "size"), mean_speed=("speed", "mean"),
-                mean_time_gap=("tg", "mean"), accel_std=("accel", "std")).reset_index()
+                mean_time_gap=("tg", "mean"), mean_time_gap_all=("tg_all", "mean"),
+                accel_std=("accel", "std")).reset_index()
     return out[out.n_steps >= min_steps].reset_index(drop=True)
 
 
 def behaviour_correlations(traj: pd.DataFrame) -> dict[str, float]:
     """Spearman rho of each character component with its behavioural signature."""
     tg = traj.dropna(subset=["mean_time_gap"])
+    tg_all = traj.dropna(subset=["mean_time_gap_all"])
     return {
         "rho_c1_speed": float(stats.spearmanr(traj.c_mu_1, traj.mean_speed).statistic),
         "rho_c2_time_gap": float(stats.spearmanr(tg.c_mu_2, tg.mean_time_gap).statistic),
+        "rho_c2_time_gap_all": float(stats.spearmanr(tg_all.c_mu_2, tg_all.mean_time_gap_all).statistic),
         "rho_c3_accel_std": float(stats.spearmanr(traj.c_mu_3, traj.accel_std).statistic),
     }
 
@@ -108,6 +125,80 @@ def bootstrap_ci(x: np.ndarray, rng: np.random.Generator, n: int = 5000) -> tupl
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def _seeded(cfg: ScenarioConfig, seed: int) -> ScenarioConfig:
+    return cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"seed": int(seed)})})
+
+
+def behaviour_report(cfg: ScenarioConfig, policy: Any, seeds: list[int], min_steps: int = 200,
+                     progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Measurements 1 and 3 (character in behaviour; driving): one simulation per seed.
+
+    About a third of :func:`evaluate_policy`'s cost; :func:`universality_report` adds
+    measurement 2. Returns the correlations, trajectory count and the outcome rates.
+    """
+    from charsim.session import Session
+
+    trajs, vehicles = [], []
+    for k, seed in enumerate(seeds):
+        with Session(_seeded(cfg, seed), controller=policy) as s:
+            s.run()
+            trajs.append(trajectory_metrics(s.steps_frame(), min_steps))
+            vf = s.vehicles_frame()
+            vf["seed"] = seed
+            vehicles.append(vf)
+        if progress:
+            progress("behaviour", k + 1, len(seeds))
+    traj = pd.concat(trajs, ignore_index=True)
+    veh = pd.concat(vehicles, ignore_index=True)
+    ctrl = veh[veh.controlled & veh.outcome.isin(["arrived", "collision", "teleport"])]
+    bg = veh[~veh.controlled & (veh.depart_time.notna())]
+    return {
+        "trajectories": int(len(traj)),
+        "min_steps": int(min_steps),
+        **behaviour_correlations(traj),
+        "finished_controlled": int(len(ctrl)),
+        "success_rate_controlled": float((ctrl.outcome == "arrived").mean()) if len(ctrl) else float("nan"),
+        "collision_rate_controlled": float((ctrl.outcome == "collision").mean()) if len(ctrl) else float("nan"),
+        "teleport_rate_controlled": float((ctrl.outcome == "teleport").mean()) if len(ctrl) else float("nan"),
+        "collision_rate_background": float((bg.outcome == "collision").mean()) if len(bg) else float("nan"),
+        "seeds": [int(s) for s in seeds],
+        "density": cfg.demand.density,
+    }
+
+
+def universality_report(cfg: ScenarioConfig, policy: Any, seeds: list[int], gamma: float = 0.95,
+                        progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Measurement 2: paired return gain of conditioning on c vs a random c' (two runs per seed)."""
+    diffs = []
+    for k, seed in enumerate(seeds):
+        c = _seeded(cfg, seed)
+        own = _decision_returns(c, policy, gamma, None)
+        if progress:
+            progress("universality", 2 * k + 1, 2 * len(seeds))
+        other = _decision_returns(c, policy, gamma, swap_seed=int(seed) + 7919)
+        if progress:
+            progress("universality", 2 * k + 2, 2 * len(seeds))
+        diffs += [own[v] - other[v] for v in own if v in other]
+    d = np.asarray(diffs, dtype=float)
+    lo, hi = bootstrap_ci(d, seeding.stream(0, "bootstrap")) if len(d) else (float("nan"), float("nan"))
+    return {"universality_pairs": int(len(d)),
+            "universality_mean_gain": float(d.mean()) if len(d) else float("nan"),
+            "universality_ci95": [lo, hi]}
+
+
+def bar_of(report: dict[str, Any]) -> dict[str, bool]:
+    """The measured bar of issue 3, item by item (a full report: behaviour + universality)."""
+    return {
+        "rho_c1_speed>=0.5": report["rho_c1_speed"] >= 0.5,
+        "rho_c2_time_gap>=0.3": report["rho_c2_time_gap"] >= 0.3,
+        "rho_c3_accel_std<=-0.3": report["rho_c3_accel_std"] <= -0.3,
+        "universal_ci_above_0": bool(report["universality_ci95"][0] > 0),
+        "success>=0.95": report["success_rate_controlled"] >= 0.95,
+        "trajectories>=200": report["trajectories"] >= 200,
+        "pairs>=100": report["universality_pairs"] >= 100,
+    }
+
+
 def evaluate_policy(cfg: ScenarioConfig, policy: Any, seeds: list[int], min_steps: int = 200,
                     gamma: float = 0.95, progress: Callable[[str, int, int], None] | None = None
                     ) -> dict[str, Any]:
@@ -119,69 +210,20 @@ def evaluate_policy(cfg: ScenarioConfig, policy: Any, seeds: list[int], min_step
         seeds: one simulation per seed for each measurement.
         min_steps: shortest trajectory counted in the correlations [steps].
         gamma: discount of the universality return per decision.
-        progress: ``progress(stage, done, total)``.
+        progress: ``progress(stage, done, total)`` over all 3 x len(seeds) simulations.
 
     Returns:
         A report dict (numbers only; the CLI prints it and writes it as JSON).
     """
-    from charsim.session import Session
-
-    trajs, vehicles = [], []
-    total = 3 * len(seeds)
-    k = 0
-    for seed in seeds:
-        c = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"seed": int(seed)})})
-        with Session(c, controller=policy) as s:
-            s.run()
-            steps = s.steps_frame()
-            trajs.append(trajectory_metrics(steps, min_steps))
-            vf = s.vehicles_frame()
-            vf["seed"] = seed
-            vehicles.append(vf)
-        k += 1
-        if progress:
-            progress("behaviour", k, total)
-    traj = pd.concat(trajs, ignore_index=True)
-    veh = pd.concat(vehicles, ignore_index=True)
-    diffs = []
-    for seed in seeds:
-        c = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"seed": int(seed)})})
-        own = _decision_returns(c, policy, gamma, None)
-        k += 1
-        if progress:
-            progress("universality", k, total)
-        other = _decision_returns(c, policy, gamma, swap_seed=int(seed) + 7919)
-        k += 1
-        if progress:
-            progress("universality", k, total)
-        diffs += [own[v] - other[v] for v in own if v in other]
-    d = np.asarray(diffs, dtype=float)
-    lo, hi = bootstrap_ci(d, seeding.stream(0, "bootstrap")) if len(d) else (float("nan"), float("nan"))
-    ctrl = veh[veh.controlled & veh.outcome.isin(["arrived", "collision", "teleport"])]
-    bg = veh[~veh.controlled & (veh.depart_time.notna())]
-    report = {
-        "trajectories": int(len(traj)),
-        "min_steps": int(min_steps),
-        **behaviour_correlations(traj),
-        "universality_pairs": int(len(d)),
-        "universality_mean_gain": float(d.mean()) if len(d) else float("nan"),
-        "universality_ci95": [lo, hi],
-        "finished_controlled": int(len(ctrl)),
-        "success_rate_controlled": float((ctrl.outcome == "arrived").mean()) if len(ctrl) else float("nan"),
-        "collision_rate_controlled": float((ctrl.outcome == "collision").mean()) if len(ctrl) else float("nan"),
-        "teleport_rate_controlled": float((ctrl.outcome == "teleport").mean()) if len(ctrl) else float("nan"),
-        "collision_rate_background": float((bg.outcome == "collision").mean()) if len(bg) else float("nan"),
-        "seeds": [int(s) for s in seeds],
-        "density": cfg.demand.density,
-    }
-    report["bar"] = {
-        "rho_c1_speed>=0.5": report["rho_c1_speed"] >= 0.5,
-        "rho_c2_time_gap>=0.3": report["rho_c2_time_gap"] >= 0.3,
-        "rho_c3_accel_std<=-0.3": report["rho_c3_accel_std"] <= -0.3,
-        "universal_ci_above_0": bool(lo > 0),
-        "success>=0.95": report["success_rate_controlled"] >= 0.95,
-        "trajectories>=200": report["trajectories"] >= 200,
-        "pairs>=100": report["universality_pairs"] >= 100,
-    }
+    n = len(seeds)
+    b_prog = (lambda st, k, _t: progress(st, k, 3 * n)) if progress else None
+    u_prog = (lambda st, k, _t: progress(st, n + k, 3 * n)) if progress else None
+    beh = behaviour_report(cfg, policy, seeds, min_steps, b_prog)
+    uni = universality_report(cfg, policy, seeds, gamma, u_prog)
+    keys = list(beh)
+    report = {k: beh[k] for k in keys[: keys.index("finished_controlled")]}
+    report.update(uni)
+    report.update({k: beh[k] for k in keys[keys.index("finished_controlled"):]})
+    report["bar"] = bar_of(report)
     report["bar_met"] = all(report["bar"].values())
     return report

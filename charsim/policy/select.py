@@ -11,7 +11,8 @@ separate held-out seeds, so the selection cannot flatter the reported numbers.
 Score of a candidate: the smallest margin to the three correlation bars,
 ``min(rho_1 - 0.5, rho_2 - 0.3, -0.3 - rho_3)``, among the candidates that also are
 universal (bootstrap CI above 0) and drive (success >= 0.95); if none of them does, the
-best score among all.
+best score among all. The universality test costs two simulations per seed against one
+for the behaviour, so it can be limited to the best few by score (``finalists``).
 """
 
 from __future__ import annotations
@@ -54,32 +55,71 @@ def score(rep: dict[str, Any]) -> float:
     return min(rep["rho_c1_speed"] - 0.5, rep["rho_c2_time_gap"] - 0.3, -0.3 - rep["rho_c3_accel_std"])
 
 
-def _eligible(rep: dict[str, Any]) -> bool:
-    return bool(rep["bar"]["universal_ci_above_0"] and rep["bar"]["success>=0.95"])
+def _eligible(row: dict[str, Any]) -> bool:
+    ci = row.get("universality_ci95")
+    return bool(ci is not None and ci[0] > 0 and row["success_rate_controlled"] >= 0.95)
 
 
-def _evaluate_one(path: str, seeds: list[int], density: float, controlled_share: float, steps: int,
-                  min_steps: int) -> dict[str, Any]:
+def _scenario(path: str, density: float, controlled_share: float, steps: int) -> Any:
     from charsim.config import override
-    from charsim.policy.controller import PolicyController
-    from charsim.policy.evaluate import evaluate_policy
     from charsim.policy.train import training_scenario_of
 
-    cfg = override(training_scenario_of(path), **{
+    return override(training_scenario_of(path), **{
         "demand.density": density, "demand.controlled_share": controlled_share, "sim.steps": steps,
         "control.controller": "policy", "control.model": path})
-    return evaluate_policy(cfg, PolicyController(path), seeds, min_steps=min_steps)
+
+
+def _behaviour_one(path: str, seeds: list[int], density: float, controlled_share: float, steps: int,
+                   min_steps: int) -> dict[str, Any]:
+    from charsim.policy.controller import PolicyController
+    from charsim.policy.evaluate import behaviour_report
+
+    cfg = _scenario(path, density, controlled_share, steps)
+    return behaviour_report(cfg, PolicyController(path), seeds, min_steps=min_steps)
+
+
+def _universality_one(path: str, seeds: list[int], density: float, controlled_share: float, steps: int
+                      ) -> dict[str, Any]:
+    from charsim.policy.controller import PolicyController
+    from charsim.policy.evaluate import universality_report
+
+    cfg = _scenario(path, density, controlled_share, steps)
+    return universality_report(cfg, PolicyController(path), seeds)
+
+
+def _map(fn: Callable[..., dict[str, Any]], jobs: list[tuple[Any, ...]], workers: int,
+         tick: Callable[[], None]) -> list[dict[str, Any]]:
+    """``fn(*job)`` for every job, in ``workers`` spawn processes (libsumo: one sim each)."""
+    if workers == 1:
+        out = []
+        for job in jobs:
+            out.append(fn(*job))
+            tick()
+        return out
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futs = [pool.submit(fn, *job) for job in jobs]
+        res = []
+        for f in futs:
+            res.append(f.result())
+            tick()
+        return res
 
 
 def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400.0,
                       controlled_share: float = 0.5, steps: int = 3000, min_steps: int = 200,
-                      workers: int = 1, progress: Callable[[int, int], None] | None = None
-                      ) -> dict[str, Any]:
-    """Evaluate every candidate of ``run`` on ``seeds``; copy the best to ``RUN/policy_selected.zip``.
+                      min_transitions: int = 0, finalists: int | None = None, workers: int = 1,
+                      progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Measure the candidates of ``run`` on ``seeds``; copy the best to ``RUN/policy_selected.zip``.
+
+    Two stages. (1) Behaviour — the three correlations and the success rate, one
+    simulation per seed — for every candidate with at least ``min_transitions``.
+    (2) Universality (two simulations per seed) for the ``finalists`` best of them by
+    :func:`score` (``None``: all). The choice is the best score among the finalists that
+    are universal (CI > 0) and drive (success >= 0.95), else among all finalists. Stage 2
+    cannot change a finalist's correlations (same seeds), so it only screens them.
 
     Writes ``RUN/selection.json`` (every candidate's measurements, the scores and the
-    choice) and returns it. ``workers`` processes evaluate candidates in parallel
-    (libsumo allows one simulation per process).
+    choice) and returns it. ``workers`` processes evaluate candidates in parallel.
     """
     import time
 
@@ -88,37 +128,49 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
         raise ValueError("need at least one validation seed")
     if workers < 1:
         raise ValueError(f"workers={workers}; need >= 1")
-    cands = candidates(run)
+    if finalists is not None and finalists < 1:
+        raise ValueError(f"finalists={finalists}; need >= 1 (or None: every candidate)")
+    every = candidates(run)
+    cands = [(n, p) for n, p in every if n >= min_transitions]
+    if not cands:
+        raise ModelError(f"no checkpoint of '{run}' has >= {min_transitions} transitions "
+                         f"(the latest has {every[-1][0]})")
     t0 = time.perf_counter()
-    reports: dict[int, dict[str, Any]] = {}
-    args = (list(seeds), float(density), float(controlled_share), int(steps), int(min_steps))
-    if workers == 1:
-        for k, (n, p) in enumerate(cands):
-            reports[n] = _evaluate_one(str(p), *args)
-            if progress:
-                progress(k + 1, len(cands))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futs = {pool.submit(_evaluate_one, str(p), *args): n for n, p in cands}
-            for k, f in enumerate(futs):
-                reports[futs[f]] = f.result()
-                if progress:
-                    progress(k + 1, len(cands))
+    args = (list(seeds), float(density), float(controlled_share), int(steps))
+    k_final = len(cands) if finalists is None else min(finalists, len(cands))
+    total = len(cands) + k_final
+    done = [0]
+
+    def tick() -> None:
+        done[0] += 1
+        if progress:
+            progress(done[0], total)
+
+    beh = _map(_behaviour_one, [(str(p), *args, int(min_steps)) for _, p in cands], workers, tick)
     rows = []
-    for n, p in cands:
-        rep = reports[n]
-        rows.append({"transitions": n, "path": str(p), "score": score(rep), "eligible": _eligible(rep),
-                     **{k: rep[k] for k in ("rho_c1_speed", "rho_c2_time_gap", "rho_c3_accel_std",
-                                            "universality_mean_gain", "universality_ci95",
-                                            "success_rate_controlled", "trajectories")}})
-    pool_rows = [r for r in rows if r["eligible"]] or rows
+    for (n, p), rep in zip(cands, beh):
+        rows.append({"transitions": n, "path": str(p), "score": score(rep), "finalist": False,
+                     "universality_mean_gain": None, "universality_ci95": None,
+                     **{k: rep[k] for k in ("rho_c1_speed", "rho_c2_time_gap", "rho_c2_time_gap_all",
+                                            "rho_c3_accel_std", "success_rate_controlled",
+                                            "trajectories")}})
+    top = sorted(rows, key=lambda r: (r["score"], r["transitions"]), reverse=True)[:k_final]
+    uni = _map(_universality_one, [(r["path"], *args) for r in top], workers, tick)
+    for r, u in zip(top, uni):
+        r.update(finalist=True, universality_mean_gain=u["universality_mean_gain"],
+                 universality_ci95=u["universality_ci95"], universality_pairs=u["universality_pairs"])
+    for r in rows:
+        r["eligible"] = _eligible(r)
+    pool_rows = [r for r in top if r["eligible"]] or top
     best = max(pool_rows, key=lambda r: (r["score"], r["transitions"]))
     with atomic_path(run / "policy_selected.zip", suffix=".zip") as tmp:
         shutil.copyfile(best["path"], tmp)
     result = {"seeds": [int(s) for s in seeds], "density": float(density),
               "controlled_share": float(controlled_share), "steps": int(steps), "min_steps": int(min_steps),
-              "rule": "max min(rho1-0.5, rho2-0.3, -0.3-rho3) among universal (CI>0) and driving "
-                      "(success>=0.95) candidates, else among all",
+              "min_transitions": int(min_transitions), "finalists": k_final,
+              "rule": f"max min(rho1-0.5, rho2-0.3, -0.3-rho3) among the {k_final} best by that score "
+                      "that are universal (CI>0) and drive (success>=0.95), else among those "
+                      f"{k_final}; candidates with >= {min_transitions} transitions",
               "candidates": rows, "chosen": best["transitions"], "chosen_path": best["path"],
               "wall_time_s": time.perf_counter() - t0, "workers": int(workers)}
     write_json(run / "selection.json", result)
