@@ -388,14 +388,15 @@ def paper(
         if task is not None:
             progress.stop()
     t = Table(title="Table 1 (ours) — accuracy mean ± 3 std, paper beside")
-    for c in ("method", "l", "accuracy", "paper", "s/inference", "latency (B=1)"):
+    for c in ("method", "l", "accuracy", "paper", "s/inference", "latency (B=1)", "online update"):
         t.add_column(c, justify="left" if c == "method" else "right")
     for r in summary["table1"]:
         if not r["in_paper"]:
             continue
         p = "" if r["paper_accuracy_mean"] is None else f"{r['paper_accuracy_mean']:.4f} ± {r['paper_accuracy_pm']:.4f}"
         t.add_row(r["method"], str(r["l"]), f"{r['accuracy_mean']:.4f} ± {r['accuracy_3std']:.4f}", p,
-                  f"{r['seconds_per_inference']:.2e} s", f"{r['latency_s']:.2e} s")
+                  f"{r['seconds_per_inference']:.2e} s", f"{r['latency_s']:.2e} s",
+                  "—" if r.get("online_update_s") is None else f"{r['online_update_s']:.2e} s")
     console.print(t)
     for k, v in summary["goals"].items():
         console.print(f"  {_ok(v)}  {k}")

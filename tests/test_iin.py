@@ -685,3 +685,25 @@ def test_mixed_window_lengths(trained: dict, tmp_path: Path, monkeypatch: pytest
     assert min(batches) >= 3 and max(batches) <= 20 and len(set(batches)) > 5
     with pytest.raises(ConfigError, match="length_min=30 > length=20"):
         load_iin_train_config(None, length=20, length_min=30)
+
+
+@pytest.mark.parametrize("arch,extra", [("lstm", {}), ("lstm", {"layers": 2, "encoder": 1}),
+                                        ("lstm", {"decision_repeat": 5}), ("ff", {"layers": 2})])
+def test_single_step_equals_the_sequence_forward(arch: str, extra: dict) -> None:
+    """IINNet.step (the online fast path: torch.lstm_cell per layer) = forward, step by step."""
+    torch.manual_seed(0)
+    spec = IINSpec(arch=arch, hidden=8, **extra)  # type: ignore[arg-type]
+    d = spec.in_dim
+    net = IINNet(spec, np.linspace(-1, 1, d).astype(np.float32), np.linspace(1, 2, d)).eval()
+    x = torch.randn(3, 12, d)
+    dec = torch.rand(3, 12) < 0.3 if spec.uses_decisions else None
+    with torch.inference_mode():
+        mu, sigma, _ = net(x, decision=dec)
+        state = None
+        for t in range(12):
+            m_t, s_t, state = net.step(x[:, t], state, decision=None if dec is None else dec[:, t])
+            assert torch.allclose(m_t, mu[:, t], atol=1e-6) and torch.allclose(s_t, sigma[:, t], atol=1e-6)
+        if arch == "lstm":
+            assert state[0].shape == (spec.layers, 3, 8)
+            _, _, full = net(x, decision=dec)
+            assert torch.allclose(state[0], full[0], atol=1e-6) and torch.allclose(state[1], full[1], atol=1e-6)

@@ -88,9 +88,15 @@ def test_table1_columns_rows_and_paper_numbers(report: tuple[Path, str]) -> None
     assert lstm.paper_accuracy_mean == 0.9633 and lstm.paper_runtime_s == 0.006
     irc = t1[(t1.method == "IRC") & (t1.l == 200)].iloc[0]
     assert irc.irc_loglik_last > irc.irc_loglik_first  # the likelihood rose
+    # one online update (a new pair in, the estimate out) is cheaper than a 200-step window;
+    # IRC and trajectory VI have no online step (per-point VI has: one fit per new pair)
+    assert 0 < lstm.online_update_s < lstm.latency_s
+    assert (timed[timed.method.isin(["Proposed (LSTM)", "Proposed (Feedforward)", "VI"])].online_update_s > 0).all()
+    assert timed[timed.method.isin(["IRC", "VI (trajectory)"])].online_update_s.isna().all()
     assert irc.seconds_per_inference > lstm.seconds_per_inference  # the IIN is the fast one
     md = (out / "REPORT.md").read_text()
     assert "## Table 1" in md and "0.9633" in md and "91.472 s" in md and "Quick version" in md
+    assert "online update (B=1)" in md and "over one online update of the LSTM" in md
     assert "charsim eval paper" in md and "--quick" in md  # the command that made it
     for f in ("fig2_robustness.png", "fig3_length.png", "fig4_true_vs_inferred.png", "fig5_families.png"):
         assert f"]({f})" in md
@@ -120,7 +126,12 @@ def test_figure_tables_and_every_inference(report: tuple[Path, str]) -> None:
     assert one.accuracy.mean() == pytest.approx(t1[(t1.method == "IRC") & (t1.l == 100)].accuracy_mean.iloc[0])
     s = json.loads((out / "summary.json").read_text())
     assert set(s["goals"]) == {"lstm_accuracy>=irc_at_every_l", "lstm>=1000x_faster_than_irc_per_inference",
+                               "lstm_online_update>=1000x_faster_than_irc_estimate",
                                "lstm_accuracy>=vi", "lstm_accuracy>=feedforward"}
+    t1j = pd.DataFrame(s["table1"])
+    irc_est = t1j[t1j.method == "IRC"].set_index("l").latency_s
+    upd = t1j[t1j.method == "Proposed (LSTM)"].set_index("l").online_update_s
+    assert s["goals"]["lstm_online_update>=1000x_faster_than_irc_estimate"] == bool((irc_est >= 1000 * upd).all())
     assert s["quick"] is True and "REPORT.md" in s["files"]
 
 

@@ -81,17 +81,23 @@ class IINEstimator(Estimator):
                 if decision is None:
                     raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
                 dec = torch.as_tensor(np.asarray(decision, dtype=bool)).reshape(b, 1)
-            mu_t, sg_t, state = self.net(xt[:, None, :], self._state, decision=dec)
+            mu_t, sg_t, state = self.net.step(xt, self._state, decision=dec)
             if self.lstm:
-                if self._state is None:
+                if valid is None:  # every window has a pair: the new state is the state
+                    self._state = state
+                elif self._state is None:
                     self._state = tuple(torch.where(v[None, :, None], s, torch.zeros_like(s)) for s in state)
                 else:
                     self._state = tuple(torch.where(v[None, :, None], s, s0)
                                         for s, s0 in zip(state, self._state))
-            vals = torch.cat([mu_t[:, 0], sg_t[:, 0]], dim=-1).double()
-            vm = v[:, None].double()
-            self._sums += vals * vm
-            self._counts += vm
+            vals = torch.cat([mu_t, sg_t], dim=-1).double()
+            if valid is None:
+                self._sums += vals
+                self._counts += 1.0
+            else:
+                vm = v[:, None].double()
+                self._sums += vals * vm
+                self._counts += vm
         avg = (self._sums / self._counts.clamp_min(1.0)).numpy()
         n = self.net.n
         return avg[:, :n].copy(), avg[:, n:].copy()

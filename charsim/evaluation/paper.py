@@ -285,6 +285,26 @@ def _latency(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray, r
     return float(np.median(times))
 
 
+def _online_update(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray,
+                   repeats: int) -> float | None:
+    """Median wall time of one online update [s]: a new (õ, ã) pair of one vehicle in, the
+    updated estimate out (``step`` at B = 1), over the steps of ``repeats`` windows.
+
+    ``None`` for estimators without an online step (IRC and trajectory VI refit the whole
+    window for a new estimate: their cost per new estimate is ``_latency``).
+    """
+    if not est.online:
+        return None
+    times = []
+    for i in range(min(repeats, len(x))):
+        est.reset(1)
+        for t in np.flatnonzero(mask[i]):
+            t0 = time.perf_counter()
+            est.step(x[i:i + 1, t], decision=dec[i:i + 1, t])
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times)) if times else None
+
+
 def binned(df: pd.DataFrame, n_char: int, bins: int, low: float, high: float,
            by: list[str]) -> pd.DataFrame:
     """Mean and std of ĉ_mu_j per bin of the true c_mu_j (Figures 4, 5), long format."""
@@ -467,6 +487,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                         space.prior_mean(), (len(traj), space.n))).mean()),
                     "seconds_per_inference": res.seconds_per_inference,
                     "latency_s": _latency(est, x, mask, dec, cfg.latency_repeats),
+                    "online_update_s": _online_update(est, x, mask, dec, cfg.latency_repeats),
                     "complexity": PAPER_COMPLEXITY.get(est.label, est.complexity),
                     "paper_accuracy_mean": paper[0] if paper else None,
                     "paper_accuracy_pm": paper[1] if paper else None,
@@ -651,12 +672,21 @@ def _goals(t1: pd.DataFrame) -> dict[str, bool]:
         r = t1[(t1.method == method) & (t1.l == ln)]
         return float(r.seconds_per_inference.iloc[0])
 
+    def cell(method: str, ln: int, col: str) -> float:
+        r = t1[(t1.method == method) & (t1.l == ln)]
+        return float(r[col].iloc[0])
+
     ls = sorted(int(v) for v in t1[t1.method == "Proposed (LSTM)"].l.unique())
     lstm_acc = [acc("Proposed (LSTM)", ln) for ln in ls]
     return {
         "lstm_accuracy>=irc_at_every_l": all(acc("Proposed (LSTM)", ln) >= acc("IRC", ln) for ln in ls),
         f"lstm>={SPEEDUP_GOAL:g}x_faster_than_irc_per_inference":
             all(spi("IRC", ln) >= SPEEDUP_GOAL * spi("Proposed (LSTM)", ln) for ln in ls),
+        # the paper's convention: the LSTM's time "based on a sample" (one new pair, the
+        # online update) against IRC's time for one estimate (a k-iteration fit, B = 1)
+        f"lstm_online_update>={SPEEDUP_GOAL:g}x_faster_than_irc_estimate":
+            all(cell("IRC", ln, "latency_s") >= SPEEDUP_GOAL * cell("Proposed (LSTM)", ln, "online_update_s")
+                for ln in ls),
         "lstm_accuracy>=vi": min(lstm_acc) >= acc("VI", 1),
         "lstm_accuracy>=feedforward": min(lstm_acc) >= acc("Proposed (Feedforward)", 1),
     }
@@ -685,10 +715,13 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
               "## Table 1", "",
               "Accuracy 1 − ‖c_mu − ĉ_mu‖²/N: mean ± 3 std over the inferences (3 s.e. in brackets); the paper's "
               "value beside it. Run time: s/inference of one batched call over all windows / median latency of "
-              "one window alone (B = 1); the paper's per-sample run time.", "",
+              "one window alone (B = 1) / median time of one online update (B = 1: one new pair in, the "
+              "updated estimate out; online estimators only — IRC and trajectory VI refit the window for every "
+              "new estimate); "
+              "the paper's run time (for the LSTM \"based on a sample\": 200 samples = 1.153 s).", "",
               "| method | l | accuracy (ours) | paper | prior guess | s/inference (batched) | latency (B=1) "
-              "| paper run time | complexity |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+              "| online update (B=1) | paper run time | complexity |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     main = t1[t1.in_paper]
     extra = t1[~t1.in_paper]
     for _, r in pd.concat([main, extra]).iterrows():
@@ -697,7 +730,8 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
         prt = f"{r.paper_runtime_s:g} s" if r.in_paper and r.paper_runtime_s else ""
         lines.append(f"| {name} | {r.l} | {r.accuracy_mean:.4f} ± {r.accuracy_3std:.4f} ({r.accuracy_3se:.4f}) "
                      f"| {paper} | {_num(r.prior_accuracy_mean, '.4f')} | {_num(r.seconds_per_inference, '.2e', ' s')} "
-                     f"| {_num(r.latency_s, '.2e', ' s')} | {prt} | {r.complexity} |")
+                     f"| {_num(r.latency_s, '.2e', ' s')} | {_num(r.get('online_update_s'), '.2e', ' s')} "
+                     f"| {prt} | {r.complexity} |")
     lines += ["", "*(extra)* rows are beyond the paper: the feed-forward IIN averaged over l steps, VI over a "
               "whole trajectory, and LSTM IINs trained at l_train = l (the Figure 3 networks, scored on the "
               "Figure 3 windows; the paper's Table 1 setting). The main LSTM rows use one network for every l, "
@@ -708,7 +742,10 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
     lstm = t1[t1.method == "Proposed (LSTM)"].set_index("l")
     lines += ["", "Speed-up of the LSTM IIN over IRC per inference (batched / B = 1): " + ", ".join(
         f"l={ln}: {irc.at[ln, 'seconds_per_inference'] / lstm.at[ln, 'seconds_per_inference']:.0f}x / "
-        f"{irc.at[ln, 'latency_s'] / lstm.at[ln, 'latency_s']:.0f}x" for ln in lstm.index) + "; the paper: "
+        f"{irc.at[ln, 'latency_s'] / lstm.at[ln, 'latency_s']:.0f}x" for ln in lstm.index) + "; IRC's estimate "
+        "(B = 1) over one online update of the LSTM: " + ", ".join(
+        f"l={ln}: {irc.at[ln, 'latency_s'] / lstm.at[ln, 'online_update_s']:.0f}x" for ln in lstm.index)
+        + "; the paper: "
         f"{PAPER_RUNTIME_S['IRC'] / PAPER_RUNTIME_S['Proposed (LSTM)']:.0f}x.", ""]
     if not cfg.figures:
         lines += ["Figures 2, 3 and 5 were not run (`--table1-only`).", ""]

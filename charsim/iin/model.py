@@ -163,6 +163,42 @@ class IINNet(nn.Module):
         return mu, sigma, state
 
 
+    def step(self, x_t: torch.Tensor, state: Any = None,
+             decision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        """One step of :meth:`forward` for x_t (B, in_dim): (mu, sigma) (B, N) and the state.
+
+        The same numbers as ``forward(x_t[:, None], state)`` with the LSTM unrolled as
+        ``torch.lstm_cell`` per layer: at B = 1 one cell call costs ~20 us against ~115 us
+        for ``nn.LSTM`` on a length-1 sequence (its per-call set-up), which is what the
+        online observer pays every step. ``state`` has :class:`torch.nn.LSTM`'s layout.
+        """
+        z = self.normalise(x_t)
+        if self.spec.uses_decisions:
+            if decision is None:
+                raise ValueError("this IIN was trained with decision flags; pass decision (B,)")
+            z = torch.cat([z, torch.as_tensor(decision).to(z.dtype).reshape(len(z), 1)], dim=-1)
+        if self.rnn is None:
+            assert self.enc is not None
+            mu, sigma = self.outputs(self.enc(z))
+            return mu, sigma, state
+        if self.pre is not None:
+            z = self.pre(z)
+        rnn = self.rnn
+        if state is None:
+            zeros = z.new_zeros(rnn.num_layers, len(z), rnn.hidden_size)
+            state = (zeros, zeros)
+        hs, cs = [], []
+        for k in range(rnn.num_layers):
+            w = [getattr(rnn, f"{n}_l{k}") for n in ("weight_ih", "weight_hh")]
+            b = [getattr(rnn, f"{n}_l{k}") for n in ("bias_ih", "bias_hh")] if rnn.bias else [None, None]
+            h, c = torch.lstm_cell(z, (state[0][k], state[1][k]), w[0], w[1], b[0], b[1])
+            hs.append(h)
+            cs.append(c)
+            z = h
+        mu, sigma = self.outputs(z)
+        return mu, sigma, (torch.stack(hs), torch.stack(cs))
+
+
 def running_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Mean over the time axis of (B, T, K) values, counting only ``mask`` (B, T) steps."""
     if mask is None:

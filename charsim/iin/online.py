@@ -125,17 +125,17 @@ class OnlineIIN:
                 raise ValueError(f"this IIN takes decision flags; need decision of shape ({n},)")
             dec = torch.from_numpy(np.asarray(decision, dtype=bool)).reshape(n, 1)
         slots = self._slots(ids)
-        x = torch.from_numpy(np.ascontiguousarray(pairs, dtype=np.float32)).reshape(n, 1, -1)
-        with torch.inference_mode():
+        x = torch.from_numpy(np.ascontiguousarray(pairs, dtype=np.float32)).reshape(n, -1)
+        with torch.inference_mode():  # IINNet.step: one lstm_cell per layer (cheaper than nn.LSTM)
             if self.lstm:
                 idx = torch.from_numpy(slots)
                 state = (self.h.index_select(1, idx), self.c.index_select(1, idx))
-                mu, sigma, (h2, c2) = self.net(x, state, decision=dec)
+                mu, sigma, (h2, c2) = self.net.step(x, state, decision=dec)
                 self.h.index_copy_(1, idx, h2)
                 self.c.index_copy_(1, idx, c2)
             else:
-                mu, sigma, _ = self.net(x, decision=dec)
-        out = torch.cat([mu[:, 0], sigma[:, 0]], dim=1).numpy().astype(np.float64)
+                mu, sigma, _ = self.net.step(x, decision=dec)
+        out = torch.cat([mu, sigma], dim=1).numpy().astype(np.float64)
         if self.window is None:
             self.sums[slots] += out
             self.counts[slots] += 1
