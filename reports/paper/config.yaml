@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_full
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_full3
 paper:
   quick: false
   n: 1000
@@ -8,6 +8,7 @@ paper:
   - 100
   - 200
   noise: 0.0
+  figures: true
   sigma_train:
   - 0.0
   - 0.05
@@ -95,6 +96,7 @@ iin_train_base:
   hidden: 64
   layers: 1
   length: 200
+  length_min: null
   noise: 0.0
   noise_action: null
   loss: ce
@@ -117,10 +119,10 @@ trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 19
-    stopped: early stopping
+    epochs_run: 13
+    stopped: max_minutes
     val_accuracy: 0.9457406959030599
-    wall_time_s: 74.9
+    wall_time_s: 124.5
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
@@ -129,25 +131,25 @@ trained:
     epochs_run: 21
     stopped: early stopping
     val_accuracy: 0.9453066085695447
-    wall_time_s: 95.4
+    wall_time_s: 116.4
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 25
+    epochs_run: 29
     stopped: max_minutes
-    val_accuracy: 0.9464316406568628
-    wall_time_s: 120.6
+    val_accuracy: 0.9471964648222626
+    wall_time_s: 123.5
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 29
+    epochs_run: 28
     stopped: max_minutes
     val_accuracy: 0.9395829422523754
-    wall_time_s: 122.1
+    wall_time_s: 122.2
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -156,7 +158,7 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9290229006608641
-    wall_time_s: 30.8
+    wall_time_s: 31.4
     length: 10
     noise: 0.0
   lstm_l50_s0:
@@ -165,7 +167,7 @@ trained:
     epochs_run: 27
     stopped: early stopping
     val_accuracy: 0.9385650150539473
-    wall_time_s: 61.9
+    wall_time_s: 64.6
     length: 50
     noise: 0.0
   lstm_l200_s0:
@@ -174,16 +176,16 @@ trained:
     epochs_run: 11
     stopped: max_minutes
     val_accuracy: 0.9496506808478524
-    wall_time_s: 126.1
+    wall_time_s: 131.2
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9563298307440867
-    wall_time_s: 127.2
+    wall_time_s: 131.4
     length: 200
     noise: 0.0
   lstm_poisson:
@@ -192,7 +194,7 @@ trained:
     epochs_run: 11
     stopped: max_minutes
     val_accuracy: 0.9691519781739284
-    wall_time_s: 128.9
+    wall_time_s: 132.4
     length: 200
     noise: 0.0
   lstm_gamma:
@@ -201,7 +203,7 @@ trained:
     epochs_run: 9
     stopped: early stopping
     val_accuracy: 0.9606601077183745
-    wall_time_s: 100.1
+    wall_time_s: 98.9
     length: 200
     noise: 0.0
 irc:
