@@ -11,7 +11,7 @@ separate held-out seeds, so the selection cannot flatter the reported numbers.
 Score of a candidate: the smallest margin to the three correlation bars,
 ``min(rho_1 - 0.5, rho_2 - 0.3, -0.3 - rho_3)``, among the candidates that also are
 universal (bootstrap CI above 0) and drive (success >= 0.95); if none of them does, the
-best score among all. The universality test costs two simulations per seed against one
+best score among all that were tested for universality. The universality test costs two simulations per seed against one
 for the behaviour, so it can be limited to the best few by score (``finalists``).
 """
 
