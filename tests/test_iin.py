@@ -25,6 +25,7 @@ from charsim.iin.train import (
     IINTrainConfig,
     character_space_of,
     load_iin_train_config,
+    prefix_average,
     train_iin,
     window_loss,
 )
@@ -215,6 +216,45 @@ def test_window_loss_values(loss: str) -> None:
     x2[4, 1:] = -50.0
     val2, _ = window_loss(net, x2, mask, mu, sigma, loss)
     torch.testing.assert_close(val2, val)
+
+
+def test_prefix_average_is_the_running_mean_of_the_valid_steps() -> None:
+    v = torch.tensor([[[1.0], [3.0], [5.0], [100.0]], [[2.0], [-50.0], [4.0], [6.0]]])
+    mask = torch.tensor([[True, True, True, False], [True, False, True, True]])
+    got = prefix_average(v, mask)[..., 0]
+    torch.testing.assert_close(got, torch.tensor([[1.0, 2.0, 3.0, 3.0], [2.0, 2.0, 3.0, 4.0]]))
+    torch.testing.assert_close(prefix_average(v)[..., 0][0], torch.tensor([1.0, 2.0, 3.0, 27.25]))
+    # the last valid prefix is the window's running average
+    torch.testing.assert_close(prefix_average(v, mask)[:, -1], running_average(v, mask))
+
+
+@pytest.mark.parametrize("loss", ["ce", "mse", "kl"])
+def test_every_step_loss_is_the_mean_over_window_prefixes(loss: str) -> None:
+    """supervise="every_step" = the mean of the end-of-window loss over the windows
+    x[:, :t], t = 1..T (the LSTM is causal, so one pass gives every prefix)."""
+    net = tiny_net("lstm")
+    x, _, mu, sigma = _batch(2)
+    full = torch.ones(x.shape[:2], dtype=torch.bool)
+    val, m_hat = window_loss(net, x, full, mu, sigma, loss, supervise="every_step")
+    end, m_end = window_loss(net, x, full, mu, sigma, loss)
+    torch.testing.assert_close(m_hat, m_end)  # the reported estimate is the end-of-window one
+    t_max = x.shape[1]
+    expected = torch.stack([window_loss(net, x[:, :t], full[:, :t], mu, sigma, loss)[0]
+                            for t in range(1, t_max + 1)]).mean()
+    torch.testing.assert_close(val, expected)
+    assert not torch.isclose(val, end)
+    # masked steps count for nothing, in the outputs and in the average over steps
+    x2, mask, _, _ = _batch(2)
+    x3 = x2.clone()
+    x3[0, 3:] = 50.0
+    x3[4, 1:] = -50.0
+    a, _ = window_loss(net, x2, mask, mu, sigma, loss, supervise="every_step")
+    b, _ = window_loss(net, x3, mask, mu, sigma, loss, supervise="every_step")
+    torch.testing.assert_close(a, b)
+    # a window of one valid step weighs one step, not T: row 4 alone = its t = 1 loss
+    one, _ = window_loss(net, x2[4:5], mask[4:5], mu[4:5], sigma[4:5], loss, supervise="every_step")
+    first, _ = window_loss(net, x2[4:5, :1], mask[4:5, :1], mu[4:5], sigma[4:5], loss)
+    torch.testing.assert_close(one, first)
 
 
 @pytest.mark.parametrize("arch", ["lstm", "ff"])
@@ -685,6 +725,23 @@ def test_mixed_window_lengths(trained: dict, tmp_path: Path, monkeypatch: pytest
     assert min(batches) >= 3 and max(batches) <= 20 and len(set(batches)) > 5
     with pytest.raises(ConfigError, match="length_min=30 > length=20"):
         load_iin_train_config(None, length=20, length_min=30)
+
+
+def test_training_with_every_step_supervision(trained: dict, tmp_path: Path) -> None:
+    """supervise: every_step trains, records the option, beats the prior at a short window
+    and at the full one; an unknown value is refused naming the valid ones."""
+    cfg = trained["cfg"].model_copy(update={"supervise": "every_step"})
+    out = tmp_path / "es"
+    summary = train_iin(trained["data"], cfg, out)
+    assert summary["val_accuracy"] > summary["val_prior_accuracy"]
+    assert yaml.safe_load((out / "train.yaml").read_text())["supervise"] == "every_step"
+    net = load_iin(out)
+    test = tmp_path / "test.parquet"
+    make_frame([40] * 20, seed=99, easy=True).to_parquet(test)
+    for res in evaluate(net, read_pairs(test), [2, 20], n=200):
+        assert res["mse_ratio"] < 0.6, res
+    with pytest.raises(ConfigError, match="supervise"):
+        load_iin_train_config(None, supervise="sometimes")
 
 
 @pytest.mark.parametrize("arch,extra", [("lstm", {}), ("lstm", {"layers": 2, "encoder": 1}),

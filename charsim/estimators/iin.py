@@ -47,8 +47,8 @@ class IINEstimator(Estimator):
         self.label = "Proposed (LSTM)" if self.lstm else "Proposed (Feedforward)"
         self.complexity = "O(l d^2)" if self.lstm else "O(d^2)"
         self._state: Any = None
-        self._sums: torch.Tensor | None = None
-        self._counts: torch.Tensor | None = None
+        self._sums: np.ndarray | None = None
+        self._counts: np.ndarray | None = None
 
     def _estimate(self, x: np.ndarray, mask: np.ndarray,
                   decision: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -63,18 +63,18 @@ class IINEstimator(Estimator):
         if batch < 1:
             raise ValueError(f"batch={batch}; need >= 1 windows")
         self._state = None
-        self._sums = torch.zeros(int(batch), 2 * self.net.n, dtype=torch.float64)
-        self._counts = torch.zeros(int(batch), 1, dtype=torch.float64)
+        self._sums = np.zeros((int(batch), 2 * self.net.n))
+        self._counts = np.zeros((int(batch), 1))
 
     def step(self, x_t: Any, valid: Any = None,
              decision: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        # the running sums live in NumPy: at B = 1 a NumPy op costs ~1 us, a torch op ~5 us
         if self._sums is None or self._counts is None:
             raise RuntimeError("call reset(batch) before step()")
         b = len(self._sums)
-        xt = torch.as_tensor(np.asarray(x_t, dtype=np.float32))
+        xt = torch.from_numpy(np.ascontiguousarray(x_t, dtype=np.float32))
         if xt.shape != (b, self.in_dim):
             raise ValueError(f"step input has shape {tuple(xt.shape)}; need (B, D) = {(b, self.in_dim)}")
-        v = torch.ones(b, dtype=torch.bool) if valid is None else torch.as_tensor(np.asarray(valid, dtype=bool))
         with torch.inference_mode():
             dec = None
             if self.net.spec.uses_decisions:
@@ -82,22 +82,20 @@ class IINEstimator(Estimator):
                     raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
                 dec = torch.as_tensor(np.asarray(decision, dtype=bool)).reshape(b, 1)
             mu_t, sg_t, state = self.net.step(xt, self._state, decision=dec)
-            if self.lstm:
-                if valid is None:  # every window has a pair: the new state is the state
-                    self._state = state
-                elif self._state is None:
-                    self._state = tuple(torch.where(v[None, :, None], s, torch.zeros_like(s)) for s in state)
-                else:
-                    self._state = tuple(torch.where(v[None, :, None], s, s0)
-                                        for s, s0 in zip(state, self._state))
-            vals = torch.cat([mu_t, sg_t], dim=-1).double()
-            if valid is None:
-                self._sums += vals
-                self._counts += 1.0
-            else:
-                vm = v[:, None].double()
-                self._sums += vals * vm
-                self._counts += vm
-        avg = (self._sums / self._counts.clamp_min(1.0)).numpy()
+            if self.lstm and valid is None:  # every window has a pair: the new state is the state
+                self._state = state
+            elif self.lstm:  # windows without a pair keep their state
+                v = torch.as_tensor(np.asarray(valid, dtype=bool))[None, :, None]
+                old = self._state if self._state is not None else tuple(torch.zeros_like(s) for s in state)
+                self._state = tuple(torch.where(v, s, s0) for s, s0 in zip(state, old))
+            vals = torch.cat([mu_t, sg_t], dim=-1).numpy()
+        if valid is None:
+            self._sums += vals
+            self._counts += 1.0
+        else:
+            vm = np.asarray(valid, dtype=np.float64)[:, None]
+            self._sums += vals * vm
+            self._counts += vm
+        avg = self._sums / np.maximum(self._counts, 1.0)
         n = self.net.n
-        return avg[:, :n].copy(), avg[:, n:].copy()
+        return avg[:, :n], avg[:, n:]

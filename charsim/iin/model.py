@@ -135,7 +135,11 @@ class IINNet(nn.Module):
 
     def outputs(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Head: features (..., hidden) -> (mu, sigma), each (..., N), constrained."""
-        z = self.head(feat)
+        # the head's layers called functionally: the same numbers as ``self.head(feat)``
+        # without nn.Module's per-call dispatch (~10 us at B = 1, paid every online step)
+        l1, l2 = self.head[0], self.head[2]
+        z = nn.functional.linear(torch.relu(nn.functional.linear(feat, l1.weight, l1.bias)),
+                                 l2.weight, l2.bias)
         mu = self.low + self.span * torch.sigmoid(z[..., : self.n])
         if self.sigma_derived:
             sigma = torch.sqrt(mu)
@@ -196,6 +200,8 @@ class IINNet(nn.Module):
             cs.append(c)
             z = h
         mu, sigma = self.outputs(z)
+        if len(hs) == 1:  # a view instead of a copy
+            return mu, sigma, (hs[0].unsqueeze(0), cs[0].unsqueeze(0))
         return mu, sigma, (torch.stack(hs), torch.stack(cs))
 
 

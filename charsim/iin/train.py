@@ -90,6 +90,13 @@ class IINTrainConfig(BaseModel):
     """Policy that drove the dataset, for ``relabel`` [default: the dataset's, else shipped]."""
     encoder: int = Field(0, ge=0, le=4)
     """LSTM only: per-step ReLU layers before the LSTM [-] (see :class:`IINSpec`)."""
+    supervise: Literal["end", "every_step"] = "end"
+    """Where the loss is taken: on the running average at the end of each window only
+    (``end``, the paper's Algorithm 2), or on the running average after every step of the
+    window, averaged over the steps (``every_step``: each prefix is a shorter window, so one
+    window trains every l from 1 to ``length`` — the estimate the online IIN reports after
+    each new pair). The validation loss uses the same rule; validation accuracy is always
+    the end-of-window one."""
     decision_input: bool = False
     """Give the net the decision flag of every step (did the driver choose a new action
     here, or hold the last one?) as one more input; needs a dataset with charsim metadata
@@ -163,19 +170,42 @@ def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
     return x + torch.randn(x.shape, generator=gen) * scale
 
 
+def prefix_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Running average after every step: (B, T, K) values -> (B, T, K), entry t the mean of
+    the valid (``mask`` (B, T)) steps up to and including t."""
+    if mask is None:
+        m = values.new_ones(values.shape[:2])
+    else:
+        m = mask.to(values.dtype)
+    m = m.unsqueeze(-1)
+    return (values * m).cumsum(dim=1) / m.cumsum(dim=1).clamp_min(1.0)
+
+
 def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor,
                 sigma: torch.Tensor, loss: str,
-                decision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps."""
+                decision: torch.Tensor | None = None,
+                supervise: str = "end") -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps; the
+    loss on that end-of-window average (``supervise="end"``) or the mean over the valid
+    steps of the loss on the running average after each step (``"every_step"``)."""
     m_t, s_t, _ = net(x, decision=decision)
     m_hat = running_average(m_t, mask)
-    s_hat = running_average(s_t, mask)
-    if loss == "mse":
-        val = ((m_hat - mu) ** 2).sum(-1) + ((s_hat - sigma) ** 2).sum(-1)
-    elif loss == "kl":
-        val = net.spec.space().dist.torch_kl((mu, sigma), (m_hat, s_hat)).sum(-1)
+    if supervise == "every_step":
+        m_p, s_p = prefix_average(m_t, mask), prefix_average(s_t, mask)
+        tgt_mu, tgt_sig = mu.unsqueeze(1), sigma.unsqueeze(1)
+        w = mask.to(m_t.dtype)
     else:
-        val = net.spec.space().dist.torch_cross_entropy((mu, sigma), (m_hat, s_hat)).sum(-1)
+        m_p, s_p = m_hat, running_average(s_t, mask)
+        tgt_mu, tgt_sig = mu, sigma
+        w = None
+    if loss == "mse":
+        val = ((m_p - tgt_mu) ** 2).sum(-1) + ((s_p - tgt_sig) ** 2).sum(-1)
+    elif loss == "kl":
+        val = net.spec.space().dist.torch_kl((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
+    else:
+        val = net.spec.space().dist.torch_cross_entropy((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
+    if w is not None:
+        return (val * w).sum() / w.sum().clamp_min(1.0), m_hat
     return val.mean(), m_hat
 
 
@@ -285,7 +315,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                 xt = add_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
                 dec = torch.from_numpy(tflags[idx]) if tflags is not None else None
                 loss, _ = window_loss(net, xt, torch.from_numpy(mask), torch.from_numpy(mu).float(),
-                                      torch.from_numpy(sig).float(), cfg.loss, dec)
+                                      torch.from_numpy(sig).float(), cfg.loss, dec, cfg.supervise)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -296,7 +326,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                     report({"epoch": epoch, "batch": b, "loss": losses[-1]})
             net.eval()
             with torch.inference_mode():
-                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t)
+                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t, cfg.supervise)
             vacc = float(np.mean(space.accuracy(vmu, vm.numpy())))
             rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": float(vl),
                    "val_accuracy": vacc, "wall_s": round(time.time() - t0, 1)}
