@@ -169,6 +169,9 @@ class RewardConfig(_Model):
     """Share of the follower's time gap in the safety term [-]."""
     accel_ref: float = Field(2.0, gt=0.0)
     """Acceleration that costs one comfort unit in ``comfort_accel`` [m/s^2]."""
+    comfort_clip: float = Field(3.0, gt=0.0)
+    """Largest cost of one decision step in ``comfort_accel`` (before the lane-change
+    cost) [-]: beyond it harder braking costs no more [comfort units]."""
     standstill_gap: float = Field(2.0, gt=0.0)
     """s0 of the desired gap s0 + v tau_ref in ``safety_headway`` [m]."""
 

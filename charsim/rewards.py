@@ -128,14 +128,16 @@ def comfort_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
 
 @REWARDS.register("comfort_accel")
 def comfort_accel_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
-    """R3' = -(a / a_ref)^2 - (jerk / jerk_ref)^2 - lane_change_cost * lane_changed, clipped at -3.
+    """R3' = -min((a / a_ref)^2 + (jerk / jerk_ref)^2, clip) - lane_change_cost * lane_changed.
 
     Penalises acceleration itself, not only its changes, so a comfort-minded driver
-    visibly accelerates and brakes more gently (``reward.accel_ref`` [m/s^2]).
+    visibly accelerates and brakes more gently (``reward.accel_ref`` [m/s^2]); the cost of
+    one step is capped at ``reward.comfort_clip`` (default 3: with a_ref 1.5 braking
+    harder than 2.6 m/s^2 costs no more).
     """
     jerk = (x.accel - x.prev_accel) / x.dt
     cost = (x.accel / cfg.accel_ref) ** 2 + (jerk / cfg.jerk_ref) ** 2
-    return -np.minimum(cost, 3.0) - cfg.lane_change_cost * x.lane_changed
+    return -np.minimum(cost, cfg.comfort_clip) - cfg.lane_change_cost * x.lane_changed
 
 
 def reward_components(x: RewardInputs, cfg: RewardConfig) -> FloatArray:

@@ -91,6 +91,14 @@ def test_comfort_accel_penalises_acceleration_itself() -> None:
     np.testing.assert_allclose(r, [0.0, -0.25, -1.0])
 
 
+def test_comfort_accel_cost_is_capped_at_comfort_clip() -> None:
+    x = _inputs(3, accel=[-3.0, -6.0, -9.0], prev_accel=[-3.0, -6.0, -9.0])
+    # default clip 3: braking at 6 and 9 m/s^2 costs the same as at 3.46 m/s^2 (a_ref 2)
+    np.testing.assert_allclose(REWARDS.get("comfort_accel")(x, CFG), [-2.25, -3.0, -3.0])
+    wide = CFG.model_copy(update={"comfort_clip": 16.0})
+    np.testing.assert_allclose(REWARDS.get("comfort_accel")(x, wide), [-2.25, -9.0, -16.0])
+
+
 def test_unknown_component_lists_valid_names() -> None:
     with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, safety_headway, speed, speed_linear"):
         REWARDS.get("sped")
