@@ -299,3 +299,64 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
     assert free["collisions_controlled"] >= 5
     assert guarded["collisions_controlled"] == 0
     assert guarded["arrived_controlled"] > free["arrived_controlled"]
+
+
+def test_comfort_rms_tracks_the_squared_acceleration_of_every_sumo_step(world_factory) -> None:
+    """accel_sq (reward comfort_rms) = mean over the decision's SUMO steps of the squared
+    per-step acceleration: the same seed and actions stepped one SUMO step at a time give
+    the same squares; and it is >= the squared mean acceleration of the decision."""
+    import charsim.sim.world as world_mod
+
+    seen: list = []
+    orig = world_mod.reward_components
+
+    def spy(x, cfg):  # noqa: ANN001, ANN202
+        seen.append(x)
+        return orig(x, cfg)
+
+    def cfg():  # noqa: ANN202
+        return make_cfg(sim={"steps": 1200, "seed": 3}, demand={"density": 700, "controlled_share": 0.5},
+                        control={"decision_interval": 0.5},
+                        reward={"components": ["speed_linear", "safety", "comfort_rms"]})
+
+    def brake(ob):  # noqa: ANN001, ANN202
+        a = np.zeros((len(ob), 2), dtype=np.float32)
+        a[:, 0] = np.where(ob.raw["speed"] > 6.0, -1.0, 0.6)
+        return a
+
+    world_mod.reward_components = spy
+    try:
+        w = world_factory(cfg())
+        whole = []
+        for _ in range(120):
+            ob = w.observe()
+            if len(ob):
+                w.act(ob.ids, brake(ob))
+            w.advance()
+            whole.append(seen[-1])
+        w.close()  # libsumo: one simulation per process
+        seen.clear()
+        w1 = world_factory(cfg())
+        stepped = []
+        for _ in range(120):
+            ob = w1.observe()
+            if len(ob):
+                w1.act(ob.ids, brake(ob))
+            parts = [w1.advance(steps=1) for _ in range(w1.repeat)]
+            stepped.append((parts, seen[-w1.repeat:]))
+    finally:
+        world_mod.reward_components = orig
+    assert w.repeat == 5
+    compared = 0
+    for x, (parts, xs) in zip(whole, stepped):
+        if len(x.speed) == 0:
+            continue
+        assert x.accel_sq is not None and np.all(x.accel_sq >= x.accel**2 - 1e-9)
+        ids = parts[0].ids
+        if not ids or any(p.ids != ids for p in parts) or not all(o == "running" for o in parts[-1].outcome):
+            continue
+        mean_sq = np.mean([xi.accel**2 for xi in xs], axis=0)
+        np.testing.assert_allclose(x.accel_sq, mean_sq, rtol=1e-6, atol=1e-9)
+        compared += 1
+    assert compared > 20
+    assert any(np.any(x.accel_sq > x.accel**2 + 1e-3) for x in whole if len(x.speed))
