@@ -100,7 +100,7 @@ def test_comfort_accel_cost_is_capped_at_comfort_clip() -> None:
 
 
 def test_unknown_component_lists_valid_names() -> None:
-    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, safety_headway, speed, speed_linear"):
+    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, comfort_rms, safety, safety_headway, speed, speed_linear"):
         REWARDS.get("sped")
 
 
