@@ -324,26 +324,23 @@ def test_comfort_rms_tracks_the_squared_acceleration_of_every_sumo_step(world_fa
         a[:, 0] = np.where(ob.raw["speed"] > 6.0, -1.0, 0.6)
         return a
 
-    world_mod.reward_components = spy
-    try:
-        w = world_factory(cfg())
-        whole = []
+    def drive(w, one_step: bool) -> list:  # noqa: ANN001
+        """120 decisions: (transitions, reward inputs) of each, whole or one SUMO step at a time."""
+        out = []
         for _ in range(120):
             ob = w.observe()
             if len(ob):
                 w.act(ob.ids, brake(ob))
-            w.advance()
-            whole.append(seen[-1])
+            parts = [w.advance(steps=1) for _ in range(w.repeat)] if one_step else [w.advance()]
+            out.append((parts, seen[-len(parts):]))
         w.close()  # libsumo: one simulation per process
-        seen.clear()
-        w1 = world_factory(cfg())
-        stepped = []
-        for _ in range(120):
-            ob = w1.observe()
-            if len(ob):
-                w1.act(ob.ids, brake(ob))
-            parts = [w1.advance(steps=1) for _ in range(w1.repeat)]
-            stepped.append((parts, seen[-w1.repeat:]))
+        return out
+
+    world_mod.reward_components = spy
+    try:
+        w = world_factory(cfg())
+        whole = [xs[0] for _, xs in drive(w, one_step=False)]
+        stepped = drive(world_factory(cfg()), one_step=True)
     finally:
         world_mod.reward_components = orig
     assert w.repeat == 5
