@@ -38,12 +38,15 @@ nets: $(STAMP)
 # seeds and ship it with its model card (about an hour on 2 cores).
 POLICY_RUN := runs/models/policy
 POLICY_CMD := charsim train policy --config charsim/models/policy.train.yaml --out $(POLICY_RUN)
+# validation seeds for choosing among the checkpoints (the card's held-out seeds are others)
+SELECT_SEEDS := 2001,2002,2003,2004,2005,2006,2007,2008
 models: models-policy models-iin
 
 models-policy: $(STAMP)
 	rm -rf $(POLICY_RUN)
 	$(VENV)/bin/$(POLICY_CMD)
-	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy.zip --out $(POLICY_RUN)/eval.json
+	$(VENV)/bin/charsim eval checkpoints $(POLICY_RUN) --seeds $(SELECT_SEEDS) --min-transitions 500000 --finalists 2 --workers 2
+	$(VENV)/bin/charsim eval policy --model $(POLICY_RUN)/policy_selected.zip --out $(POLICY_RUN)/eval.json
 	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
 # Then the IINs on datasets of the shipped policy: training (120 episodes, seed 1) and

@@ -1,5 +1,6 @@
 # Training config of the shipped universal policy: make models runs
 #   charsim train policy --config charsim/models/policy.train.yaml --out runs/models/policy
+#   charsim eval checkpoints runs/models/policy ... (see the Makefile), then ships the chosen one
 scenario:
   name: policy
   net: null
@@ -46,10 +47,23 @@ scenario:
     jerk_ref: 5.0
     lane_change_cost: 0.5
     collision_penalty: 10.0
-    progress_weight: 0.8
-    speed_cost: 0.8
+    progress_weight: 0.9
+    speed_cost: 1.0
     follower_weight: 0.0
-    accel_ref: 1.5
+    accel_ref: 2.0
+    comfort_clip: 8.0
+    standstill_gap: 2.0
+  observer:
+    noise: 0.0
+    noise_action: null
+    sensing_range: null
+    position: null
+  inference:
+    enabled: false
+    model: null
+    window: null
+    publish: true
+    publish_interval: 1.0
 steps: 1200000
 slots: 24
 densities:
@@ -58,7 +72,7 @@ densities:
 - 600.0
 - 800.0
 seed: 0
-checkpoint_every: 200000
+checkpoint_every: 100000
 threads: 1
 sac:
   learning_rate: 0.0003

@@ -44,10 +44,12 @@ reward:
   jerk_ref: 5.0
   lane_change_cost: 0.5
   collision_penalty: 10.0
-  progress_weight: 0.8
-  speed_cost: 0.8
+  progress_weight: 0.9
+  speed_cost: 1.0
   follower_weight: 0.0
-  accel_ref: 1.5
+  accel_ref: 2.0
+  comfort_clip: 8.0
+  standstill_gap: 2.0
 # The observer (meta-agent) and the online IIN: every controlled vehicle's character is
 # inferred live from noisy (o, a) pairs and published as SUMO parameters charsim.c_mu.j.
 observer:
