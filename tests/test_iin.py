@@ -257,6 +257,19 @@ def test_every_step_loss_is_the_mean_over_window_prefixes(loss: str) -> None:
     torch.testing.assert_close(one, first)
 
 
+@pytest.mark.parametrize("loss", ["ce", "mse"])
+def test_both_supervision_is_end_plus_every_step(loss: str) -> None:
+    """supervise="both" = the end-of-window loss + the every-step loss, masks respected."""
+    net = tiny_net("lstm")
+    x, mask, mu, sigma = _batch(2)
+    both, m_both = window_loss(net, x, mask, mu, sigma, loss, supervise="both")
+    end, m_end = window_loss(net, x, mask, mu, sigma, loss)
+    every, _ = window_loss(net, x, mask, mu, sigma, loss, supervise="every_step")
+    torch.testing.assert_close(both, end + every)
+    torch.testing.assert_close(m_both, m_end)
+    assert float(every) > 0 and float(end) > 0
+
+
 @pytest.mark.parametrize("arch", ["lstm", "ff"])
 @pytest.mark.parametrize("loss", ["ce", "mse"])
 def test_gradients_reach_every_parameter(arch: str, loss: str) -> None:

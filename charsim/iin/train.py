@@ -90,13 +90,14 @@ class IINTrainConfig(BaseModel):
     """Policy that drove the dataset, for ``relabel`` [default: the dataset's, else shipped]."""
     encoder: int = Field(0, ge=0, le=4)
     """LSTM only: per-step ReLU layers before the LSTM [-] (see :class:`IINSpec`)."""
-    supervise: Literal["end", "every_step"] = "end"
+    supervise: Literal["end", "every_step", "both"] = "end"
     """Where the loss is taken: on the running average at the end of each window only
     (``end``, the paper's Algorithm 2), or on the running average after every step of the
     window, averaged over the steps (``every_step``: each prefix is a shorter window, so one
     window trains every l from 1 to ``length`` — the estimate the online IIN reports after
-    each new pair). The validation loss uses the same rule; validation accuracy is always
-    the end-of-window one."""
+    each new pair), or the sum of the two (``both``: every l is trained and the full window
+    keeps the weight it has under ``end``). The validation loss uses the same rule;
+    validation accuracy is always the end-of-window one."""
     decision_input: bool = False
     """Give the net the decision flag of every step (did the driver choose a new action
     here, or hold the last one?) as one more input; needs a dataset with charsim metadata
@@ -186,27 +187,28 @@ def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tens
                 decision: torch.Tensor | None = None,
                 supervise: str = "end") -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps; the
-    loss on that end-of-window average (``supervise="end"``) or the mean over the valid
-    steps of the loss on the running average after each step (``"every_step"``)."""
+    loss on that end-of-window average (``supervise="end"``), the mean over the valid
+    steps of the loss on the running average after each step (``"every_step"``), or the
+    sum of the two (``"both"``)."""
     m_t, s_t, _ = net(x, decision=decision)
     m_hat = running_average(m_t, mask)
-    if supervise == "every_step":
-        m_p, s_p = prefix_average(m_t, mask), prefix_average(s_t, mask)
-        tgt_mu, tgt_sig = mu.unsqueeze(1), sigma.unsqueeze(1)
+
+    def value(m_p: torch.Tensor, s_p: torch.Tensor, tgt_mu: torch.Tensor, tgt_sig: torch.Tensor) -> torch.Tensor:
+        if loss == "mse":
+            return ((m_p - tgt_mu) ** 2).sum(-1) + ((s_p - tgt_sig) ** 2).sum(-1)
+        dist = net.spec.space().dist
+        if loss == "kl":
+            return dist.torch_kl((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
+        return dist.torch_cross_entropy((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
+
+    total = m_hat.new_zeros(())
+    if supervise in ("end", "both"):
+        total = total + value(m_hat, running_average(s_t, mask), mu, sigma).mean()
+    if supervise in ("every_step", "both"):
         w = mask.to(m_t.dtype)
-    else:
-        m_p, s_p = m_hat, running_average(s_t, mask)
-        tgt_mu, tgt_sig = mu, sigma
-        w = None
-    if loss == "mse":
-        val = ((m_p - tgt_mu) ** 2).sum(-1) + ((s_p - tgt_sig) ** 2).sum(-1)
-    elif loss == "kl":
-        val = net.spec.space().dist.torch_kl((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
-    else:
-        val = net.spec.space().dist.torch_cross_entropy((tgt_mu, tgt_sig), (m_p, s_p)).sum(-1)
-    if w is not None:
-        return (val * w).sum() / w.sum().clamp_min(1.0), m_hat
-    return val.mean(), m_hat
+        val = value(prefix_average(m_t, mask), prefix_average(s_t, mask), mu.unsqueeze(1), sigma.unsqueeze(1))
+        total = total + (val * w).sum() / w.sum().clamp_min(1.0)
+    return total, m_hat
 
 
 def feature_stats(ts: TrajectorySet, noise_obs: float, noise_act: float) -> tuple[np.ndarray, np.ndarray]:
