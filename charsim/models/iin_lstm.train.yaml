@@ -8,7 +8,7 @@ noise: 0.0
 loss: mse          # deterministic expected-mode characters: paper Remark 3.2
 lr: 0.002
 batch: 64
-epochs: 40
+epochs: 60
 batches_per_epoch: 200
 patience: 6
 val_fraction: 0.1
@@ -16,3 +16,6 @@ val_windows: 1024
 seed: 0
 threads: 1
 relabel: 0.8       # share of each batch relabelled with counterfactual characters
+supervise: both    # loss on the end-of-window estimate + on the estimate after every step
+encoder: 1         # one per-step ReLU layer before the LSTM
+length_min: 1      # window lengths drawn per batch from [1, 200]: short windows trained too

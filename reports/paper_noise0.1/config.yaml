@@ -88,6 +88,7 @@ iin_train_base:
   relabel: 0.0
   policy: null
   encoder: 0
+  supervise: end
   decision_input: false
 trained: {}
 irc:
