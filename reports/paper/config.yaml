@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_full3
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T2
 paper:
   quick: false
   n: 1000
@@ -114,42 +114,43 @@ iin_train_base:
   relabel: 0.0
   policy: null
   encoder: 0
+  supervise: end
   decision_input: false
 trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 13
-    stopped: max_minutes
-    val_accuracy: 0.9457406959030599
-    wall_time_s: 124.5
+    epochs_run: 23
+    stopped: early stopping
+    val_accuracy: 0.9569865227988772
+    wall_time_s: 124.2
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
     epochs_run: 21
-    stopped: early stopping
-    val_accuracy: 0.9453066085695447
-    wall_time_s: 116.4
+    stopped: max_minutes
+    val_accuracy: 0.9579465229061969
+    wall_time_s: 121.4
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 29
+    epochs_run: 23
     stopped: max_minutes
-    val_accuracy: 0.9471964648222626
-    wall_time_s: 123.5
+    val_accuracy: 0.9553968967627349
+    wall_time_s: 121.8
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 28
+    epochs_run: 23
     stopped: max_minutes
-    val_accuracy: 0.9395829422523754
-    wall_time_s: 122.2
+    val_accuracy: 0.9440162094753982
+    wall_time_s: 122.9
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -157,8 +158,8 @@ trained:
     arch: lstm
     epochs_run: 30
     stopped: epochs
-    val_accuracy: 0.9290229006608641
-    wall_time_s: 31.4
+    val_accuracy: 0.9312334994693751
+    wall_time_s: 35.7
     length: 10
     noise: 0.0
   lstm_l50_s0:
@@ -166,44 +167,44 @@ trained:
     arch: lstm
     epochs_run: 27
     stopped: early stopping
-    val_accuracy: 0.9385650150539473
-    wall_time_s: 64.6
+    val_accuracy: 0.9459422833416594
+    wall_time_s: 69.7
     length: 50
     noise: 0.0
   lstm_l200_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 9
     stopped: max_minutes
-    val_accuracy: 0.9496506808478524
-    wall_time_s: 131.2
+    val_accuracy: 0.9533397597842275
+    wall_time_s: 120.9
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 10
+    epochs_run: 11
     stopped: max_minutes
-    val_accuracy: 0.9563298307440867
-    wall_time_s: 131.4
+    val_accuracy: 0.9573160982013127
+    wall_time_s: 124.5
     length: 200
     noise: 0.0
   lstm_poisson:
     data: poisson_train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 9
     stopped: max_minutes
-    val_accuracy: 0.9691519781739284
-    wall_time_s: 132.4
+    val_accuracy: 0.9681712529192013
+    wall_time_s: 120.1
     length: 200
     noise: 0.0
   lstm_gamma:
     data: gamma_train.parquet
     arch: lstm
-    epochs_run: 9
-    stopped: early stopping
-    val_accuracy: 0.9606601077183745
-    wall_time_s: 98.9
+    epochs_run: 11
+    stopped: max_minutes
+    val_accuracy: 0.9634317754464564
+    wall_time_s: 130.0
     length: 200
     noise: 0.0
 irc:
