@@ -198,3 +198,45 @@ def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], report: tuple
     assert "--table1-only" in md and "sigma_test = 0.1" in md and "## Figure 2" not in md
     est = pd.read_parquet(out / "estimates.parquet")
     assert set(est.experiment) == {"table1"} and (est.noise == 0.1).all()
+
+
+class _CountingOnline:
+    """An online estimator stand-in that records every step and reset it is given."""
+
+    online = True
+
+    def __init__(self) -> None:
+        self.steps: list[tuple[int, float]] = []
+        self.resets = 0
+
+    def reset(self, batch: int) -> None:
+        assert batch == 1
+        self.resets += 1
+
+    def step(self, x_t, decision=None) -> None:  # noqa: ANN001
+        assert x_t.shape[0] == 1
+        self.steps.append((self.resets, float(x_t[0, 0])))
+
+
+def test_online_update_times_the_same_number_of_steps_for_any_window_length() -> None:
+    """_online_update: exactly ``steps`` timed updates over the windows in turn (a fresh
+    state per window, round again when they hold fewer), valid steps only; None offline."""
+    import numpy as np
+
+    from charsim.evaluation.paper import _online_update
+
+    x = np.arange(3 * 4 * 2, dtype=np.float32).reshape(3, 4, 2)
+    mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)
+    dec = np.ones((3, 4), dtype=bool)
+    est = _CountingOnline()
+    got = _online_update(est, x, mask, dec, 11)  # type: ignore[arg-type]
+    assert isinstance(got, float) and got >= 0.0
+    assert len(est.steps) == 11
+    # windows 0, 1, 2 (3 + 2 + 4 valid steps), then window 0 again for the last 2
+    assert est.resets == 4
+    assert [v for _, v in est.steps] == [0, 2, 4, 8, 10, 16, 18, 20, 22, 0, 2]
+    assert _online_update(est, x, np.zeros_like(mask), dec, 5) is None  # type: ignore[arg-type]
+    offline = _CountingOnline()
+    offline.online = False
+    assert _online_update(offline, x, mask, dec, 5) is None  # type: ignore[arg-type]
+    assert offline.steps == []

@@ -147,8 +147,12 @@ class PaperConfig(BaseModel):
     """IRC Monte Carlo draws per iteration on sampled-mode data [-]."""
     model_noise: float = Field(0.05, gt=0.0)
     """Likelihood noise floor sigma_model of IRC and VI [normalised action units]."""
-    latency_repeats: int = Field(5, ge=1)
+    latency_repeats: int = Field(20, ge=1)
     """Single-window (B = 1) timings per method and l [-]; the median is reported."""
+    online_steps: int = Field(1000, ge=1)
+    """Timed online updates (B = 1) per online method and l, over as many windows as that
+    takes (the cost of one update does not depend on l, so every cell gets the same
+    number of samples) [-]; the median is reported."""
     bins: int = Field(10, ge=2)
     """Bins of the true c_mu in Figures 4 and 5 [-]."""
     seed: int = Field(0, ge=0)
@@ -183,7 +187,7 @@ def quick_config(**overrides: Any) -> PaperConfig:
         quick=True, n=200, lengths=(10, 100, 200), sigma_train=(0.0, 0.1), sigma_test=(0.0, 0.1, 0.2),
         robust_length=50, l_train=(10, 50), l_test=(10, 50, 100), family_lengths=(50, 100),
         family_l_train=50, episodes=1, held_out_episodes=1, episode_s=60.0, density=(600.0,),
-        train_minutes=0.5, irc_k=30, vi_k=30, vi_samples=2, mc_samples=4, latency_repeats=2, bins=5)
+        train_minutes=0.5, irc_k=30, vi_k=30, vi_samples=2, mc_samples=4, latency_repeats=2, online_steps=50, bins=5)
     base.update({k: v for k, v in overrides.items() if v is not None})
     return make_config(base)
 
@@ -286,23 +290,27 @@ def _latency(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray, r
 
 
 def _online_update(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray,
-                   repeats: int) -> float | None:
+                   steps: int) -> float | None:
     """Median wall time of one online update [s]: a new (õ, ã) pair of one vehicle in, the
-    updated estimate out (``step`` at B = 1), over the steps of ``repeats`` windows.
+    updated estimate out (``step`` at B = 1), over ``steps`` timed updates — the windows
+    in turn from a fresh state each (and round again if they hold fewer steps).
 
     ``None`` for estimators without an online step (IRC and trajectory VI refit the whole
     window for a new estimate: their cost per new estimate is ``_latency``).
     """
-    if not est.online:
+    if not est.online or not mask.any():
         return None
-    times = []
-    for i in range(min(repeats, len(x))):
+    times: list[float] = []
+    i = 0
+    while len(times) < steps:
+        w = i % len(x)
+        i += 1
         est.reset(1)
-        for t in np.flatnonzero(mask[i]):
+        for t in np.flatnonzero(mask[w])[: steps - len(times)]:
             t0 = time.perf_counter()
-            est.step(x[i:i + 1, t], decision=dec[i:i + 1, t])
+            est.step(x[w:w + 1, t], decision=dec[w:w + 1, t])
             times.append(time.perf_counter() - t0)
-    return float(np.median(times)) if times else None
+    return float(np.median(times))
 
 
 def binned(df: pd.DataFrame, n_char: int, bins: int, low: float, high: float,
@@ -487,7 +495,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                         space.prior_mean(), (len(traj), space.n))).mean()),
                     "seconds_per_inference": res.seconds_per_inference,
                     "latency_s": _latency(est, x, mask, dec, cfg.latency_repeats),
-                    "online_update_s": _online_update(est, x, mask, dec, cfg.latency_repeats),
+                    "online_update_s": _online_update(est, x, mask, dec, cfg.online_steps),
                     "complexity": PAPER_COMPLEXITY.get(est.label, est.complexity),
                     "paper_accuracy_mean": paper[0] if paper else None,
                     "paper_accuracy_pm": paper[1] if paper else None,
@@ -715,7 +723,8 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
               "## Table 1", "",
               "Accuracy 1 − ‖c_mu − ĉ_mu‖²/N: mean ± 3 std over the inferences (3 s.e. in brackets); the paper's "
               "value beside it. Run time: s/inference of one batched call over all windows / median latency of "
-              "one window alone (B = 1) / median time of one online update (B = 1: one new pair in, the "
+              f"one window alone (B = 1, {cfg.latency_repeats} windows) / median time of one online update "
+              f"({cfg.online_steps} updates, B = 1: one new pair in, the "
               "updated estimate out; online estimators only — IRC and trajectory VI refit the window for every "
               "new estimate); "
               "the paper's run time (for the LSTM \"based on a sample\": 200 samples = 1.153 s).", "",
