@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T2
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T3
 paper:
   quick: false
   n: 1000
@@ -55,7 +55,8 @@ paper:
   vi_samples: 4
   mc_samples: 16
   model_noise: 0.05
-  latency_repeats: 5
+  latency_repeats: 20
+  online_steps: 1000
   bins: 10
   seed: 0
 train: runs/models/data/train.parquet
@@ -120,37 +121,37 @@ trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 23
-    stopped: early stopping
+    epochs_run: 22
+    stopped: max_minutes
     val_accuracy: 0.9569865227988772
-    wall_time_s: 124.2
+    wall_time_s: 120.8
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
-    epochs_run: 21
+    epochs_run: 22
     stopped: max_minutes
-    val_accuracy: 0.9579465229061969
-    wall_time_s: 121.4
+    val_accuracy: 0.9581819348460309
+    wall_time_s: 122.9
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 23
+    epochs_run: 20
     stopped: max_minutes
-    val_accuracy: 0.9553968967627349
-    wall_time_s: 121.8
+    val_accuracy: 0.9461026387025687
+    wall_time_s: 122.2
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 23
+    epochs_run: 20
     stopped: max_minutes
-    val_accuracy: 0.9440162094753982
-    wall_time_s: 122.9
+    val_accuracy: 0.9424899246323867
+    wall_time_s: 123.8
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -159,7 +160,7 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9312334994693751
-    wall_time_s: 35.7
+    wall_time_s: 38.9
     length: 10
     noise: 0.0
   lstm_l50_s0:
@@ -168,43 +169,43 @@ trained:
     epochs_run: 27
     stopped: early stopping
     val_accuracy: 0.9459422833416594
-    wall_time_s: 69.7
+    wall_time_s: 80.6
     length: 50
     noise: 0.0
   lstm_l200_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 9
+    epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9533397597842275
-    wall_time_s: 120.9
+    wall_time_s: 130.8
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9573160982013127
-    wall_time_s: 124.5
+    wall_time_s: 132.3
     length: 200
     noise: 0.0
   lstm_poisson:
     data: poisson_train.parquet
     arch: lstm
-    epochs_run: 9
+    epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9681712529192013
-    wall_time_s: 120.1
+    wall_time_s: 124.8
     length: 200
     noise: 0.0
   lstm_gamma:
     data: gamma_train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9634317754464564
-    wall_time_s: 130.0
+    wall_time_s: 123.8
     length: 200
     noise: 0.0
 irc:

@@ -56,7 +56,8 @@ paper:
   vi_samples: 4
   mc_samples: 16
   model_noise: 0.05
-  latency_repeats: 5
+  latency_repeats: 20
+  online_steps: 1000
   bins: 10
   seed: 0
 train: (not needed)
