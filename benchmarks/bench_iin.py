@@ -9,20 +9,30 @@ same network (what an IIN without carried state would do every step). One torch 
 best of ``repeats`` rounds of ``steps`` steps. Goal: <= 10 us per vehicle-step at 100
 vehicles, and constant in trajectory length (checked by timing the update after 10 and
 after 1000 steps of history).
+
+A second baseline, also measured here: the same network's step through torch
+(:meth:`IINNet.step`, state carried, no slot bookkeeping) — what the online path cost
+before it ran the NumPy :class:`~charsim.iin.kernel.StepKernel`. NumPy's BLAS is held to one
+thread like torch's, so both sides get one core.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before NumPy loads its BLAS: one core, like torch
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path
 
-import numpy as np
-import torch
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
-from charsim.iin.model import IINNet, IINSpec, load_iin, shipped_iin_path
-from charsim.iin.online import OnlineIIN
+from charsim.iin.model import IINNet, IINSpec, load_iin, shipped_iin_path  # noqa: E402
+from charsim.iin.online import OnlineIIN  # noqa: E402
 
 
 def _net(model: str | None) -> IINNet:
@@ -46,6 +56,20 @@ def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int) -> flo
         for _ in range(steps):
             on.update(ids, x)
         best = min(best, (time.perf_counter() - t0) / steps)
+    return best
+
+
+def time_torch_step(net: IINNet, n: int, steps: int, repeats: int) -> float:
+    """Seconds per step of ``n`` vehicles through torch's :meth:`IINNet.step`, state carried."""
+    x = torch.randn(n, net.spec.in_dim)
+    best = float("inf")
+    with torch.inference_mode():
+        _, _, state = net.step(x)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                mu, sg, state = net.step(x, state)
+            best = min(best, (time.perf_counter() - t0) / steps)
     return best
 
 
@@ -76,19 +100,22 @@ def main() -> None:
     print(f"IIN {net.spec.arch} hidden {net.spec.hidden} layers {net.spec.layers}, 1 torch thread; "
           f"baseline: recompute {args.history} steps")
     print(f"{'vehicles':>8} {'online us/veh-step':>19} {'after 1000 steps':>17} "
-          f"{'recompute us/veh-step':>22} {'speed-up':>9}")
+          f"{'recompute us/veh-step':>22} {'speed-up':>9} {'torch step us/veh-step':>23} {'kernel gain':>12}")
     for n in (1, 10, 100, 500):
         steps = 200 if n <= 100 else 50
         on = time_online(net, n, steps, warm=10, repeats=args.repeats)
         on_long = time_online(net, n, steps, warm=1000, repeats=args.repeats)
         rc = time_recompute(net, n, args.history, max(steps // 20, 3), max(args.repeats // 2, 2))
+        ts = time_torch_step(net, n, steps, args.repeats)
         row = {"vehicles": n, "online_us_per_vehicle_step": 1e6 * on / n,
                "online_after_1000_us_per_vehicle_step": 1e6 * on_long / n,
-               "recompute_us_per_vehicle_step": 1e6 * rc / n, "speedup": rc / on}
+               "recompute_us_per_vehicle_step": 1e6 * rc / n, "speedup": rc / on,
+               "torch_step_us_per_vehicle_step": 1e6 * ts / n, "kernel_gain": ts / on}
         rows.append(row)
         print(f"{n:8d} {row['online_us_per_vehicle_step']:19.2f} "
               f"{row['online_after_1000_us_per_vehicle_step']:17.2f} "
-              f"{row['recompute_us_per_vehicle_step']:22.2f} {row['speedup']:8.1f}x")
+              f"{row['recompute_us_per_vehicle_step']:22.2f} {row['speedup']:8.1f}x "
+              f"{row['torch_step_us_per_vehicle_step']:23.2f} {row['kernel_gain']:11.2f}x")
     at100 = next(r for r in rows if r["vehicles"] == 100)
     ok = at100["online_us_per_vehicle_step"] <= 10.0
     print(f"goal <= 10 us per vehicle-step at 100 vehicles: "

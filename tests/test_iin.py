@@ -777,3 +777,41 @@ def test_single_step_equals_the_sequence_forward(arch: str, extra: dict) -> None
             assert state[0].shape == (spec.layers, 3, 8)
             _, _, full = net(x, decision=dec)
             assert torch.allclose(state[0], full[0], atol=1e-6) and torch.allclose(state[1], full[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("arch,extra", [("lstm", {}), ("lstm", {"layers": 2, "encoder": 1}),
+                                        ("lstm", {"decision_repeat": 5}), ("ff", {"layers": 2}),
+                                        ("lstm", {"family": "poisson", "low": 0.5, "high": 4.0})])
+def test_numpy_step_kernel_equals_the_torch_step(arch: str, extra: dict) -> None:
+    """StepKernel (the online path's NumPy step) = IINNet.step to float32 rounding."""
+    from charsim.iin.kernel import StepKernel
+
+    torch.manual_seed(1)
+    spec = IINSpec(arch=arch, hidden=8, **extra)  # type: ignore[arg-type]
+    d = spec.in_dim
+    net = IINNet(spec, np.linspace(-1, 1, d).astype(np.float32), np.linspace(1, 2, d)).eval()
+    with torch.no_grad():  # large weights: saturated gates and softplus far from 0 are covered
+        for p in net.parameters():
+            p.mul_(4.0)
+    kern = StepKernel(net)
+    assert kern.recurrent == (arch == "lstm")
+    x = 3.0 * np.random.default_rng(2).standard_normal((4, 15, d)).astype(np.float32)
+    dec = np.random.default_rng(3).random((4, 15)) < 0.3 if spec.uses_decisions else None
+    st_t, st_k = None, None
+    with torch.inference_mode():
+        for t in range(15):
+            d_t = None if dec is None else dec[:, t]
+            m_t, s_t, st_t = net.step(torch.from_numpy(x[:, t]), st_t,
+                                      decision=None if d_t is None else torch.from_numpy(d_t).reshape(4, 1))
+            out, st_k = kern(x[:, t], st_k, d_t)
+            assert out.dtype == np.float32 and out.shape == (4, 2 * net.n)
+            np.testing.assert_allclose(out[:, :net.n], m_t.numpy(), rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(out[:, net.n:], s_t.numpy(), rtol=1e-5, atol=1e-5)
+            if arch == "lstm":
+                np.testing.assert_allclose(st_k[0], st_t[0].numpy(), atol=1e-5)
+                np.testing.assert_allclose(st_k[1], st_t[1].numpy(), rtol=1e-5, atol=1e-5)
+            else:
+                assert st_k is None
+    if spec.uses_decisions:
+        with pytest.raises(ValueError, match="decision"):
+            kern(x[:, 0], None, None)

@@ -96,7 +96,7 @@ def test_table1_columns_rows_and_paper_numbers(report: tuple[Path, str]) -> None
     assert irc.seconds_per_inference > lstm.seconds_per_inference  # the IIN is the fast one
     md = (out / "REPORT.md").read_text()
     assert "## Table 1" in md and "0.9633" in md and "91.472 s" in md and "Quick version" in md
-    assert "online update (B=1)" in md and "over one online update of the LSTM" in md
+    assert "online update (B=1)" in md and "over one online update of the LSTM" in md and "timed in turn" in md
     assert "charsim eval paper" in md and "--quick" in md  # the command that made it
     for f in ("fig2_robustness.png", "fig3_length.png", "fig4_true_vs_inferred.png", "fig5_families.png"):
         assert f"]({f})" in md
@@ -129,9 +129,10 @@ def test_figure_tables_and_every_inference(report: tuple[Path, str]) -> None:
                                "lstm_online_update>=1000x_faster_than_irc_estimate",
                                "lstm_accuracy>=vi", "lstm_accuracy>=feedforward"}
     t1j = pd.DataFrame(s["table1"])
-    irc_est = t1j[t1j.method == "IRC"].set_index("l").latency_s
-    upd = t1j[t1j.method == "Proposed (LSTM)"].set_index("l").online_update_s
-    assert s["goals"]["lstm_online_update>=1000x_faster_than_irc_estimate"] == bool((irc_est >= 1000 * upd).all())
+    lstm = t1j[t1j.method == "Proposed (LSTM)"].set_index("l")
+    assert (lstm.interleaved_rounds == q.latency_repeats).all() and (lstm.interleaved_speedup > 1).all()
+    assert s["goals"]["lstm_online_update>=1000x_faster_than_irc_estimate"] == bool(
+        (lstm.interleaved_speedup >= 1000).all())
     assert s["quick"] is True and "REPORT.md" in s["files"]
 
 
@@ -229,14 +230,55 @@ def test_online_update_times_the_same_number_of_steps_for_any_window_length() ->
     mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)
     dec = np.ones((3, 4), dtype=bool)
     est = _CountingOnline()
-    got = _online_update(est, x, mask, dec, 11)  # type: ignore[arg-type]
+    got, n = _online_update(est, x, mask, dec, 11)  # type: ignore[arg-type]
     assert isinstance(got, float) and got >= 0.0
-    assert len(est.steps) == 11
+    assert len(est.steps) == 11 == n
     # windows 0, 1, 2 (3 + 2 + 4 valid steps), then window 0 again for the last 2
     assert est.resets == 4
     assert [v for _, v in est.steps] == [0, 2, 4, 8, 10, 16, 18, 20, 22, 0, 2]
-    assert _online_update(est, x, np.zeros_like(mask), dec, 5) is None  # type: ignore[arg-type]
+    assert _online_update(est, x, np.zeros_like(mask), dec, 5) == (None, 0)  # type: ignore[arg-type]
     offline = _CountingOnline()
     offline.online = False
-    assert _online_update(offline, x, mask, dec, 5) is None  # type: ignore[arg-type]
+    assert _online_update(offline, x, mask, dec, 5) == (None, 0)  # type: ignore[arg-type]
     assert offline.steps == []
+    # a time budget stops it early, but not before min_steps
+    slow = _CountingOnline()
+    _, n = _online_update(slow, x, mask, dec, 1000, budget_s=0.0, min_steps=4)  # type: ignore[arg-type]
+    assert n == 4 == len(slow.steps)
+
+
+class _Refit:
+    """An offline estimator stand-in whose fit takes a set wall time."""
+
+    online = False
+
+    def __init__(self, wall: float) -> None:
+        self.wall = wall
+        self.windows: list[float] = []
+
+    def estimate(self, x, mask, dec):  # noqa: ANN001
+        import types
+        self.windows.append(float(x[0, 0, 0]))
+        return types.SimpleNamespace(wall_s=self.wall)
+
+
+def test_interleaved_speedup_alternates_one_fit_and_a_block_of_updates() -> None:
+    """_interleaved_speedup: per round one refit of window i, then ``block`` updates on
+    window i's valid pairs (a fresh state when they run out); the ratio of medians."""
+    import numpy as np
+
+    from charsim.evaluation.paper import _interleaved_speedup
+
+    x = np.arange(3 * 4 * 2, dtype=np.float32).reshape(3, 4, 2)
+    mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)
+    dec = np.ones((3, 4), dtype=bool)
+    on, refit = _CountingOnline(), _Refit(wall=0.5)
+    got = _interleaved_speedup(on, refit, x, mask, dec, rounds=4, block=5)  # type: ignore[arg-type]
+    assert refit.windows == [0, 8, 16, 0]  # windows 0, 1, 2, 0
+    assert len(on.steps) == 20
+    # round 2 (window 1, 2 valid pairs): 2 + 2 + 1 updates, a reset each time they run out
+    assert [v for _, v in on.steps[5:10]] == [8, 10, 8, 10, 8]
+    assert on.resets == 2 + 3 + 2 + 2  # 3, 2, 4, 3 valid pairs for 5 updates each
+    assert got["interleaved_rounds"] == 4 and got["interleaved_irc_s"] == 0.5
+    assert got["interleaved_speedup"] == pytest.approx(0.5 / got["interleaved_update_s"], rel=0.5)
+    assert got["interleaved_speedup"] > 1.0

@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-
 from charsim.estimators.base import Estimator, register_estimator
 from charsim.iin.infer import window_estimates
+from charsim.iin.kernel import StepKernel
 from charsim.iin.model import IINNet, load_iin, shipped_iin_path
 
 
@@ -47,6 +46,7 @@ class IINEstimator(Estimator):
         self.label = "Proposed (LSTM)" if self.lstm else "Proposed (Feedforward)"
         self.complexity = "O(l d^2)" if self.lstm else "O(d^2)"
         self._state: Any = None
+        self._kernel: StepKernel | None = None
         self._sums: np.ndarray | None = None
         self._counts: np.ndarray | None = None
 
@@ -63,32 +63,35 @@ class IINEstimator(Estimator):
         if batch < 1:
             raise ValueError(f"batch={batch}; need >= 1 windows")
         self._state = None
+        self._kernel = StepKernel(self.net)  # a fresh weight snapshot per run of steps
         self._sums = np.zeros((int(batch), 2 * self.net.n))
         self._counts = np.zeros((int(batch), 1))
 
     def step(self, x_t: Any, valid: Any = None,
              decision: Any = None) -> tuple[np.ndarray, np.ndarray]:
-        # the running sums live in NumPy: at B = 1 a NumPy op costs ~1 us, a torch op ~5 us
+        # the network's step in NumPy (StepKernel) and the running sums in NumPy: at B = 1
+        # a NumPy op costs ~1 us, a torch op ~5 us
         if self._sums is None or self._counts is None:
             raise RuntimeError("call reset(batch) before step()")
         b = len(self._sums)
-        xt = torch.from_numpy(np.ascontiguousarray(x_t, dtype=np.float32))
+        xt = np.asarray(x_t, dtype=np.float32)
         if xt.shape != (b, self.in_dim):
             raise ValueError(f"step input has shape {tuple(xt.shape)}; need (B, D) = {(b, self.in_dim)}")
-        with torch.inference_mode():
-            dec = None
-            if self.net.spec.uses_decisions:
-                if decision is None:
-                    raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
-                dec = torch.as_tensor(np.asarray(decision, dtype=bool)).reshape(b, 1)
-            mu_t, sg_t, state = self.net.step(xt, self._state, decision=dec)
-            if self.lstm and valid is None:  # every window has a pair: the new state is the state
-                self._state = state
-            elif self.lstm:  # windows without a pair keep their state
-                v = torch.as_tensor(np.asarray(valid, dtype=bool))[None, :, None]
-                old = self._state if self._state is not None else tuple(torch.zeros_like(s) for s in state)
-                self._state = tuple(torch.where(v, s, s0) for s, s0 in zip(state, old))
-            vals = torch.cat([mu_t, sg_t], dim=-1).numpy()
+        dec = None
+        if self.net.spec.uses_decisions:
+            if decision is None:
+                raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
+            dec = np.asarray(decision, dtype=bool).reshape(b)
+        if self._kernel is None:
+            self._kernel = StepKernel(self.net)
+        vals, state = self._kernel(xt, self._state, dec)
+        if self.lstm and valid is None:  # every window has a pair: the new state is the state
+            self._state = state
+        elif self.lstm:  # windows without a pair keep their state
+            assert state is not None
+            v = np.asarray(valid, dtype=bool)[None, :, None]
+            old = self._state if self._state is not None else self._kernel.zeros(b)
+            self._state = (np.where(v, state[0], old[0]), np.where(v, state[1], old[1]))
         if valid is None:
             self._sums += vals
             self._counts += 1.0

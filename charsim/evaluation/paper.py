@@ -153,6 +153,9 @@ class PaperConfig(BaseModel):
     """Timed online updates (B = 1) per online method and l, over as many windows as that
     takes (the cost of one update does not depend on l, so every cell gets the same
     number of samples) [-]; the median is reported."""
+    online_budget_s: float = Field(10.0, gt=0.0)
+    """Stop timing one method's online updates once they took this long (VI refits per new
+    pair, ~0.2 s each), after at least ``latency_repeats`` of them [s]."""
     bins: int = Field(10, ge=2)
     """Bins of the true c_mu in Figures 4 and 5 [-]."""
     seed: int = Field(0, ge=0)
@@ -290,27 +293,69 @@ def _latency(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray, r
 
 
 def _online_update(est: Estimator, x: np.ndarray, mask: np.ndarray, dec: np.ndarray,
-                   steps: int) -> float | None:
-    """Median wall time of one online update [s]: a new (õ, ã) pair of one vehicle in, the
-    updated estimate out (``step`` at B = 1), over ``steps`` timed updates — the windows
-    in turn from a fresh state each (and round again if they hold fewer steps).
+                   steps: int, budget_s: float = math.inf, min_steps: int = 1) -> tuple[float | None, int]:
+    """Median wall time of one online update [s] and how many were timed: a new (õ, ã) pair
+    of one vehicle in, the updated estimate out (``step`` at B = 1), over ``steps`` timed
+    updates — the windows in turn from a fresh state each (and round again if they hold
+    fewer steps) — or fewer once they took ``budget_s`` (at least ``min_steps``).
 
-    ``None`` for estimators without an online step (IRC and trajectory VI refit the whole
-    window for a new estimate: their cost per new estimate is ``_latency``).
+    ``(None, 0)`` for estimators without an online step (IRC and trajectory VI refit the
+    whole window for a new estimate: their cost per new estimate is ``_latency``).
     """
     if not est.online or not mask.any():
-        return None
+        return None, 0
     times: list[float] = []
     i = 0
-    while len(times) < steps:
+    spent = 0.0
+    while len(times) < steps and (spent < budget_s or len(times) < min_steps):
         w = i % len(x)
         i += 1
         est.reset(1)
         for t in np.flatnonzero(mask[w])[: steps - len(times)]:
             t0 = time.perf_counter()
             est.step(x[w:w + 1, t], decision=dec[w:w + 1, t])
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            spent += dt
+            if spent >= budget_s and len(times) >= min_steps:
+                break
+    return float(np.median(times)), len(times)
+
+
+def _interleaved_speedup(online: Estimator, refit: Estimator, x: np.ndarray, mask: np.ndarray,
+                         dec: np.ndarray, rounds: int, block: int) -> dict[str, float]:
+    """IRC's time for one estimate over the LSTM's time for one online update, measured in
+    turn so that both see the same machine: each round fits window i alone with ``refit``
+    (B = 1), then times ``block`` online updates of ``online`` on window i's pairs; the
+    ratio of the round's fit to the median of its updates, median over ``rounds`` rounds.
+
+    A machine whose speed drifts over seconds (shared cores) moves both sides of a round
+    together, where separately timed cells can land in different stretches.
+    """
+    ratios, fits, ups = [], [], []
+    for r in range(rounds):
+        i = r % len(x)
+        steps = np.flatnonzero(mask[i])
+        if not len(steps):
+            continue
+        fit = refit.estimate(x[i:i + 1], mask[i:i + 1], dec[i:i + 1]).wall_s
+        times = []
+        online.reset(1)
+        for k in range(block):
+            t = steps[k % len(steps)]
+            if k and k % len(steps) == 0:
+                online.reset(1)
+            t0 = time.perf_counter()
+            online.step(x[i:i + 1, t], decision=dec[i:i + 1, t])
             times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        up = float(np.median(times))
+        ratios.append(fit / up)
+        fits.append(fit)
+        ups.append(up)
+    if not ratios:
+        return {}
+    return {"interleaved_speedup": float(np.median(ratios)), "interleaved_irc_s": float(np.median(fits)),
+            "interleaved_update_s": float(np.median(ups)), "interleaved_rounds": len(ratios)}
 
 
 def binned(df: pd.DataFrame, n_char: int, bins: int, low: float, high: float,
@@ -495,7 +540,9 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                         space.prior_mean(), (len(traj), space.n))).mean()),
                     "seconds_per_inference": res.seconds_per_inference,
                     "latency_s": _latency(est, x, mask, dec, cfg.latency_repeats),
-                    "online_update_s": _online_update(est, x, mask, dec, cfg.online_steps),
+                    **dict(zip(("online_update_s", "online_updates"),
+                               _online_update(est, x, mask, dec, cfg.online_steps, cfg.online_budget_s,
+                                              cfg.latency_repeats))),
                     "complexity": PAPER_COMPLEXITY.get(est.label, est.complexity),
                     "paper_accuracy_mean": paper[0] if paper else None,
                     "paper_accuracy_pm": paper[1] if paper else None,
@@ -505,6 +552,11 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
                     ll = res.info["loglik"]
                     t1_rows[-1]["irc_loglik_first"] = float(ll[0].mean())
                     t1_rows[-1]["irc_loglik_last"] = float(ll[-1].mean())
+            if "lstm" in keys and "irc" in keys:  # the online speed-up, timed in turn
+                tick(f"Table 1: LSTM update vs IRC fit in turn, l={ln}")
+                row = next(r for r in t1_rows if r["method"] == methods["lstm"].label and r["l"] == ln)
+                row.update(_interleaved_speedup(methods["lstm"], methods["irc"], x, mask, dec,
+                                                cfg.latency_repeats, max(cfg.online_steps // cfg.latency_repeats, 1)))
 
         # -- Figure 2: robustness, accuracy over sigma_test per sigma_train (l = robust_length)
         f2_rows = []
@@ -691,10 +743,10 @@ def _goals(t1: pd.DataFrame) -> dict[str, bool]:
         f"lstm>={SPEEDUP_GOAL:g}x_faster_than_irc_per_inference":
             all(spi("IRC", ln) >= SPEEDUP_GOAL * spi("Proposed (LSTM)", ln) for ln in ls),
         # the paper's convention: the LSTM's time "based on a sample" (one new pair, the
-        # online update) against IRC's time for one estimate (a k-iteration fit, B = 1)
+        # online update) against IRC's time for one estimate (a k-iteration fit, B = 1),
+        # both timed in turn (_interleaved_speedup)
         f"lstm_online_update>={SPEEDUP_GOAL:g}x_faster_than_irc_estimate":
-            all(cell("IRC", ln, "latency_s") >= SPEEDUP_GOAL * cell("Proposed (LSTM)", ln, "online_update_s")
-                for ln in ls),
+            all(cell("Proposed (LSTM)", ln, "interleaved_speedup") >= SPEEDUP_GOAL for ln in ls),
         "lstm_accuracy>=vi": min(lstm_acc) >= acc("VI", 1),
         "lstm_accuracy>=feedforward": min(lstm_acc) >= acc("Proposed (Feedforward)", 1),
     }
@@ -724,7 +776,7 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
               "Accuracy 1 − ‖c_mu − ĉ_mu‖²/N: mean ± 3 std over the inferences (3 s.e. in brackets); the paper's "
               "value beside it. Run time: s/inference of one batched call over all windows / median latency of "
               f"one window alone (B = 1, {cfg.latency_repeats} windows) / median time of one online update "
-              f"({cfg.online_steps} updates, B = 1: one new pair in, the "
+              f"({cfg.online_steps} updates, or as many as {cfg.online_budget_s:g} s allow, B = 1: one new pair in, the "
               "updated estimate out; online estimators only — IRC and trajectory VI refit the window for every "
               "new estimate); "
               "the paper's run time (for the LSTM \"based on a sample\": 200 samples = 1.153 s).", "",
@@ -754,6 +806,11 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
         f"{irc.at[ln, 'latency_s'] / lstm.at[ln, 'latency_s']:.0f}x" for ln in lstm.index) + "; IRC's estimate "
         "(B = 1) over one online update of the LSTM: " + ", ".join(
         f"l={ln}: {irc.at[ln, 'latency_s'] / lstm.at[ln, 'online_update_s']:.0f}x" for ln in lstm.index)
+        + " (separately timed cells); timed in turn (each round: one IRC fit of a window, then "
+        f"{max(cfg.online_steps // cfg.latency_repeats, 1)} LSTM updates on its pairs; median over "
+        f"{cfg.latency_repeats} rounds of the fit over the updates' median): " + ", ".join(
+        f"l={ln}: {lstm.at[ln, 'interleaved_speedup']:.0f}x ({lstm.at[ln, 'interleaved_irc_s']:.3f} s / "
+        f"{lstm.at[ln, 'interleaved_update_s'] * 1e6:.0f} us)" for ln in lstm.index)
         + "; the paper: "
         f"{PAPER_RUNTIME_S['IRC'] / PAPER_RUNTIME_S['Proposed (LSTM)']:.0f}x.", ""]
     if not cfg.figures:

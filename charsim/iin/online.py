@@ -1,7 +1,9 @@
 """Online inference: one batched LSTM step per simulation step for every observed vehicle.
 
-Each vehicle owns a slot in preallocated state tensors (h, c); a step gathers the slots of
-the vehicles seen now, runs one LSTM step on the batch, scatters the new state back and
+Each vehicle owns a slot in preallocated state arrays (h, c); a step gathers the slots of
+the vehicles seen now, runs one LSTM step on the batch (:class:`~charsim.iin.kernel.StepKernel`,
+the network's step in NumPy: 4x cheaper than torch's dispatch at one vehicle, no slower at
+hundreds), scatters the new state back and
 adds the per-step output to the vehicle's running sum (paper Algorithm 3: the estimate is
 the running average of per-step outputs; with ``window`` only the last ``window`` outputs
 count). The cost per step is constant in trajectory length and linear in vehicles; the
@@ -16,8 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
+from charsim.iin.kernel import StepKernel
 from charsim.iin.model import IINNet
 
 
@@ -39,7 +41,7 @@ class OnlineIIN:
     """Per-vehicle running character estimates from a stream of (õ, ã) pairs.
 
     Args:
-        net: a trained :class:`IINNet` (lstm or ff).
+        net: a trained :class:`IINNet` (lstm or ff); its weights are snapshotted here.
         window: average only the last ``window`` per-step outputs [steps]; ``None`` = all.
         capacity: initial number of vehicle slots (grows by doubling).
     """
@@ -51,6 +53,7 @@ class OnlineIIN:
         self.n = net.n
         self.window = window
         self.lstm = net.rnn is not None
+        self.kernel = StepKernel(self.net)
         self._slot: dict[str, int] = {}
         self._free: list[int] = []
         self._cap = 0
@@ -63,8 +66,8 @@ class OnlineIIN:
         k = 2 * self.n
         layers = self.net.spec.layers if self.lstm else 1
         hid = self.net.spec.hidden
-        h = torch.zeros(layers, cap, hid)
-        c = torch.zeros(layers, cap, hid)
+        h = np.zeros((layers, cap, hid), dtype=np.float32)
+        c = np.zeros((layers, cap, hid), dtype=np.float32)
         s = np.zeros((cap, k))
         cnt = np.zeros(cap, dtype=np.int64)
         buf = np.zeros((cap, self.window, k)) if self.window else None
@@ -123,19 +126,14 @@ class OnlineIIN:
         if self.net.spec.uses_decisions:
             if decision is None or np.shape(decision) != (n,):
                 raise ValueError(f"this IIN takes decision flags; need decision of shape ({n},)")
-            dec = torch.from_numpy(np.asarray(decision, dtype=bool)).reshape(n, 1)
+            dec = np.asarray(decision, dtype=bool)
         slots = self._slots(ids)
-        x = torch.from_numpy(np.ascontiguousarray(pairs, dtype=np.float32)).reshape(n, -1)
-        with torch.inference_mode():  # IINNet.step: one lstm_cell per layer (cheaper than nn.LSTM)
-            if self.lstm:
-                idx = torch.from_numpy(slots)
-                state = (self.h.index_select(1, idx), self.c.index_select(1, idx))
-                mu, sigma, (h2, c2) = self.net.step(x, state, decision=dec)
-                self.h.index_copy_(1, idx, h2)
-                self.c.index_copy_(1, idx, c2)
-            else:
-                mu, sigma, _ = self.net.step(x, decision=dec)
-        out = torch.cat([mu, sigma], dim=1).numpy().astype(np.float64)
+        if self.lstm:
+            out, (h2, c2) = self.kernel(pairs, (self.h[:, slots], self.c[:, slots]), dec)
+            self.h[:, slots] = h2
+            self.c[:, slots] = c2
+        else:
+            out, _ = self.kernel(pairs, None, dec)
         if self.window is None:
             self.sums[slots] += out
             self.counts[slots] += 1
