@@ -96,7 +96,8 @@ def test_table1_columns_rows_and_paper_numbers(report: tuple[Path, str]) -> None
     assert irc.seconds_per_inference > lstm.seconds_per_inference  # the IIN is the fast one
     md = (out / "REPORT.md").read_text()
     assert "## Table 1" in md and "0.9633" in md and "91.472 s" in md and "Quick version" in md
-    assert "online update (B=1)" in md and "over one online update of the LSTM" in md and "timed in turn" in md
+    assert "online update (B=1)" in md and "over one online update of the LSTM" in md
+    assert "timed in turn" in md and "79x per 200-sample trajectory" in md
     assert "charsim eval paper" in md and "--quick" in md  # the command that made it
     for f in ("fig2_robustness.png", "fig3_length.png", "fig4_true_vs_inferred.png", "fig5_families.png"):
         assert f"]({f})" in md

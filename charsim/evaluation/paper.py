@@ -87,6 +87,8 @@ PAPER_COMPLEXITY = {"Proposed (LSTM)": "O(ld^2)", "IRC": "O(kld^2)", "Proposed (
 #: Figure 5: the character box of each family (gamma/poisson need c_mu > 0).
 FAMILY_BOX = {"gaussian": (0.0, 1.0), "poisson": (0.1, 1.0), "gamma": (0.1, 1.0), "truncnorm": (0.0, 1.0)}
 SPEEDUP_GOAL = 1000.0
+#: Table 1's note: the LSTM's run time "is based on a sample (200 samples = 1.153s)".
+PAPER_LSTM_200_SAMPLES_S = 1.153
 
 
 class PaperConfig(BaseModel):
@@ -812,7 +814,10 @@ def _markdown(cfg: PaperConfig, t1: pd.DataFrame, f2: pd.DataFrame, f3: pd.DataF
         f"l={ln}: {lstm.at[ln, 'interleaved_speedup']:.0f}x ({lstm.at[ln, 'interleaved_irc_s']:.3f} s / "
         f"{lstm.at[ln, 'interleaved_update_s'] * 1e6:.0f} us)" for ln in lstm.index)
         + "; the paper: "
-        f"{PAPER_RUNTIME_S['IRC'] / PAPER_RUNTIME_S['Proposed (LSTM)']:.0f}x.", ""]
+        f"{PAPER_RUNTIME_S['IRC'] / PAPER_RUNTIME_S['Proposed (LSTM)']:.0f}x per sample (its LSTM time is per "
+        f"sample, an online update: {PAPER_RUNTIME_S['Proposed (LSTM)']:g} s against IRC's "
+        f"{PAPER_RUNTIME_S['IRC']:g} s), {PAPER_RUNTIME_S['IRC'] / PAPER_LSTM_200_SAMPLES_S:.0f}x per "
+        f"200-sample trajectory ({PAPER_LSTM_200_SAMPLES_S:g} s).", ""]
     if not cfg.figures:
         lines += ["Figures 2, 3 and 5 were not run (`--table1-only`).", ""]
     fig23 = ["## Figure 2: robustness to observation noise", "",
