@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T3
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T4
 paper:
   quick: false
   n: 1000
@@ -57,6 +57,7 @@ paper:
   model_noise: 0.05
   latency_repeats: 20
   online_steps: 1000
+  online_budget_s: 10.0
   bins: 10
   seed: 0
 train: runs/models/data/train.parquet
@@ -121,37 +122,37 @@ trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 22
-    stopped: max_minutes
+    epochs_run: 23
+    stopped: early stopping
     val_accuracy: 0.9569865227988772
-    wall_time_s: 120.8
+    wall_time_s: 106.3
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
-    epochs_run: 22
+    epochs_run: 25
     stopped: max_minutes
     val_accuracy: 0.9581819348460309
-    wall_time_s: 122.9
+    wall_time_s: 122.3
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 20
+    epochs_run: 22
     stopped: max_minutes
-    val_accuracy: 0.9461026387025687
-    wall_time_s: 122.2
+    val_accuracy: 0.9542738232683485
+    wall_time_s: 128.7
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 20
+    epochs_run: 23
     stopped: max_minutes
-    val_accuracy: 0.9424899246323867
-    wall_time_s: 123.8
+    val_accuracy: 0.9440162094753982
+    wall_time_s: 124.6
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -160,7 +161,7 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9312334994693751
-    wall_time_s: 38.9
+    wall_time_s: 36.7
     length: 10
     noise: 0.0
   lstm_l50_s0:
@@ -169,7 +170,7 @@ trained:
     epochs_run: 27
     stopped: early stopping
     val_accuracy: 0.9459422833416594
-    wall_time_s: 80.6
+    wall_time_s: 68.4
     length: 50
     noise: 0.0
   lstm_l200_s0:
@@ -178,16 +179,16 @@ trained:
     epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9533397597842275
-    wall_time_s: 130.8
+    wall_time_s: 127.4
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 10
+    epochs_run: 8
     stopped: max_minutes
     val_accuracy: 0.9573160982013127
-    wall_time_s: 132.3
+    wall_time_s: 123.5
     length: 200
     noise: 0.0
   lstm_poisson:
@@ -196,7 +197,7 @@ trained:
     epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9681712529192013
-    wall_time_s: 124.8
+    wall_time_s: 130.3
     length: 200
     noise: 0.0
   lstm_gamma:
@@ -205,7 +206,7 @@ trained:
     epochs_run: 10
     stopped: max_minutes
     val_accuracy: 0.9634317754464564
-    wall_time_s: 123.8
+    wall_time_s: 128.1
     length: 200
     noise: 0.0
 irc:

@@ -58,6 +58,7 @@ paper:
   model_noise: 0.05
   latency_repeats: 20
   online_steps: 1000
+  online_budget_s: 10.0
   bins: 10
   seed: 0
 train: (not needed)
