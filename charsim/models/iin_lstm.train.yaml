@@ -8,9 +8,9 @@ noise: 0.0
 loss: mse          # deterministic expected-mode characters: paper Remark 3.2
 lr: 0.002
 batch: 64
-epochs: 60
+epochs: 120
 batches_per_epoch: 200
-patience: 6
+patience: 10
 val_fraction: 0.1
 val_windows: 1024
 seed: 0
