@@ -50,7 +50,8 @@ models-policy: $(STAMP)
 	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
 # Then the IINs on datasets of the shipped policy: training (120 episodes, seed 1) and
-# held-out (30 episodes, seed 9001, never used in training); about 35 min on 2 cores.
+# held-out (30 episodes, seed 9001, never used in training); about an hour on 2 cores
+# (the LSTM alone trains for ~40 min on one core).
 IIN_DATA  := runs/models/data
 DATA_OPTS := --density 200,400,600,800 --min-steps 10 --workers 2 --overwrite -q
 models-iin: $(STAMP)
