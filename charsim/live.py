@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from charsim.config import ScenarioConfig
+from charsim.errors import ConfigError
 from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
 from charsim.iin.online import OnlineIIN
 from charsim.observer import Observer
@@ -70,6 +71,10 @@ class LiveInference:
         inf, oc = cfg.inference, cfg.observer
         net = load_iin(inf.model if inf.model is not None else shipped_iin_path("lstm"))
         check_compatible(net, spaces.OBS_DIM, spaces.ACTION_DIM, source="simulation")
+        if inf.window is not None and net.spec.readout == "last":
+            raise ConfigError(f"inference.window={inf.window}, but the IIN '{inf.model or 'shipped'}' "
+                              "reads its estimate from its latest output (readout 'last'), not an "
+                              "average; leave inference.window unset or use an IIN with readout 'mean'")
         pos = oc.position if oc.position is not None else centre
         observer = Observer(oc.noise, oc.noise_action, oc.sensing_range,
                             pos if oc.sensing_range is not None else None, seed=cfg.sim.seed)

@@ -78,6 +78,7 @@ def iin(
     length: int | None = typer.Option(None, "--length", "-l", help="Training window l_train [steps], >= 1 [default: 200 lstm, 1 ff]."),
     loss: str | None = typer.Option(None, "--loss", help="ce (cross-entropy, default), kl, or mse."),
     hidden: int | None = typer.Option(None, "--hidden", help="LSTM state / layer width [units] [default: 64]."),
+    readout: str | None = typer.Option(None, "--readout", help="Estimate after t steps: mean (running average of the per-step outputs, paper Alg. 3) or last (the latest output; lstm only) [default: mean]."),
     epochs: int | None = typer.Option(None, "--epochs", help="Maximum epochs, >= 1 [default: 30]."),
     max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop after this wall time [min] (best epoch kept)."),
     seed: int | None = typer.Option(None, "--seed", help="Root seed (split, windows, noise, weights) [default: 0]."),
@@ -87,14 +88,15 @@ def iin(
     """Train an Instant Inference Network (paper Algorithm 2) on a trajectory dataset.
 
     Windows of --length steps with noise --noise; per-step outputs averaged over the
-    window; loss between the true and inferred character distributions. Split by
+    window (or the last one, --readout last); loss between the true and inferred
+    character distributions. Split by
     trajectory, early stopping. Writes OUT/iin.pt (best epoch), OUT/train.yaml and
     OUT/training.json. Ctrl-C keeps the best epoch so far and exits (code 130).
     """
     from charsim.iin.train import load_iin_train_config, train_iin
 
     cfg = load_iin_train_config(config, arch=arch, noise=noise, length=length, loss=loss,
-                                hidden=hidden, epochs=epochs, max_minutes=max_minutes, seed=seed)
+                                hidden=hidden, readout=readout, epochs=epochs, max_minutes=max_minutes, seed=seed)
     if not data.exists():
         raise fail(f"dataset '{data}' not found; make one with 'charsim data generate'")
     run_dir = out or Path("runs") / "train-iin"

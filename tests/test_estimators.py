@@ -70,14 +70,15 @@ def lik() -> PolicyLikelihood:
     return PolicyLikelihood(None, CharacterSpace())
 
 
-def tiny_iin(arch: str) -> IINNet:
+def tiny_iin(arch: str, readout: str = "mean") -> IINNet:
     torch.manual_seed(0)
-    return IINNet(IINSpec(arch=arch, hidden=8)).eval()  # type: ignore[arg-type]
+    return IINNet(IINSpec(arch=arch, hidden=8, readout=readout)).eval()  # type: ignore[arg-type]
 
 
 def all_methods(lik: PolicyLikelihood) -> dict[str, Estimator]:
     return {
         "iin_lstm": IINEstimator(tiny_iin("lstm")),
+        "iin_lstm_last": IINEstimator(tiny_iin("lstm", "last")),
         "iin_ff": IINEstimator(tiny_iin("ff")),
         "irc": IRC(likelihood=lik, k=8),
         "vi": VI(likelihood=lik, per="point", k=6, samples=2),
@@ -135,7 +136,7 @@ def test_registry_lists_the_built_in_methods_and_names_unknown_ones() -> None:
         make_estimator("irc", iterations=3)  # a keyword IRC does not take
 
 
-@pytest.mark.parametrize("key", ["iin_lstm", "iin_ff", "irc", "vi", "vi_traj"])
+@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_ff", "irc", "vi", "vi_traj"])
 def test_every_method_conforms_on_a_recorded_trajectory(recorded: dict, lik: PolicyLikelihood,
                                                         key: str) -> None:
     est = all_methods(lik)[key]
@@ -162,7 +163,7 @@ def test_every_method_conforms_on_a_recorded_trajectory(recorded: dict, lik: Pol
         np.testing.assert_allclose(res.mu, m, atol=1e-6)
 
 
-@pytest.mark.parametrize("key", ["iin_lstm", "iin_ff", "vi"])
+@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_ff", "vi"])
 def test_online_stepping_equals_the_offline_estimate(recorded: dict, lik: PolicyLikelihood, key: str) -> None:
     est = all_methods(lik)[key]
     assert est.online

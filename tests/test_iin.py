@@ -20,7 +20,7 @@ from charsim.errors import ConfigError, ModelError
 from charsim.iin import Estimate, IINNet, IINSpec, OnlineIIN, load_iin, save_iin
 from charsim.iin.data import pairs_from_frame, read_pairs
 from charsim.iin.infer import evaluate, infer_frame, infer_sequences, noisy_copy
-from charsim.iin.model import SIGMA_MIN, check_compatible, running_average
+from charsim.iin.model import SIGMA_MIN, check_compatible, last_valid, prefix_readout, readout, running_average
 from charsim.iin.train import (
     IINTrainConfig,
     character_space_of,
@@ -257,6 +257,71 @@ def test_every_step_loss_is_the_mean_over_window_prefixes(loss: str) -> None:
     torch.testing.assert_close(one, first)
 
 
+def test_last_readout_is_the_output_at_the_last_valid_step() -> None:
+    v = torch.tensor([[[1.0], [3.0], [5.0], [100.0]], [[2.0], [-50.0], [4.0], [6.0]],
+                      [[7.0], [8.0], [9.0], [10.0]]])
+    mask = torch.tensor([[True, True, True, False], [True, False, True, True],
+                         [False, False, False, False]])
+    torch.testing.assert_close(last_valid(v, mask)[:, 0], torch.tensor([5.0, 6.0, 0.0]))
+    torch.testing.assert_close(last_valid(v)[:, 0], torch.tensor([100.0, 6.0, 10.0]))
+    torch.testing.assert_close(readout(v, mask, "last"), last_valid(v, mask))
+    torch.testing.assert_close(readout(v, mask, "mean"), running_average(v, mask))
+    # the estimate after each step: the output itself, or the prefix mean
+    torch.testing.assert_close(prefix_readout(v, mask, "last"), v)
+    torch.testing.assert_close(prefix_readout(v, mask, "mean"), prefix_average(v, mask))
+
+
+@pytest.mark.parametrize("loss", ["ce", "mse"])
+def test_window_loss_with_the_last_readout(loss: str) -> None:
+    """readout "last": the end loss is on the output at each window's last valid step, the
+    every-step loss on every valid step's output; masked steps count for nothing."""
+    net = tiny_net("lstm", readout="last")
+    x, mask, mu, sigma = _batch(3)
+    m_t, s_t, _ = net(x)
+    end, m_hat = window_loss(net, x, mask, mu, sigma, loss)
+    last = mask.sum(1) - 1  # masks here are a valid prefix
+    rows = torch.arange(len(x))
+    torch.testing.assert_close(m_hat, m_t[rows, last])
+    dist = net.spec.space().dist
+
+    def value(m_p: torch.Tensor, s_p: torch.Tensor, tm: torch.Tensor, ts_: torch.Tensor) -> torch.Tensor:
+        if loss == "mse":
+            return ((m_p - tm) ** 2).sum(-1) + ((s_p - ts_) ** 2).sum(-1)
+        return dist.torch_cross_entropy((tm, ts_), (m_p, s_p)).sum(-1)
+
+    torch.testing.assert_close(end, value(m_t[rows, last], s_t[rows, last], mu, sigma).mean())
+    every, _ = window_loss(net, x, mask, mu, sigma, loss, supervise="every_step")
+    per = value(m_t, s_t, mu[:, None], sigma[:, None])
+    w = mask.to(per.dtype)
+    torch.testing.assert_close(every, (per * w).sum() / w.sum())
+    # not the mean readout's numbers
+    mean_net = tiny_net("lstm")
+    mean_end, _ = window_loss(mean_net, x, mask, mu, sigma, loss)
+    assert not torch.isclose(mean_end, end)
+    x2 = x.clone()
+    x2[0, 3:] = 50.0
+    x2[4, 1:] = -50.0
+    for sup in ("end", "every_step", "both"):
+        a, _ = window_loss(net, x, mask, mu, sigma, loss, supervise=sup)
+        b, _ = window_loss(net, x2, mask, mu, sigma, loss, supervise=sup)
+        torch.testing.assert_close(a, b)
+
+
+def test_last_readout_needs_an_lstm_and_no_averaging_window() -> None:
+    with pytest.raises(ModelError, match="readout 'last' needs arch 'lstm'"):
+        IINSpec(arch="ff", readout="last")
+    with pytest.raises(ModelError, match="readout 'median'; valid: mean, last"):
+        IINSpec(readout="median")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="readout 'last' needs arch 'lstm'"):
+        load_iin_train_config(None, arch="ff", readout="last")
+    net = tiny_net(readout="last")
+    with pytest.raises(ValueError, match="window=5.*readout 'last'"):
+        OnlineIIN(net, window=5)
+    ts = pairs_from_frame(make_frame([6], seed=1))
+    with pytest.raises(ValueError, match="window=5.*readout 'last'"):
+        infer_sequences(net, ts, window=5)
+
+
 @pytest.mark.parametrize("loss", ["ce", "mse"])
 def test_both_supervision_is_end_plus_every_step(loss: str) -> None:
     """supervise="both" = the end-of-window loss + the every-step loss, masks respected."""
@@ -397,7 +462,7 @@ def test_windows_pad_short_trajectories_and_stay_inside_one() -> None:
 def test_save_load_round_trip(tmp_path: Path, arch: str) -> None:
     torch.manual_seed(3)
     spec = IINSpec(arch=arch, hidden=8, layers=2,  # type: ignore[arg-type]
-                   low=-1.0, high=2.0, sigma_high=0.5,
+                   low=-1.0, high=2.0, sigma_high=0.5, readout="last" if arch == "lstm" else "mean",
                    obs_names=tuple(f"o{i}" for i in range(OBS_DIM)), action_names=("accel", "lane"))
     net = IINNet(spec, np.arange(D, dtype=np.float32), np.linspace(1, 2, D)).eval()
     path = save_iin(net, tmp_path / "model", extra={"epoch": 4})
@@ -459,14 +524,21 @@ def _stream(ts, enter: list[int]) -> list[list[tuple[int, int]]]:
             for t in range(horizon)]
 
 
-@pytest.mark.parametrize("arch", ["lstm", "ff"])
-@pytest.mark.parametrize("window", [None, 5])
-def test_online_matches_offline(arch: str, window: int | None) -> None:
+@pytest.mark.parametrize("arch,window,how", [("lstm", None, "mean"), ("lstm", 5, "mean"),
+                                              ("ff", None, "mean"), ("ff", 5, "mean"),
+                                              ("lstm", None, "last")])
+def test_online_matches_offline(arch: str, window: int | None, how: str) -> None:
     lengths = [9, 3, 17, 1, 12, 6, 14]
     enter = [0, 0, 2, 3, 3, 8, 11]
     ts = pairs_from_frame(make_frame(lengths, seed=4))
-    net = tiny_net(arch, seed=5, layers=2 if arch == "lstm" else 1)
+    net = tiny_net(arch, seed=5, layers=2 if arch == "lstm" else 1, readout=how)
     mu_off, sg_off = infer_sequences(net, ts, window=window, batch=3)
+    if how == "last":  # the estimate after each step is that step's output
+        per_step = np.concatenate([net(torch.from_numpy(ts.x[a:a + n][None]))[0][0].detach().numpy()
+                                   for a, n in zip(ts.starts, ts.lengths)])
+        np.testing.assert_allclose(mu_off, per_step, atol=1e-6)
+        mean_mu, _ = infer_sequences(tiny_net(arch, seed=5, layers=2), ts)
+        assert np.abs(mean_mu - mu_off).max() > 1e-3
     online = OnlineIIN(net, window=window, capacity=2)
     rng = np.random.default_rng(0)
     got_mu = np.full_like(mu_off, np.nan)
@@ -755,6 +827,23 @@ def test_training_with_every_step_supervision(trained: dict, tmp_path: Path) -> 
         assert res["mse_ratio"] < 0.6, res
     with pytest.raises(ConfigError, match="supervise"):
         load_iin_train_config(None, supervise="sometimes")
+
+
+def test_training_with_the_last_readout(trained: dict, tmp_path: Path) -> None:
+    """readout: last trains, is saved with the model and recorded in train.yaml, and the
+    model's held-out estimates (its latest outputs) beat the prior at a short and the full
+    window."""
+    cfg = trained["cfg"].model_copy(update={"readout": "last", "supervise": "both"})
+    out = tmp_path / "last"
+    summary = train_iin(trained["data"], cfg, out)
+    assert summary["val_accuracy"] > summary["val_prior_accuracy"]
+    assert yaml.safe_load((out / "train.yaml").read_text())["readout"] == "last"
+    net = load_iin(out)
+    assert net.spec.readout == "last"
+    test = tmp_path / "test.parquet"
+    make_frame([40] * 20, seed=99, easy=True).to_parquet(test)
+    for res in evaluate(net, read_pairs(test), [2, 20], n=200):
+        assert res["mse_ratio"] < 0.6, res
 
 
 @pytest.mark.parametrize("arch,extra", [("lstm", {}), ("lstm", {"layers": 2, "encoder": 1}),

@@ -170,12 +170,32 @@ def test_cli_run_bad_inference_input(args: list[str], named: str, tmp_path: Path
     assert not out.exists()
 
 
+def test_cli_run_refuses_a_window_for_a_last_readout_iin(tmp_path: Path) -> None:
+    """An IIN that reads its estimate from the latest output has no average to window."""
+    torch.manual_seed(0)
+    save_iin(IINNet(IINSpec(hidden=8, readout="last")), tmp_path / "m")
+    out = tmp_path / "r"
+    res = runner.invoke(app, ["run", "--steps", "5", "--inference", "--iin", str(tmp_path / "m"),
+                              "--window", "20", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "inference.window=20" in res.output and "readout 'last'" in res.output
+    assert "Traceback" not in res.output and not out.exists()
+    res = runner.invoke(app, ["run", "--steps", "5", "--inference", "--iin", str(tmp_path / "m"),
+                              "--out", str(out)])
+    assert res.exit_code == 0, res.output
+
+
 def test_cli_train_iin_infer_and_eval(dataset: Path, tmp_path: Path) -> None:
     m = tmp_path / "m"
     res = runner.invoke(app, ["train", "iin", "--data", str(dataset), "--hidden", "8", "--length", "20",
                               "--epochs", "1", "--out", str(m)])
     assert res.exit_code == 0, res.output
     assert {"iin.pt", "train.yaml", "training.json"} == {p.name for p in m.iterdir()}
+    assert load_iin(m).spec.readout == "mean"
+    res = runner.invoke(app, ["train", "iin", "--data", str(dataset), "--hidden", "8", "--length", "20",
+                              "--epochs", "1", "--readout", "last", "--out", str(tmp_path / "m_last")])
+    assert res.exit_code == 0, res.output
+    assert load_iin(tmp_path / "m_last").spec.readout == "last"
     est = tmp_path / "est.parquet"
     res = runner.invoke(app, ["infer", "--model", str(m), "--data", str(dataset), "--out", str(est)])
     assert res.exit_code == 0, res.output
@@ -201,6 +221,9 @@ def test_cli_iin_bad_input(dataset: Path, tmp_path: Path) -> None:
         (["train", "iin", "--data", str(dataset), "--noise", "-1", "--out", str(tmp_path / "a")], "noise"),
         (["train", "iin", "--data", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "b")], "missing.parquet"),
         (["train", "iin", "--data", str(dataset), "--arch", "cnn", "--out", str(tmp_path / "c")], "arch"),
+        (["train", "iin", "--data", str(dataset), "--readout", "median", "--out", str(tmp_path / "h")], "readout"),
+        (["train", "iin", "--data", str(dataset), "--arch", "ff", "--readout", "last", "--out", str(tmp_path / "i")],
+         "readout 'last' needs arch 'lstm'"),
         (["infer", "--model", str(other), "--data", str(dataset), "--out", str(tmp_path / "e.parquet")], "19"),
         (["infer", "--model", str(tmp_path / "nope"), "--data", str(dataset), "--out", str(tmp_path / "f.parquet")], "nope"),
         (["infer", "--data", str(dataset), "--noise", "-0.5", "--out", str(tmp_path / "g.parquet")], "noise"),
@@ -211,7 +234,7 @@ def test_cli_iin_bad_input(dataset: Path, tmp_path: Path) -> None:
         assert res.exit_code == 2, (args, res.output)
         assert named in res.output, (args, res.output)
         assert len(res.output.strip().splitlines()) == 1, res.output
-    for name in ("a", "b", "c", "e.parquet", "f.parquet", "g.parquet"):
+    for name in ("a", "b", "c", "h", "i", "e.parquet", "f.parquet", "g.parquet"):
         assert not (tmp_path / name).exists(), name
 
 

@@ -1,7 +1,8 @@
 """The IIN (paper Section 3) behind the estimator interface: LSTM and feed-forward.
 
 The estimate of a window is the running average of the network's per-step outputs over
-its valid steps (paper Algorithm 3), exactly :func:`charsim.iin.infer.window_estimates`.
+its valid steps (paper Algorithm 3), or its output at the last valid step for a net with
+``readout="last"``: exactly :func:`charsim.iin.infer.window_estimates`.
 Online, the LSTM carries its (h, c) state between :meth:`IINEstimator.step` calls (windows
 without a pair at a step keep their state), so the cost per step is one cell update for
 the whole batch, independent of how long the vehicles have been observed.
@@ -92,7 +93,15 @@ class IINEstimator(Estimator):
             v = np.asarray(valid, dtype=bool)[None, :, None]
             old = self._state if self._state is not None else self._kernel.zeros(b)
             self._state = (np.where(v, state[0], old[0]), np.where(v, state[1], old[1]))
-        if valid is None:
+        if self.net.spec.readout == "last":  # the latest output of each window with a pair
+            if valid is None:
+                self._sums[:] = vals
+                self._counts[:] = 1.0
+            else:
+                v = np.asarray(valid, dtype=bool)
+                self._sums[v] = vals[v]
+                self._counts[v] = 1.0
+        elif valid is None:
             self._sums += vals
             self._counts += 1.0
         else:

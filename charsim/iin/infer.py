@@ -18,7 +18,7 @@ import torch
 
 from charsim import seeding
 from charsim.iin.data import TrajectorySet
-from charsim.iin.model import IINNet, check_compatible, running_average
+from charsim.iin.model import IINNet, check_compatible, readout
 from charsim.iin.train import add_noise
 
 
@@ -37,16 +37,21 @@ def noisy_copy(ts: TrajectorySet, sigma_obs: float, sigma_act: float | None, see
 
 def infer_sequences(net: IINNet, ts: TrajectorySet, x: np.ndarray | None = None,
                     window: int | None = None, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Running-average estimates for every row of ``ts`` (trajectories from their start).
+    """The estimate after every row of ``ts`` (trajectories from their start): the running
+    average of the per-step outputs, or the output itself for a ``readout="last"`` net.
 
     Args:
         x: pairs to use instead of ``ts.x`` (e.g. a :func:`noisy_copy`).
-        window: average only the last ``window`` per-step outputs.
+        window: average only the last ``window`` per-step outputs (``mean`` readout only).
 
     Returns:
         (ĉ_mu, ĉ_sigma), each (rows, N), aligned with ``ts`` rows.
     """
     check_compatible(net, ts.obs_dim, ts.act_dim)
+    last = net.spec.readout == "last"
+    if last and window is not None:
+        raise ValueError(f"window={window} averages the last per-step outputs, but this IIN reads "
+                         "its estimate from the latest output (readout 'last'); use window=None")
     x = ts.x if x is None else x
     n = net.n
     mu_out = np.zeros((len(x), n))
@@ -63,7 +68,9 @@ def infer_sequences(net: IINNet, ts: TrajectorySet, x: np.ndarray | None = None,
             vals = torch.cat([mu_t, sg_t], dim=-1).double()
             csum = torch.cumsum(vals, dim=1)
             steps = torch.arange(1, L + 1, dtype=torch.float64)[None, :, None]
-            if window is None:
+            if last:
+                avg = vals
+            elif window is None:
                 avg = csum / steps
             else:
                 lag = torch.zeros_like(csum)
@@ -97,7 +104,8 @@ def infer_frame(net: IINNet, ts: TrajectorySet, noise: float = 0.0, noise_action
 
 def window_estimates(net: IINNet, x: np.ndarray, mask: np.ndarray | None = None,
                      chunk: int = 256, decision: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Estimates at the end of each window (B, L, D): averages of the per-step outputs.
+    """Estimates at the end of each window (B, L, D), read from the per-step outputs by the
+    net's readout (their average, or the last valid one).
 
     ``decision`` (B, L): the decision flags, for a net that takes them."""
     mus, sgs = [], []
@@ -110,8 +118,8 @@ def window_estimates(net: IINNet, x: np.ndarray, mask: np.ndarray | None = None,
             dec = (torch.from_numpy(np.ascontiguousarray(decision[k:k + chunk]))
                    if net.spec.uses_decisions else None)
             mu_t, sg_t, _ = net(xt, decision=dec)
-            mus.append(running_average(mu_t, m).numpy())
-            sgs.append(running_average(sg_t, m).numpy())
+            mus.append(readout(mu_t, m, net.spec.readout).numpy())
+            sgs.append(readout(sg_t, m, net.spec.readout).numpy())
     return np.concatenate(mus).astype(np.float64), np.concatenate(sgs).astype(np.float64)
 
 

@@ -5,8 +5,10 @@ features), standardised with the training data's mean and std (stored in the mod
 Output per step: (ĉ_mu,t, ĉ_sigma,t), ĉ_mu,t in the character box [a, b] (scaled
 sigmoid), ĉ_sigma,t > 0 (softplus + 1e-3; for families whose sigma is derived from mu, e.g.
 Poisson, the derived value). The estimate after t steps is the running average of the
-per-step outputs (paper Algorithm 3); the LSTM carries its hidden state between steps, the
-feed-forward variant sees one pair at a time (paper "Proposed (Feedforward)").
+per-step outputs (paper Algorithm 3, ``readout="mean"``) or, for an LSTM trained so, its
+latest per-step output (``readout="last"``, see :class:`IINSpec`); the LSTM carries its
+hidden state between steps, the feed-forward variant sees one pair at a time (paper
+"Proposed (Feedforward)").
 
 A saved model (:func:`save_iin` / :func:`load_iin`) is one ``iin.pt`` file holding only
 tensors and plain values (loaded with ``weights_only=True``): the weights, the
@@ -33,6 +35,8 @@ SIGMA_MIN = 1e-3  # [-] floor of the inferred c_sigma: the divergences need sigm
 STD_FLOOR = 0.05  # [normalised units] floor of a feature's std (constant features)
 
 Arch = Literal["lstm", "ff"]
+Readout = Literal["mean", "last"]
+READOUTS = ("mean", "last")
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,12 @@ class IINSpec:
             before the LSTM [-] (0 = the input goes straight into the LSTM, as in the paper).
             Inverting the policy at one step is a nonlinear map, which the LSTM's linear
             input gates learn slowly; the per-step encoder gives it one.
+        readout: how the per-step outputs make the estimate after t steps: ``mean``, their
+            running average (paper Algorithm 3), or ``last`` (LSTM only), the output at
+            step t itself. The LSTM's output at t already depends on every pair up to t;
+            averaging it with the outputs of the first steps, made on a few pairs, drags
+            the estimate of a long window towards what the first pairs said (the outputs
+            are bounded to the box, so the net cannot undo that). Same network, same cost.
     """
 
     arch: Arch = "lstm"
@@ -72,6 +82,14 @@ class IINSpec:
     action_names: tuple[str, ...] = field(default_factory=tuple)
     decision_repeat: int = 0
     encoder: int = 0
+    readout: Readout = "mean"
+
+    def __post_init__(self) -> None:
+        if self.readout not in READOUTS:
+            raise ModelError(f"IIN readout {self.readout!r}; valid: {', '.join(READOUTS)}")
+        if self.readout == "last" and self.arch != "lstm":
+            raise ModelError(f"IIN readout 'last' needs arch 'lstm' (got {self.arch!r}): a "
+                             "feed-forward IIN's output at a step knows only that step's pair")
 
     @property
     def in_dim(self) -> int:
@@ -211,6 +229,35 @@ def running_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> t
         return values.mean(dim=1)
     m = mask.to(values.dtype).unsqueeze(-1)
     return (values * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)
+
+
+def last_valid(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, T, K) values at each row's last ``mask`` (B, T) step (zeros where none is)."""
+    if mask is None:
+        return values[:, -1]
+    m = mask.to(torch.bool)
+    t = torch.arange(m.shape[1], device=values.device).expand_as(m)
+    last = torch.where(m, t, torch.full_like(t, -1)).max(dim=1).values  # (B,)
+    out = values[torch.arange(len(values), device=values.device), last.clamp_min(0)]
+    return torch.where((last >= 0)[:, None], out, torch.zeros_like(out))
+
+
+def readout(values: torch.Tensor, mask: torch.Tensor | None = None,
+            how: Readout = "mean") -> torch.Tensor:
+    """The estimate of each window from per-step outputs (B, T, K) -> (B, K)
+    (:class:`IINSpec` ``readout``); windows are padded at their end (``mask``)."""
+    return last_valid(values, mask) if how == "last" else running_average(values, mask)
+
+
+def prefix_readout(values: torch.Tensor, mask: torch.Tensor | None = None,
+                   how: Readout = "mean") -> torch.Tensor:
+    """The estimate after every step (B, T, K): the running average up to step t
+    (``mean``), or the output at t itself (``last``; padded steps are not meaningful)."""
+    if how == "last":
+        return values
+    m = values.new_ones(values.shape[:2]) if mask is None else mask.to(values.dtype)
+    m = m.unsqueeze(-1)
+    return (values * m).cumsum(dim=1) / m.cumsum(dim=1).clamp_min(1.0)
 
 
 def save_iin(net: IINNet, path: str | Path, extra: dict[str, Any] | None = None) -> Path:

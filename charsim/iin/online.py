@@ -6,7 +6,7 @@ the network's step in NumPy: 4x cheaper than torch's dispatch at one vehicle, no
 hundreds), scatters the new state back and
 adds the per-step output to the vehicle's running sum (paper Algorithm 3: the estimate is
 the running average of per-step outputs; with ``window`` only the last ``window`` outputs
-count). The cost per step is constant in trajectory length and linear in vehicles; the
+count), or, for a net with ``readout="last"``, keeps the latest output as the estimate. The cost per step is constant in trajectory length and linear in vehicles; the
 hidden state is carried, never recomputed from the trajectory.
 
 A vehicle seen for the first time gets a fresh (zero) state; :meth:`OnlineIIN.finish`
@@ -42,13 +42,19 @@ class OnlineIIN:
 
     Args:
         net: a trained :class:`IINNet` (lstm or ff); its weights are snapshotted here.
-        window: average only the last ``window`` per-step outputs [steps]; ``None`` = all.
+        window: average only the last ``window`` per-step outputs [steps]; ``None`` = all
+            (a ``readout="last"`` net takes ``None`` only).
         capacity: initial number of vehicle slots (grows by doubling).
     """
 
     def __init__(self, net: IINNet, window: int | None = None, capacity: int = 64) -> None:
         if window is not None and window < 1:
             raise ValueError(f"online IIN window={window}; need >= 1 steps or None")
+        self.last = net.spec.readout == "last"
+        if self.last and window is not None:
+            raise ValueError(f"online IIN window={window} averages the last per-step outputs, but "
+                             "this IIN reads its estimate from the latest output (readout 'last'); "
+                             "need window None")
         self.net = net.eval()
         self.n = net.n
         self.window = window
@@ -134,7 +140,11 @@ class OnlineIIN:
             self.c[:, slots] = c2
         else:
             out, _ = self.kernel(pairs, None, dec)
-        if self.window is None:
+        if self.last:  # the estimate is the latest output: keep it as a "sum" of one
+            self.sums[slots] = out
+            self.counts[slots] += 1
+            avg = out
+        elif self.window is None:
             self.sums[slots] += out
             self.counts[slots] += 1
             avg = self.sums[slots] / self.counts[slots][:, None]
@@ -156,7 +166,7 @@ class OnlineIIN:
         cnt = int(self.counts[s])
         if cnt == 0:
             return None
-        d = min(cnt, self.window) if self.window else cnt
+        d = 1 if self.last else min(cnt, self.window) if self.window else cnt
         avg = self.sums[s] / d
         return Estimate(avg[: self.n].copy(), avg[self.n:].copy(), cnt)
 

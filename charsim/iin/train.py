@@ -33,7 +33,7 @@ from charsim import seeding
 from charsim.config import _format_validation_error
 from charsim.errors import ConfigError
 from charsim.iin.data import TrajectorySet, read_pairs
-from charsim.iin.model import STD_FLOOR, IINNet, IINSpec, running_average, save_iin
+from charsim.iin.model import STD_FLOOR, IINNet, IINSpec, prefix_readout, readout, save_iin
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +98,11 @@ class IINTrainConfig(BaseModel):
     each new pair), or the sum of the two (``both``: every l is trained and the full window
     keeps the weight it has under ``end``). The validation loss uses the same rule;
     validation accuracy is always the end-of-window one."""
+    readout: Literal["mean", "last"] = "mean"
+    """How the estimate after t steps is read from the per-step outputs: their running
+    average (``mean``, paper Algorithms 2 and 3) or the latest output (``last``, LSTM only;
+    see :class:`~charsim.iin.model.IINSpec`). The losses (``supervise``) are taken on that
+    estimate; the model remembers its readout."""
     decision_input: bool = False
     """Give the net the decision flag of every step (did the driver choose a new action
     here, or hold the last one?) as one more input; needs a dataset with charsim metadata
@@ -110,6 +115,8 @@ class IINTrainConfig(BaseModel):
         if self.length_min is not None and self.length_min > self.length:
             raise ValueError(f"length_min={self.length_min} > length={self.length}; "
                              "need length_min <= length")
+        if self.readout == "last" and self.arch != "lstm":
+            raise ValueError(f"readout 'last' needs arch 'lstm', got arch={self.arch!r}")
         return self
 
     @property
@@ -174,24 +181,21 @@ def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
 def prefix_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Running average after every step: (B, T, K) values -> (B, T, K), entry t the mean of
     the valid (``mask`` (B, T)) steps up to and including t."""
-    if mask is None:
-        m = values.new_ones(values.shape[:2])
-    else:
-        m = mask.to(values.dtype)
-    m = m.unsqueeze(-1)
-    return (values * m).cumsum(dim=1) / m.cumsum(dim=1).clamp_min(1.0)
+    return prefix_readout(values, mask, "mean")
 
 
 def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor,
                 sigma: torch.Tensor, loss: str,
                 decision: torch.Tensor | None = None,
                 supervise: str = "end") -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss, ĉ_mu of each window): per-step outputs averaged over the valid steps; the
-    loss on that end-of-window average (``supervise="end"``), the mean over the valid
-    steps of the loss on the running average after each step (``"every_step"``), or the
-    sum of the two (``"both"``)."""
+    """(loss, ĉ_mu of each window): the estimate of each window read from the per-step
+    outputs by the net's readout (averaged over the valid steps, or the last one); the
+    loss on that end-of-window estimate (``supervise="end"``), the mean over the valid
+    steps of the loss on the estimate after each step (``"every_step"``), or the sum of
+    the two (``"both"``)."""
     m_t, s_t, _ = net(x, decision=decision)
-    m_hat = running_average(m_t, mask)
+    how = net.spec.readout
+    m_hat = readout(m_t, mask, how)
 
     def value(m_p: torch.Tensor, s_p: torch.Tensor, tgt_mu: torch.Tensor, tgt_sig: torch.Tensor) -> torch.Tensor:
         if loss == "mse":
@@ -203,10 +207,11 @@ def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tens
 
     total = m_hat.new_zeros(())
     if supervise in ("end", "both"):
-        total = total + value(m_hat, running_average(s_t, mask), mu, sigma).mean()
+        total = total + value(m_hat, readout(s_t, mask, how), mu, sigma).mean()
     if supervise in ("every_step", "both"):
         w = mask.to(m_t.dtype)
-        val = value(prefix_average(m_t, mask), prefix_average(s_t, mask), mu.unsqueeze(1), sigma.unsqueeze(1))
+        val = value(prefix_readout(m_t, mask, how), prefix_readout(s_t, mask, how),
+                    mu.unsqueeze(1), sigma.unsqueeze(1))
         total = total + (val * w).sum() / w.sum().clamp_min(1.0)
     return total, m_hat
 
@@ -256,7 +261,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     spec = IINSpec(arch=cfg.arch, obs_dim=ts.obs_dim, act_dim=ts.act_dim, hidden=cfg.hidden,
                    layers=cfg.layers, obs_names=tuple(meta.get("obs_names", ())),
                    action_names=tuple(meta.get("action_names", ())), decision_repeat=repeat,
-                   encoder=cfg.encoder if cfg.arch == "lstm" else 0, **ch)
+                   encoder=cfg.encoder if cfg.arch == "lstm" else 0, readout=cfg.readout, **ch)
     space = spec.space()
     if cfg.relabel > 0 and not meta:
         raise ConfigError(f"relabel needs a dataset with charsim metadata; '{data}' has none")
