@@ -400,4 +400,6 @@ def paper(
     console.print(t)
     for k, v in summary["goals"].items():
         console.print(f"  {_ok(v)}  {k}")
+    for k, v in summary.get("informative", {}).items():
+        console.print(f"  ({'met' if v else 'not met'}, informative)  {k}")
     console.print(f"report in [bold]{out}[/] (REPORT.md) after {summary['wall_time_s']:.0f} s")

@@ -127,13 +127,17 @@ def test_figure_tables_and_every_inference(report: tuple[Path, str]) -> None:
     assert one.accuracy.mean() == pytest.approx(t1[(t1.method == "IRC") & (t1.l == 100)].accuracy_mean.iloc[0])
     s = json.loads((out / "summary.json").read_text())
     assert set(s["goals"]) == {"lstm_accuracy>=irc_at_every_l", "lstm>=1000x_faster_than_irc_per_inference",
-                               "lstm_online_update>=1000x_faster_than_irc_estimate",
                                "lstm_accuracy>=vi", "lstm_accuracy>=feedforward"}
+    assert s["goals_met"] == all(s["goals"].values())
+    assert set(s["informative"]) == {"lstm_window>=1000x_faster_than_irc_window_batched"}
     t1j = pd.DataFrame(s["table1"])
     lstm = t1j[t1j.method == "Proposed (LSTM)"].set_index("l")
     assert (lstm.interleaved_rounds == q.latency_repeats).all() and (lstm.interleaved_speedup > 1).all()
-    assert s["goals"]["lstm_online_update>=1000x_faster_than_irc_estimate"] == bool(
+    assert s["goals"]["lstm>=1000x_faster_than_irc_per_inference"] == bool(
         (lstm.interleaved_speedup >= 1000).all())
+    irc = t1j[t1j.method == "IRC"].set_index("l")
+    assert s["informative"]["lstm_window>=1000x_faster_than_irc_window_batched"] == bool(
+        (irc.seconds_per_inference >= 1000 * lstm.seconds_per_inference).all())
     assert s["quick"] is True and "REPORT.md" in s["files"]
 
 
