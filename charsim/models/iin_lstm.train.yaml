@@ -17,5 +17,6 @@ seed: 0
 threads: 1
 relabel: 0.8       # share of each batch relabelled with counterfactual characters
 supervise: both    # loss on the end-of-window estimate + on the estimate after every step
+readout: last      # the estimate is the latest per-step output, not the average of all
 encoder: 1         # one per-step ReLU layer before the LSTM
 length_min: 1      # window lengths drawn per batch from [1, 200]: short windows trained too
