@@ -67,7 +67,7 @@ models-iin: $(STAMP)
 	done
 
 # Table 1 with a noisy meta-agent (sigma_test = 0.1) and IINs trained at that noise, on
-# the datasets of models-iin (about 21 min): reports/paper_noise0.1/REPORT.md
+# the datasets of models-iin (about 17 min): reports/paper_noise0.1/REPORT.md
 paper-noise: $(STAMP)
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_lstm.train.yaml --noise 0.1 --epochs 40 --out runs/models/iin_lstm_noise0.1 --overwrite
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_ff.train.yaml --noise 0.1 --out runs/models/iin_ff_noise0.1 --overwrite

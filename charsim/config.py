@@ -212,7 +212,9 @@ class InferenceConfig(_Model):
     model: str | None = None
     """IIN model (a directory from ``charsim train iin`` or its ``iin.pt``); ``None`` = shipped LSTM."""
     window: int | None = Field(None, ge=1)
-    """Average only the last ``window`` per-step outputs [steps]; ``None`` = the whole trajectory."""
+    """Average only the last ``window`` per-step outputs [steps]; ``None`` = the whole trajectory.
+    Only for IINs with ``readout: mean``; one that reads its latest output (the shipped
+    LSTM) takes ``None``."""
     publish: bool = True
     """Publish estimates as SUMO vehicle parameters ``charsim.c_mu.<j>`` / ``charsim.c_sigma.<j>``."""
     publish_interval: float = Field(1.0, gt=0.0)

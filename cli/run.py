@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
         noise: float | None = typer.Option(None, "--noise", help="Observer noise on observations and actions [normalised units], >= 0."),
         inference: bool | None = typer.Option(None, "--inference/--no-inference", help="Run the online IIN on every controlled vehicle [default: the scenario's]."),
         iin: Path | None = typer.Option(None, "--iin", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
-        window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps] [default: all]."),
+        window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps], for IINs with readout mean (the shipped LSTM reads its latest output: none) [default: all]."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out directory (only once the new run is complete)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),

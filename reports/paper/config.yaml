@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T5
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T6
 paper:
   quick: false
   n: 1000
@@ -117,42 +117,43 @@ iin_train_base:
   policy: null
   encoder: 0
   supervise: end
+  readout: mean
   decision_input: false
 trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 22
-    stopped: max_minutes
+    epochs_run: 23
+    stopped: early stopping
     val_accuracy: 0.9569865227988772
-    wall_time_s: 122.0
+    wall_time_s: 88.1
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
-    epochs_run: 19
-    stopped: max_minutes
-    val_accuracy: 0.9554066989205443
-    wall_time_s: 123.2
+    epochs_run: 28
+    stopped: early stopping
+    val_accuracy: 0.9581819348460309
+    wall_time_s: 109.7
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 20
-    stopped: max_minutes
-    val_accuracy: 0.9461026387025687
-    wall_time_s: 123.9
+    epochs_run: 29
+    stopped: early stopping
+    val_accuracy: 0.9553968967627349
+    wall_time_s: 97.5
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 22
-    stopped: max_minutes
+    epochs_run: 27
+    stopped: early stopping
     val_accuracy: 0.9440162094753982
-    wall_time_s: 124.6
+    wall_time_s: 101.4
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -161,7 +162,7 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9312334994693751
-    wall_time_s: 35.9
+    wall_time_s: 27.0
     length: 10
     noise: 0.0
   lstm_l50_s0:
@@ -170,43 +171,43 @@ trained:
     epochs_run: 27
     stopped: early stopping
     val_accuracy: 0.9459422833416594
-    wall_time_s: 87.4
+    wall_time_s: 53.3
     length: 50
     noise: 0.0
   lstm_l200_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 10
+    epochs_run: 13
     stopped: max_minutes
     val_accuracy: 0.9533397597842275
-    wall_time_s: 125.5
+    wall_time_s: 125.6
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 10
-    stopped: max_minutes
+    epochs_run: 12
+    stopped: early stopping
     val_accuracy: 0.9573160982013127
-    wall_time_s: 128.4
+    wall_time_s: 116.1
     length: 200
     noise: 0.0
   lstm_poisson:
     data: poisson_train.parquet
     arch: lstm
-    epochs_run: 9
-    stopped: max_minutes
+    epochs_run: 12
+    stopped: early stopping
     val_accuracy: 0.9681712529192013
-    wall_time_s: 129.6
+    wall_time_s: 113.9
     length: 200
     noise: 0.0
   lstm_gamma:
     data: gamma_train.parquet
     arch: lstm
-    epochs_run: 10
-    stopped: max_minutes
+    epochs_run: 12
+    stopped: early stopping
     val_accuracy: 0.9634317754464564
-    wall_time_s: 128.2
+    wall_time_s: 115.2
     length: 200
     noise: 0.0
 irc:

@@ -1,6 +1,6 @@
 command: charsim eval paper --held-out runs/models/data/held.parquet --lstm runs/models/iin_lstm_noise0.1
   --ff runs/models/iin_ff_noise0.1 --noise 0.1 --table1-only --seed 0 --threads 1
-  --out reports/paper_noise0.1
+  --out runs/paper_noise_T6
 paper:
   quick: false
   n: 1000
@@ -91,6 +91,7 @@ iin_train_base:
   policy: null
   encoder: 0
   supervise: end
+  readout: mean
   decision_input: false
 trained: {}
 irc:
