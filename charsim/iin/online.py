@@ -6,8 +6,9 @@ the network's step in NumPy: 4x cheaper than torch's dispatch at one vehicle, no
 hundreds), scatters the new state back and
 adds the per-step output to the vehicle's running sum (paper Algorithm 3: the estimate is
 the running average of per-step outputs; with ``window`` only the last ``window`` outputs
-count), or, for a net with ``readout="last"``, keeps the latest output as the estimate. The cost per step is constant in trajectory length and linear in vehicles; the
-hidden state is carried, never recomputed from the trajectory.
+count), or, for a net with ``readout="last"``, keeps the latest output as the estimate.
+The cost per step is constant in trajectory length and linear in vehicles; the hidden
+state is carried, never recomputed from the trajectory.
 
 A vehicle seen for the first time gets a fresh (zero) state; :meth:`OnlineIIN.finish`
 keeps a leaving vehicle's final estimate and frees its slot.
