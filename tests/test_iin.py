@@ -257,6 +257,38 @@ def test_every_step_loss_is_the_mean_over_window_prefixes(loss: str) -> None:
     torch.testing.assert_close(one, first)
 
 
+@pytest.mark.parametrize("power", [0.5, 1.0])
+def test_prefix_weight_weighs_the_loss_after_t_steps_by_t_to_the_power(power: float) -> None:
+    net = tiny_net("lstm")
+    x, _, mu, sigma = _batch(2)
+    full = torch.ones(x.shape[:2], dtype=torch.bool)
+    t_max = x.shape[1]
+    per_t = torch.stack([window_loss(net, x[:, :t], full[:, :t], mu, sigma, "mse")[0]
+                         for t in range(1, t_max + 1)])
+    w = torch.arange(1, t_max + 1, dtype=per_t.dtype) ** power
+    got, _ = window_loss(net, x, full, mu, sigma, "mse", supervise="every_step", prefix_weight=power)
+    torch.testing.assert_close(got, (per_t * w).sum() / w.sum())
+    uniform, _ = window_loss(net, x, full, mu, sigma, "mse", supervise="every_step")
+    assert not torch.isclose(got, uniform)
+    # "both" adds the end-of-window loss, which the weights leave alone
+    both, _ = window_loss(net, x, full, mu, sigma, "mse", supervise="both", prefix_weight=power)
+    torch.testing.assert_close(both, got + per_t[-1])
+    # t counts valid steps: a row whose only valid step is the first weighs 1 ** power
+    x2, mask, _, _ = _batch(2)
+    one, _ = window_loss(net, x2[4:5], mask[4:5], mu[4:5], sigma[4:5], "mse",
+                         supervise="every_step", prefix_weight=power)
+    first, _ = window_loss(net, x2[4:5, :1], mask[4:5, :1], mu[4:5], sigma[4:5], "mse")
+    torch.testing.assert_close(one, first)
+
+
+def test_prefix_weight_needs_per_step_supervision() -> None:
+    with pytest.raises(ConfigError, match="prefix_weight=1 needs supervise"):
+        load_iin_train_config(None, prefix_weight=1.0, supervise="end")
+    with pytest.raises(ConfigError, match="prefix_weight"):
+        load_iin_train_config(None, prefix_weight=-0.5, supervise="both")
+    assert load_iin_train_config(None, prefix_weight=0.5, supervise="both").prefix_weight == 0.5
+
+
 def test_last_readout_is_the_output_at_the_last_valid_step() -> None:
     v = torch.tensor([[[1.0], [3.0], [5.0], [100.0]], [[2.0], [-50.0], [4.0], [6.0]],
                       [[7.0], [8.0], [9.0], [10.0]]])

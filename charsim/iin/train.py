@@ -98,6 +98,12 @@ class IINTrainConfig(BaseModel):
     each new pair), or the sum of the two (``both``: every l is trained and the full window
     keeps the weight it has under ``end``). The validation loss uses the same rule;
     validation accuracy is always the end-of-window one."""
+    prefix_weight: float = Field(0.0, ge=0.0, le=2.0)
+    """With ``supervise`` ``every_step`` or ``both``: the loss on the estimate after t
+    valid steps is weighted by t ** ``prefix_weight`` (0 = every prefix alike). The
+    squared error of a good estimate falls about as 1/t, so under equal weights the short
+    prefixes dominate the gradient; 1 gives every prefix about the same relative weight,
+    0.5 is in between [-]."""
     readout: Literal["mean", "last"] = "mean"
     """How the estimate after t steps is read from the per-step outputs: their running
     average (``mean``, paper Algorithms 2 and 3) or the latest output (``last``, LSTM only;
@@ -115,6 +121,9 @@ class IINTrainConfig(BaseModel):
         if self.length_min is not None and self.length_min > self.length:
             raise ValueError(f"length_min={self.length_min} > length={self.length}; "
                              "need length_min <= length")
+        if self.prefix_weight > 0 and self.supervise == "end":
+            raise ValueError(f"prefix_weight={self.prefix_weight:g} needs supervise 'every_step' or "
+                             "'both' (it weights the per-step losses), got supervise='end'")
         if self.readout == "last" and self.arch != "lstm":
             raise ValueError(f"readout 'last' needs arch 'lstm', got arch={self.arch!r}")
         return self
@@ -187,12 +196,14 @@ def prefix_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> to
 def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor,
                 sigma: torch.Tensor, loss: str,
                 decision: torch.Tensor | None = None,
-                supervise: str = "end") -> tuple[torch.Tensor, torch.Tensor]:
+                supervise: str = "end",
+                prefix_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, ĉ_mu of each window): the estimate of each window read from the per-step
     outputs by the net's readout (averaged over the valid steps, or the last one); the
     loss on that end-of-window estimate (``supervise="end"``), the mean over the valid
     steps of the loss on the estimate after each step (``"every_step"``), or the sum of
-    the two (``"both"``)."""
+    the two (``"both"``); under ``"every_step"``/``"both"`` the loss after t valid steps
+    weighs t ** ``prefix_weight`` in that mean."""
     m_t, s_t, _ = net(x, decision=decision)
     how = net.spec.readout
     m_hat = readout(m_t, mask, how)
@@ -210,6 +221,8 @@ def window_loss(net: IINNet, x: torch.Tensor, mask: torch.Tensor, mu: torch.Tens
         total = total + value(m_hat, readout(s_t, mask, how), mu, sigma).mean()
     if supervise in ("every_step", "both"):
         w = mask.to(m_t.dtype)
+        if prefix_weight > 0:
+            w = w * w.cumsum(dim=1).clamp_min(1.0) ** prefix_weight
         val = value(prefix_readout(m_t, mask, how), prefix_readout(s_t, mask, how),
                     mu.unsqueeze(1), sigma.unsqueeze(1))
         total = total + (val * w).sum() / w.sum().clamp_min(1.0)
@@ -322,7 +335,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                 xt = add_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
                 dec = torch.from_numpy(tflags[idx]) if tflags is not None else None
                 loss, _ = window_loss(net, xt, torch.from_numpy(mask), torch.from_numpy(mu).float(),
-                                      torch.from_numpy(sig).float(), cfg.loss, dec, cfg.supervise)
+                                      torch.from_numpy(sig).float(), cfg.loss, dec, cfg.supervise,
+                                      cfg.prefix_weight)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -333,7 +347,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                     report({"epoch": epoch, "batch": b, "loss": losses[-1]})
             net.eval()
             with torch.inference_mode():
-                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t, cfg.supervise)
+                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t, cfg.supervise,
+                                     cfg.prefix_weight)
             vacc = float(np.mean(space.accuracy(vmu, vm.numpy())))
             rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": float(vl),
                    "val_accuracy": vacc, "wall_s": round(time.time() - t0, 1)}
