@@ -844,6 +844,37 @@ def test_mixed_window_lengths(trained: dict, tmp_path: Path, monkeypatch: pytest
         load_iin_train_config(None, length=20, length_min=30)
 
 
+def _max_weight_change(a: IINNet, b: IINNet) -> float:
+    return max(float((pa - pb).detach().abs().max()) for pa, pb in zip(a.parameters(), b.parameters()))
+
+
+def test_init_fine_tunes_a_saved_iin_and_ema_averages_the_weights(trained: dict, tmp_path: Path) -> None:
+    """init starts from the saved weights (the first validation equals the saved net's
+    loss after one tiny step); ema saves the averaged net, which a decay near 1 keeps at
+    the starting weights while plain steps move them; another architecture is refused."""
+    start = load_iin(trained["out"])
+    base = trained["cfg"].model_copy(update={"init": str(trained["out"]), "epochs": 1,
+                                             "batches_per_epoch": 5, "lr": 1e-2})
+    train_iin(trained["data"], base, tmp_path / "plain")
+    moved = _max_weight_change(load_iin(tmp_path / "plain"), start)
+    assert moved > 1e-3
+    ema = base.model_copy(update={"ema": 0.999999})
+    summary = train_iin(trained["data"], ema, tmp_path / "ema")
+    kept = _max_weight_change(load_iin(tmp_path / "ema"), start)
+    assert kept < 1e-3 * moved
+    # the averaged net at the start is the trained one: as good on validation
+    assert summary["val_accuracy"] == pytest.approx(trained["summary"]["val_accuracy"], abs=0.02)
+    assert yaml.safe_load((tmp_path / "ema" / "train.yaml").read_text())["ema"] == 0.999999
+    with pytest.raises(ConfigError, match=r"another architecture: hidden=16 \(config: 8\)"):
+        train_iin(trained["data"], base.model_copy(update={"hidden": 8}), tmp_path / "h8")
+    assert not (tmp_path / "h8").exists()  # refused before anything is written
+    with pytest.raises(ModelError, match="missing"):
+        train_iin(trained["data"], base.model_copy(update={"init": str(tmp_path / "missing")}),
+                  tmp_path / "m")
+    with pytest.raises(ConfigError, match="ema"):
+        load_iin_train_config(None, ema=1.0)
+
+
 def test_training_with_every_step_supervision(trained: dict, tmp_path: Path) -> None:
     """supervise: every_step trains, records the option, beats the prior at a short window
     and at the full one; an unknown value is refused naming the valid ones."""

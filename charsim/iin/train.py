@@ -18,9 +18,11 @@ Output directory: ``iin.pt`` (best weights), ``train.yaml`` (the config and data
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
 
@@ -109,6 +111,13 @@ class IINTrainConfig(BaseModel):
     average (``mean``, paper Algorithms 2 and 3) or the latest output (``last``, LSTM only;
     see :class:`~charsim.iin.model.IINSpec`). The losses (``supervise``) are taken on that
     estimate; the model remembers its readout."""
+    init: str | None = None
+    """Start from the weights of this saved IIN (a model directory or ``iin.pt``; fine-tuning)
+    instead of random ones; its architecture must be the one this config builds [-]."""
+    ema: float | None = Field(None, gt=0.0, lt=1.0)
+    """If set, keep an exponential moving average of the weights (decay per gradient
+    step, e.g. 0.999) and validate and save the averaged net: it averages out the
+    gradient noise of the last steps (Polyak averaging) [-]."""
     decision_input: bool = False
     """Give the net the decision flag of every step (did the driver choose a new action
     here, or hold the last one?) as one more input; needs a dataset with charsim metadata
@@ -239,6 +248,20 @@ def feature_stats(ts: TrajectorySet, noise_obs: float, noise_act: float) -> tupl
     return mean.astype(np.float32), np.maximum(np.sqrt(var), STD_FLOOR).astype(np.float32)
 
 
+def _load_init(net: IINNet, init: str | Path) -> None:
+    """Copy the weights of the saved IIN ``init`` into ``net`` (same architecture)."""
+    from charsim.iin.model import load_iin
+
+    src = load_iin(init)
+    mine, theirs = asdict(net.spec), asdict(src.spec)
+    diff = [k for k in mine if k not in ("obs_names", "action_names") and mine[k] != theirs.get(k)]
+    if diff:
+        shown = ", ".join(f"{k}={theirs.get(k)!r} (config: {mine[k]!r})" for k in diff)
+        raise ConfigError(f"init model '{init}' has another architecture: {shown}; "
+                          "use the config it was trained with")
+    net.load_state_dict(src.state_dict())
+
+
 def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
               report: Callable[[dict[str, Any]], None] | None = None,
               overwrite: bool = False) -> dict[str, Any]:
@@ -284,6 +307,12 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(seeding.torch_seed(cfg.seed))
     net = IINNet(spec, x_mean, x_std)
+    if cfg.init is not None:
+        _load_init(net, cfg.init)
+    ema_net: IINNet | None = None
+    if cfg.ema is not None:
+        ema_net = copy.deepcopy(net)
+        ema_net.requires_grad_(False)
     relabeller = None
     if cfg.relabel > 0:
         from charsim.iin.relabel import relabeller_for
@@ -342,12 +371,18 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
                 opt.step()
                 sched.step()
+                if ema_net is not None:
+                    with torch.no_grad():
+                        for pe, pn in zip(ema_net.parameters(), net.parameters()):
+                            pe.lerp_(pn, 1.0 - cfg.ema)
                 losses.append(float(loss.detach()))
                 if report is not None:
                     report({"epoch": epoch, "batch": b, "loss": losses[-1]})
             net.eval()
+            judged = net if ema_net is None else ema_net
+            judged.eval()
             with torch.inference_mode():
-                vl, vm = window_loss(net, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t, cfg.supervise,
+                vl, vm = window_loss(judged, vx_t, vmask_t, vmu_t, vsig_t, cfg.loss, vdec_t, cfg.supervise,
                                      cfg.prefix_weight)
             vacc = float(np.mean(space.accuracy(vmu, vm.numpy())))
             rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": float(vl),
@@ -355,8 +390,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
             history.append(rec)
             if float(vl) < best["val_loss"]:
                 best = {"val_loss": float(vl), "epoch": epoch, "val_accuracy": vacc}
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-                save_iin(net, out, extra={"epoch": epoch})
+                best_state = {k: v.detach().clone() for k, v in judged.state_dict().items()}
+                save_iin(judged, out, extra={"epoch": epoch})
                 stale = 0
             else:
                 stale += 1
@@ -373,7 +408,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
         stopped = "interrupted"
         log.warning("interrupted in epoch %d; keeping the best epoch so far", len(history))
     if best_state is None:  # interrupted before the first epoch ended: save what there is
-        save_iin(net, out, extra={"epoch": None})
+        save_iin(net if ema_net is None else ema_net, out, extra={"epoch": None})
     else:
         net.load_state_dict(best_state)
     summary = {
