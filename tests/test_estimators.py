@@ -75,10 +75,21 @@ def tiny_iin(arch: str, readout: str = "mean") -> IINNet:
     return IINNet(IINSpec(arch=arch, hidden=8, readout=readout)).eval()  # type: ignore[arg-type]
 
 
+def tiny_policy_iin() -> IINNet:
+    """A tiny LSTM IIN with policy inputs (a random frozen 26-16-2 policy, 9 anchors)."""
+    from charsim.iin.train import anchor_characters
+
+    torch.manual_seed(0)
+    spec = IINSpec(arch="lstm", hidden=8, readout="last", encoder=1, decision_repeat=5,
+                   policy_layers=(26, 16, 2), policy_anchors=anchor_characters(CharacterSpace(), 9))
+    return IINNet(spec).eval()
+
+
 def all_methods(lik: PolicyLikelihood) -> dict[str, Estimator]:
     return {
         "iin_lstm": IINEstimator(tiny_iin("lstm")),
         "iin_lstm_last": IINEstimator(tiny_iin("lstm", "last")),
+        "iin_lstm_policy": IINEstimator(tiny_policy_iin()),
         "iin_ff": IINEstimator(tiny_iin("ff")),
         "irc": IRC(likelihood=lik, k=8),
         "vi": VI(likelihood=lik, per="point", k=6, samples=2),
@@ -136,7 +147,8 @@ def test_registry_lists_the_built_in_methods_and_names_unknown_ones() -> None:
         make_estimator("irc", iterations=3)  # a keyword IRC does not take
 
 
-@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_ff", "irc", "vi", "vi_traj"])
+@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_lstm_policy", "iin_ff", "irc", "vi",
+                                 "vi_traj"])
 def test_every_method_conforms_on_a_recorded_trajectory(recorded: dict, lik: PolicyLikelihood,
                                                         key: str) -> None:
     est = all_methods(lik)[key]
@@ -159,11 +171,12 @@ def test_every_method_conforms_on_a_recorded_trajectory(recorded: dict, lik: Pol
     if key.startswith("iin"):  # the IIN adapter is exactly the running average of the net
         from charsim.iin.infer import window_estimates
 
-        m, _ = window_estimates(est.net, recorded["x"], recorded["mask"])  # type: ignore[attr-defined]
+        m, _ = window_estimates(est.net, recorded["x"], recorded["mask"],  # type: ignore[attr-defined]
+                                decision=recorded["decision"])
         np.testing.assert_allclose(res.mu, m, atol=1e-6)
 
 
-@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_ff", "vi"])
+@pytest.mark.parametrize("key", ["iin_lstm", "iin_lstm_last", "iin_lstm_policy", "iin_ff", "vi"])
 def test_online_stepping_equals_the_offline_estimate(recorded: dict, lik: PolicyLikelihood, key: str) -> None:
     est = all_methods(lik)[key]
     assert est.online

@@ -967,3 +967,95 @@ def test_numpy_step_kernel_equals_the_torch_step(arch: str, extra: dict) -> None
     if spec.uses_decisions:
         with pytest.raises(ValueError, match="decision"):
             kern(x[:, 0], None, None)
+
+
+# ------------------------------------------------------------------ policy inputs
+
+
+def _policy_net() -> IINNet:
+    from charsim.iin.train import anchor_characters
+
+    torch.manual_seed(0)
+    spec = IINSpec(arch="lstm", obs_dim=5, act_dim=2, hidden=8, encoder=1, decision_repeat=3,
+                   readout="last", policy_layers=(11, 16, 2),
+                   policy_anchors=anchor_characters(CharacterSpace(), 9))
+    net = IINNet(spec).eval()
+    for p in net.policy.parameters():  # type: ignore[union-attr]
+        torch.nn.init.normal_(p)
+    return net
+
+
+def test_policy_inputs_hold_the_action_of_the_last_decision() -> None:
+    """The residual at step t is ã_t − Π(õ_d): d the last decision step at or before t (the
+    window's first step counts as one); the policy is frozen (no trainable weights)."""
+    net = _policy_net()
+    x = torch.randn(2, 7, 7)
+    dec = torch.tensor([[1, 0, 0, 1, 0, 0, 1], [0, 0, 1, 0, 0, 0, 0]], dtype=torch.bool)
+    res, held = net._policy_residuals(x, dec, None)
+    acts = net.policy_actions(x[..., :5].reshape(-1, 5)).reshape(2, 7, -1)
+    d_of = [[0, 0, 0, 3, 3, 3, 6], [0, 0, 2, 2, 2, 2, 2]]
+    for b in range(2):
+        for t in range(7):
+            want = x[b, t, 5:].repeat(9) - acts[b, d_of[b][t]]
+            torch.testing.assert_close(res[b, t], want)
+    torch.testing.assert_close(held, acts[[0, 1], [6, 2]])
+    assert all(not p.requires_grad for p in net.policy.parameters())  # type: ignore[union-attr]
+    # observations are clipped to the policy's bounds before it sees them
+    net.policy_low[:5] = -0.1
+    net.policy_high[:5] = 0.1
+    far = net.policy_actions(torch.full((1, 5), 50.0))
+    torch.testing.assert_close(far, net.policy_actions(torch.full((1, 5), 0.1)))
+
+
+def test_policy_input_net_steps_online_as_offline_and_reloads(tmp_path: Path) -> None:
+    from charsim.iin.kernel import StepKernel
+
+    net = _policy_net()
+    x = torch.randn(4, 12, 7)
+    d = torch.zeros(4, 12, dtype=torch.bool)
+    d[:, ::3] = True
+    d[1, 0] = False  # a vehicle first seen between two decisions
+    with torch.no_grad():
+        m, _, st = net(x, decision=d)
+        assert len(st) == 3 and st[2].shape == (4, 18)
+        state, outs = None, []
+        for t in range(12):
+            mu, _, state = net.step(x[:, t], state, decision=d[:, t])
+            outs.append(mu)
+        torch.testing.assert_close(torch.stack(outs, 1), m, atol=1e-5, rtol=0)
+        m1, _, s1 = net(x[:, :5], decision=d[:, :5])  # the held actions are carried
+        m2, _, _ = net(x[:, 5:], s1, decision=d[:, 5:])
+        torch.testing.assert_close(torch.cat([m1, m2], 1), m, atol=1e-5, rtol=0)
+    k, kst, kout = StepKernel(net), None, []
+    for t in range(12):
+        o, kst = k(x[:, t].numpy(), kst, d[:, t].numpy())
+        kout.append(o[:, :3])
+    np.testing.assert_allclose(np.stack(kout, 1), m.numpy(), atol=1e-5)
+    online = OnlineIIN(net, capacity=1)  # grows: the held actions move with the slots
+    for t in range(12):
+        ids = ["a"] if t < 4 else ["a", "late"]
+        rows = [0] if t < 4 else [0, 1]
+        mu_on, _ = online.update(ids, x[rows, t].numpy(), d[rows, t].numpy())
+    with torch.no_grad():
+        late, _, _ = net(x[1:2, 4:], decision=d[1:2, 4:])  # its own window from step 4
+    np.testing.assert_allclose(mu_on[0], m[0, -1].numpy(), atol=1e-5)
+    np.testing.assert_allclose(mu_on[1], late[0, -1].numpy(), atol=1e-5)
+    save_iin(net, tmp_path / "m")
+    back = load_iin(tmp_path / "m")
+    assert back.spec == net.spec
+    with torch.no_grad():
+        torch.testing.assert_close(back(x, decision=d)[0], m)
+
+
+def test_policy_input_specs_are_checked() -> None:
+    ok = dict(arch="lstm", obs_dim=5, act_dim=2, decision_repeat=3, policy_layers=(11, 16, 2),
+              policy_anchors=((0.5,) * 6,))
+    IINSpec(**ok)
+    with pytest.raises(ModelError, match="decision flags"):
+        IINSpec(**{**ok, "decision_repeat": 0})
+    with pytest.raises(ModelError, match="need arch 'lstm'"):
+        IINSpec(**{**ok, "arch": "ff"})
+    with pytest.raises(ModelError, match=r"policy_layers \[12, 16, 2\]: need \[11, \.\.\., 2\]"):
+        IINSpec(**{**ok, "policy_layers": (12, 16, 2)})
+    with pytest.raises(ModelError, match="6 values each"):
+        IINSpec(**{**ok, "policy_anchors": ((0.5,) * 3,)})

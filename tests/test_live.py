@@ -320,3 +320,64 @@ def test_decision_flags_and_encoder_live_equals_offline(dataset: Path, tmp_path:
     m = est.merge(off, on=["vehicle_id", "step"])
     assert len(m) == len(est) > 100
     np.testing.assert_allclose(m["c_mu_hat_1"], m["mu"], atol=1e-5)
+
+
+def test_policy_inputs_are_zero_at_the_true_character_and_live_equals_offline(
+        dataset: Path, tmp_path: Path) -> None:
+    """policy_inputs: the residual ã − Π(õ_d, c) against the shipped policy at a
+    trajectory's own character is 0 at every step (actions held between decisions); a net
+    trained with them infers the same live (held actions carried per vehicle) as offline."""
+    from charsim.errors import ConfigError
+    from charsim.iin.train import anchor_characters, policy_mlp, set_policy
+
+    torch.set_num_threads(1)
+    ts = read_pairs(dataset)
+    meta = datasets.read_metadata(dataset)
+    repeat = round(meta["decision_interval_s"] / meta["step_length_s"])
+    pol = policy_mlp(None, ts.obs_dim + 6, ts.act_dim)
+    assert pol["layers"][0] == 26 and pol["layers"][-1] == 2
+    flags = ts.decision_flags(repeat)
+    for j in range(min(3, len(ts))):
+        s, n = int(ts.starts[j]), int(ts.lengths[j])
+        own = (tuple(float(v) for v in ts.mu[j]) + tuple(float(v) for v in ts.sigma[j]),)
+        spec = IINSpec(arch="lstm", obs_dim=ts.obs_dim, act_dim=ts.act_dim, hidden=8, encoder=1,
+                       decision_repeat=repeat, policy_layers=pol["layers"], policy_anchors=own)
+        net = IINNet(spec)
+        set_policy(net, pol)
+        x = torch.from_numpy(ts.x[s:s + n])[None]
+        res, _ = net._policy_residuals(x, torch.from_numpy(flags[s:s + n])[None], None)
+        assert float(res.abs().max()) < 1e-5
+        other = IINNet(IINSpec(**{**spec.__dict__, "policy_anchors": anchor_characters(spec.space(), 1)}))
+        set_policy(other, pol)
+        res_c, _ = other._policy_residuals(x, torch.from_numpy(flags[s:s + n])[None], None)
+        assert float(res_c.abs().mean()) > 1e-3  # another character: the actions differ
+    cfg = TINY.model_copy(update={"policy_inputs": 9, "encoder": 1})
+    train_iin(dataset, cfg, tmp_path / "m")
+    net = load_iin(tmp_path / "m")
+    assert len(net.spec.policy_anchors) == 9 and net.spec.decision_repeat == repeat
+    assert net.spec.policy_anchors[0] == (0.5, 0.5, 0.5, 0.1, 0.1, 0.1)
+    scen = default_cfg(**{"sim.steps": 200, "sim.seed": 5, "inference.enabled": True,
+                          "inference.model": str(tmp_path / "m")})
+    with Session(scen) as session:
+        for _ in session.steps():
+            pass
+        steps = session.steps_frame()
+        est = session.inference.estimates_frame()
+    live = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
+    mu, _ = infer_sequences(net, live)
+    off = pd.DataFrame({"vehicle_id": np.repeat(live.vehicle_id, live.lengths), "step": live.steps,
+                        "mu": mu[:, 0]})
+    m = est.merge(off, on=["vehicle_id", "step"])
+    assert len(m) == len(est) > 100
+    np.testing.assert_allclose(m["c_mu_hat_1"], m["mu"], atol=1e-5)
+    from charsim.iin.train import load_iin_train_config
+
+    with pytest.raises(ConfigError, match="policy_inputs=9 needs arch 'lstm'"):
+        load_iin_train_config(None, arch="ff", policy_inputs=9)
+    with pytest.raises(ConfigError, match="policy_inputs"):
+        load_iin_train_config(None, policy_inputs=4)
+    plain = tmp_path / "plain.parquet"
+    pd.read_parquet(dataset).to_parquet(plain)  # no charsim metadata: no decision interval
+    with pytest.raises(ConfigError, match="decision interval"):
+        train_iin(plain, cfg, tmp_path / "m2")
+    assert not (tmp_path / "m2").exists()

@@ -92,7 +92,10 @@ class IINEstimator(Estimator):
             assert state is not None
             v = np.asarray(valid, dtype=bool)[None, :, None]
             old = self._state if self._state is not None else self._kernel.zeros(b)
-            self._state = (np.where(v, state[0], old[0]), np.where(v, state[1], old[1]))
+            kept = [np.where(v, state[0], old[0]), np.where(v, state[1], old[1])]
+            if len(state) > 2:  # the held policy actions (B, K·A)
+                kept.append(np.where(v[0], state[2], old[2]))
+            self._state = tuple(kept)
         if self.net.spec.readout == "last":  # the latest output of each window with a pair
             if valid is None:
                 self._sums[:] = vals

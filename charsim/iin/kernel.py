@@ -33,7 +33,9 @@ class StepKernel:
     """:meth:`IINNet.step` for NumPy inputs, from a snapshot of ``net``'s weights.
 
     ``kernel(x, state, decision)`` with x (B, in_dim) raw pairs, ``state`` an (h, c) tuple
-    of (layers, B, hidden) float32 arrays or ``None`` (zeros), ``decision`` (B,) flags iff
+    of (layers, B, hidden) float32 arrays (for a net with policy inputs (h, c, p), p (B,
+    K · act_dim) the held policy actions, NaN rows: none held yet) or ``None`` (zeros),
+    ``decision`` (B,) flags iff
     the net takes them; returns (out, state): out (B, 2N) = [ĉ_mu, ĉ_sigma] of this step,
     float32, and the new state (``None`` for the feed-forward net).
     """
@@ -66,31 +68,72 @@ class StepKernel:
                     b = (getattr(rnn, f"bias_ih_l{k}") + getattr(rnn, f"bias_hh_l{k}")).detach().cpu().numpy().astype(F32)
                 self.cells.append((w, b))
         self.head = [_linear(net.head[0]), _linear(net.head[2])]
+        # policy inputs: the frozen policy, first layer split into its observation part and
+        # a constant per anchor (clipped to the policy's bounds), see IINSpec
+        self.obs_dim, self.n_pol = spec.obs_dim, spec.n_policy_inputs
+        self.k = len(spec.policy_anchors)
+        if net.policy is not None:
+            od = spec.obs_dim
+            lin = [_linear(m) for m in net.policy if hasattr(m, "weight")]
+            w0, b0 = lin[0]
+            lo = net.policy_low.detach().cpu().numpy().astype(F32)
+            hi = net.policy_high.detach().cpu().numpy().astype(F32)
+            anchors = np.clip(net.anchors.detach().cpu().numpy().astype(F32), lo[od:], hi[od:])
+            self.pol_w0o = np.ascontiguousarray(w0[:od])
+            self.pol_hc = (anchors @ w0[od:] + b0).astype(F32)  # (K, H1)
+            self.pol_rest = lin[1:]
+            self.pol_lo, self.pol_hi = lo[:od], hi[:od]
 
     @property
     def recurrent(self) -> bool:
         return bool(self.cells)
 
-    def zeros(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
-        """A fresh (h, c) state for ``batch`` windows."""
+    def zeros(self, batch: int) -> tuple[np.ndarray, ...]:
+        """A fresh (h, c) state for ``batch`` windows ((h, c, p) with policy inputs, p NaN:
+        no action held yet)."""
         z = np.zeros((self.layers, batch, self.hidden), dtype=F32)
+        if self.n_pol:
+            return z, z.copy(), np.full((batch, self.n_pol), np.nan, dtype=F32)
         return z, z.copy()
 
-    def __call__(self, x: np.ndarray, state: tuple[np.ndarray, np.ndarray] | None = None,
+    def policy_actions(self, obs: np.ndarray) -> np.ndarray:
+        """Π(o, c_j) at every anchor: obs (M, obs_dim) raw -> (M, K · act_dim)."""
+        o = np.clip(np.asarray(obs, dtype=F32), self.pol_lo, self.pol_hi)
+        z = np.maximum((o @ self.pol_w0o)[:, None, :] + self.pol_hc[None], F32(0.0))
+        last = len(self.pol_rest) - 1
+        for i, (w, b) in enumerate(self.pol_rest):
+            z = z @ w + b
+            if i < last:
+                z = np.maximum(z, F32(0.0))
+        return np.tanh(z).reshape(len(o), -1)
+
+    def __call__(self, x: np.ndarray, state: tuple[np.ndarray, ...] | None = None,
                  decision: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
-        z = (np.asarray(x, dtype=F32) - self.x_mean) * self.x_inv_std
+                 ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        x = np.asarray(x, dtype=F32)
+        z = (x - self.x_mean) * self.x_inv_std
         if self.uses_decisions:
             if decision is None:
                 raise ValueError("this IIN was trained with decision flags; pass decision (B,)")
             z = np.concatenate([z, np.asarray(decision, dtype=F32).reshape(len(z), 1)], axis=1)
+        held = None
+        if self.n_pol:
+            assert decision is not None
+            if state is None:
+                state = self.zeros(len(z))
+            held = state[2].copy()
+            need = np.asarray(decision, dtype=bool).reshape(-1) | np.isnan(held[:, 0])
+            if need.any():
+                held[need] = self.policy_actions(x[need, : self.obs_dim])
+            res = np.tile(x[:, self.obs_dim:], self.k) - held
+            z = np.concatenate([z, res], axis=1)
         for w, b in self.relu_layers:
             z = np.maximum(z @ w + b, F32(0.0))
         new_state = None
         if self.cells:
             if state is None:
                 state = self.zeros(len(z))
-            h0, c0 = state
+            h0, c0 = state[0], state[1]
             H = self.hidden
             hs, cs = [], []
             for k, (w, b) in enumerate(self.cells):
@@ -101,7 +144,7 @@ class StepKernel:
                 z = _sigmoid(g[:, 3 * H:]) * np.tanh(c)
                 hs.append(z)
                 cs.append(c)
-            new_state = (np.stack(hs), np.stack(cs))
+            new_state = (np.stack(hs), np.stack(cs)) if held is None else (np.stack(hs), np.stack(cs), held)
         (w1, b1), (w2, b2) = self.head
         y = np.maximum(z @ w1 + b1, F32(0.0)) @ w2 + b2
         n = self.n

@@ -66,6 +66,17 @@ class IINSpec:
             averaging it with the outputs of the first steps, made on a few pairs, drags
             the estimate of a long window towards what the first pairs said (the outputs
             are bounded to the box, so the net cannot undo that). Same network, same cost.
+        policy_layers, policy_anchors: policy inputs (beyond the paper; empty = off). The
+            universal policy Π (an MLP of these layer sizes, ReLU between, tanh-squashed
+            deterministic action: a SAC actor's) is part of the net, frozen; every step the
+            net gets besides (õ_t, ã_t) the residuals ã_t − Π(õ_d, c_j) at the K anchor
+            characters c_j = (c_mu, c_sigma) of ``policy_anchors``, õ_d the observation at
+            the last decision step (the action held since; the first step the net sees
+            counts as one). The meta-agent knows Π — IRC inverts it — and at the true
+            character the residual is 0 at every step, so the net need not learn the
+            policy to read the character. Needs decision flags (``decision_repeat``); the
+            policy runs once per decision, not per step. The state carries the held
+            actions: (h, c, p), p of shape (B, K · act_dim).
     """
 
     arch: Arch = "lstm"
@@ -83,10 +94,25 @@ class IINSpec:
     decision_repeat: int = 0
     encoder: int = 0
     readout: Readout = "mean"
+    policy_layers: tuple[int, ...] = ()
+    policy_anchors: tuple[tuple[float, ...], ...] = ()
 
     def __post_init__(self) -> None:
         if self.readout not in READOUTS:
             raise ModelError(f"IIN readout {self.readout!r}; valid: {', '.join(READOUTS)}")
+        if self.uses_policy:
+            n2 = 2 * self.space().n
+            if self.arch != "lstm" or self.decision_repeat <= 0:
+                raise ModelError("IIN policy inputs need arch 'lstm' and decision flags "
+                                 f"(decision_repeat > 0), got arch={self.arch!r}, "
+                                 f"decision_repeat={self.decision_repeat}")
+            if len(self.policy_layers) < 2 or self.policy_layers[0] != self.obs_dim + n2 \
+                    or self.policy_layers[-1] != self.act_dim:
+                raise ModelError(f"IIN policy_layers {list(self.policy_layers)}: need "
+                                 f"[{self.obs_dim + n2}, ..., {self.act_dim}] (observation + "
+                                 "character inputs, ..., action outputs)")
+            if any(len(a) != n2 for a in self.policy_anchors):
+                raise ModelError(f"IIN policy_anchors need {n2} values each (c_mu, c_sigma)")
         if self.readout == "last" and self.arch != "lstm":
             raise ModelError(f"IIN readout 'last' needs arch 'lstm' (got {self.arch!r}): a "
                              "feed-forward IIN's output at a step knows only that step's pair")
@@ -99,6 +125,16 @@ class IINSpec:
     @property
     def uses_decisions(self) -> bool:
         return self.decision_repeat > 0
+
+    @property
+    def uses_policy(self) -> bool:
+        """Does the net get the policy residuals as inputs (see :class:`IINSpec`)?"""
+        return len(self.policy_anchors) > 0
+
+    @property
+    def n_policy_inputs(self) -> int:
+        """Extra per-step inputs from the policy: K anchors x act_dim residuals [-]."""
+        return len(self.policy_anchors) * self.act_dim
 
     def space(self) -> CharacterSpace:
         return CharacterSpace(family=self.family, low=self.low, high=self.high,
@@ -128,7 +164,21 @@ class IINNet(nn.Module):
         self.register_buffer("low", torch.tensor(float(spec.low)))
         self.register_buffer("span", torch.tensor(float(spec.high - spec.low)))
         h = spec.hidden
-        d_net = d + (1 if spec.uses_decisions else 0)
+        d_net = d + (1 if spec.uses_decisions else 0) + spec.n_policy_inputs
+        self.policy: nn.Sequential | None = None
+        if spec.uses_policy:
+            sizes = spec.policy_layers
+            mods_p: list[nn.Module] = []
+            for i in range(len(sizes) - 1):
+                mods_p.append(nn.Linear(sizes[i], sizes[i + 1]))
+                if i < len(sizes) - 2:
+                    mods_p.append(nn.ReLU())
+            self.policy = nn.Sequential(*mods_p)
+            self.policy.requires_grad_(False)
+            self.register_buffer("anchors", torch.tensor(spec.policy_anchors, dtype=torch.float32))
+            # the policy's observation-space bounds (its inputs are clipped to them)
+            self.register_buffer("policy_low", torch.full((sizes[0],), -torch.inf))
+            self.register_buffer("policy_high", torch.full((sizes[0],), torch.inf))
         if spec.arch == "lstm":
             pre: list[nn.Module] = []
             for i in range(spec.encoder):
@@ -165,19 +215,66 @@ class IINNet(nn.Module):
             sigma = nn.functional.softplus(z[..., self.n:]) + SIGMA_MIN
         return mu, sigma
 
+    def policy_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """Π(o, c_j) at every anchor: obs (M, obs_dim) raw -> (M, K, act_dim)."""
+        assert self.policy is not None
+        k, od = len(self.anchors), self.spec.obs_dim
+        lo, hi = self.policy_low, self.policy_high
+        first = self.policy[0]
+        with torch.no_grad():
+            o = torch.maximum(torch.minimum(obs, hi[:od]), lo[:od])
+            c = torch.maximum(torch.minimum(self.anchors, hi[od:]), lo[od:])
+            # first layer split: W_o o (once per row) + W_c c_j (once per anchor)
+            z = (o @ first.weight[:, :od].T + first.bias).unsqueeze(-2) + c @ first.weight[:, od:].T
+            for m in list(self.policy)[1:]:
+                z = m(z)
+            return torch.tanh(z).reshape(len(obs), k, -1)
+
+    def _policy_residuals(self, x: torch.Tensor, decision: torch.Tensor,
+                          held: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(residuals (B, T, K·A), held actions after the last step (B, K·A)) for a window
+        x (B, T, in_dim); ``held`` the actions held before it (``None``: its first step
+        counts as a decision)."""
+        b, t = x.shape[:2]
+        od = self.spec.obs_dim
+        dec = decision.to(torch.bool).reshape(b, t).clone()
+        if held is None:
+            dec[:, 0] = True
+        ka = self.spec.n_policy_inputs
+        acts = x.new_zeros(b, t, ka)
+        if bool(dec.any()):
+            acts[dec] = self.policy_actions(x[..., :od][dec]).reshape(-1, ka)
+        steps = torch.arange(t).expand(b, t)
+        last = torch.where(dec, steps, torch.full_like(steps, -1)).cummax(dim=1).values
+        h = torch.gather(acts, 1, last.clamp_min(0).unsqueeze(-1).expand(b, t, ka))
+        if held is not None:
+            h = torch.where((last < 0).unsqueeze(-1), held.reshape(b, 1, ka), h)
+        a = x[..., od:].repeat(1, 1, len(self.anchors))
+        return a - h, h[:, -1]
+
     def forward(self, x: torch.Tensor, state: Any = None,
                 decision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, Any]:
         """x (B, T, in_dim) raw pairs; ``decision`` (B, T) flags, needed iff
-        ``spec.decision_repeat > 0`` (see :class:`IINSpec`)."""
+        ``spec.decision_repeat > 0`` (see :class:`IINSpec`). For a net with policy inputs
+        the state is (h, c, p) (p: the held policy actions, see :class:`IINSpec`)."""
         z = self.normalise(x)
         if self.spec.uses_decisions:
             if decision is None:
                 raise ValueError("this IIN was trained with decision flags; pass decision (B, T)")
             z = torch.cat([z, torch.as_tensor(decision).to(z.dtype).reshape(*z.shape[:-1], 1)], dim=-1)
+        held = None
+        if self.policy is not None:
+            assert decision is not None
+            if state is not None:
+                state, held = (state[0], state[1]), state[2]
+            res, held = self._policy_residuals(x, torch.as_tensor(decision), held)
+            z = torch.cat([z, res], dim=-1)
         if self.rnn is not None:
             if self.pre is not None:
                 z = self.pre(z)
             feat, state = self.rnn(z, state)
+            if held is not None:
+                state = (state[0], state[1], held)
         else:
             assert self.enc is not None
             feat = self.enc(z)
@@ -199,6 +296,14 @@ class IINNet(nn.Module):
             if decision is None:
                 raise ValueError("this IIN was trained with decision flags; pass decision (B,)")
             z = torch.cat([z, torch.as_tensor(decision).to(z.dtype).reshape(len(z), 1)], dim=-1)
+        held = None
+        if self.policy is not None:
+            assert decision is not None
+            p_old = None
+            if state is not None:
+                state, p_old = (state[0], state[1]), state[2]
+            res, held = self._policy_residuals(x_t[:, None], torch.as_tensor(decision).reshape(-1, 1), p_old)
+            z = torch.cat([z, res[:, 0]], dim=-1)
         if self.rnn is None:
             assert self.enc is not None
             mu, sigma = self.outputs(self.enc(z))
@@ -219,8 +324,10 @@ class IINNet(nn.Module):
             z = h
         mu, sigma = self.outputs(z)
         if len(hs) == 1:  # a view instead of a copy
-            return mu, sigma, (hs[0].unsqueeze(0), cs[0].unsqueeze(0))
-        return mu, sigma, (torch.stack(hs), torch.stack(cs))
+            new: tuple[torch.Tensor, ...] = (hs[0].unsqueeze(0), cs[0].unsqueeze(0))
+        else:
+            new = (torch.stack(hs), torch.stack(cs))
+        return mu, sigma, new if held is None else (*new, held)
 
 
 def running_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -270,6 +377,8 @@ def save_iin(net: IINNet, path: str | Path, extra: dict[str, Any] | None = None)
     spec = asdict(net.spec)
     spec["obs_names"] = list(spec["obs_names"])
     spec["action_names"] = list(spec["action_names"])
+    spec["policy_layers"] = list(spec["policy_layers"])
+    spec["policy_anchors"] = [list(a) for a in spec["policy_anchors"]]
     blob = {"format": FORMAT, "spec": spec, "state_dict": net.state_dict(), "extra": extra or {}}
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(blob, tmp)
@@ -305,6 +414,8 @@ def load_iin(path: str | Path) -> IINNet:
         spec_d = dict(blob["spec"])
         spec_d["obs_names"] = tuple(spec_d.get("obs_names", ()))
         spec_d["action_names"] = tuple(spec_d.get("action_names", ()))
+        spec_d["policy_layers"] = tuple(int(v) for v in spec_d.get("policy_layers", ()))
+        spec_d["policy_anchors"] = tuple(tuple(float(v) for v in a) for a in spec_d.get("policy_anchors", ()))
         spec = IINSpec(**spec_d)
         net = IINNet(spec)
     except (KeyError, TypeError, ValueError) as exc:  # CharsimError subclasses pass through

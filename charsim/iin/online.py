@@ -78,14 +78,18 @@ class OnlineIIN:
         s = np.zeros((cap, k))
         cnt = np.zeros(cap, dtype=np.int64)
         buf = np.zeros((cap, self.window, k)) if self.window else None
+        npol = self.net.spec.n_policy_inputs
+        p = np.full((cap, npol), np.nan, dtype=np.float32) if npol else None
         if old:
             h[:, :old] = self.h
             c[:, :old] = self.c
+            if p is not None:
+                p[:old] = self.p
             s[:old] = self.sums
             cnt[:old] = self.counts
             if buf is not None:
                 buf[:old] = self.buf
-        self.h, self.c, self.sums, self.counts, self.buf = h, c, s, cnt, buf
+        self.h, self.c, self.sums, self.counts, self.buf, self.p = h, c, s, cnt, buf, p
         self._free.extend(range(cap - 1, old - 1, -1))
         self._cap = cap
 
@@ -101,6 +105,8 @@ class OnlineIIN:
                 slot[vid] = s
                 self.h[:, s] = 0.0
                 self.c[:, s] = 0.0
+                if self.p is not None:
+                    self.p[s] = np.nan  # no policy action held yet
                 self.sums[s] = 0.0
                 self.counts[s] = 0
                 self.final.pop(vid, None)
@@ -135,7 +141,12 @@ class OnlineIIN:
                 raise ValueError(f"this IIN takes decision flags; need decision of shape ({n},)")
             dec = np.asarray(decision, dtype=bool)
         slots = self._slots(ids)
-        if self.lstm:
+        if self.lstm and self.p is not None:
+            out, (h2, c2, p2) = self.kernel(pairs, (self.h[:, slots], self.c[:, slots], self.p[slots]), dec)
+            self.h[:, slots] = h2
+            self.c[:, slots] = c2
+            self.p[slots] = p2
+        elif self.lstm:
             out, (h2, c2) = self.kernel(pairs, (self.h[:, slots], self.c[:, slots]), dec)
             self.h[:, slots] = h2
             self.c[:, slots] = c2

@@ -32,6 +32,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from charsim import seeding
+from charsim.character import CharacterSpace
 from charsim.config import _format_validation_error
 from charsim.errors import ConfigError
 from charsim.iin.data import TrajectorySet, read_pairs
@@ -111,6 +112,13 @@ class IINTrainConfig(BaseModel):
     average (``mean``, paper Algorithms 2 and 3) or the latest output (``last``, LSTM only;
     see :class:`~charsim.iin.model.IINSpec`). The losses (``supervise``) are taken on that
     estimate; the model remembers its readout."""
+    policy_inputs: Literal[0, 1, 9] = 0
+    """LSTM only, beyond the paper: give the net the residuals ã − Π(õ_d, c_j) of the
+    universal policy ``policy`` at this many anchor characters (see
+    :class:`~charsim.iin.model.IINSpec`): 0 = off, 1 = the box centre, 9 = the centre and
+    the 8 corners of the inner box [a + 0.2 (b − a), a + 0.8 (b − a)]^N; c_sigma of every
+    anchor at the middle of its range. Needs a dataset with charsim metadata (its
+    decision interval) [-]."""
     init: str | None = None
     """Start from the weights of this saved IIN (a model directory or ``iin.pt``; fine-tuning)
     instead of random ones; its architecture must be the one this config builds [-]."""
@@ -133,6 +141,8 @@ class IINTrainConfig(BaseModel):
         if self.prefix_weight > 0 and self.supervise == "end":
             raise ValueError(f"prefix_weight={self.prefix_weight:g} needs supervise 'every_step' or "
                              "'both' (it weights the per-step losses), got supervise='end'")
+        if self.policy_inputs and self.arch != "lstm":
+            raise ValueError(f"policy_inputs={self.policy_inputs} needs arch 'lstm', got arch={self.arch!r}")
         if self.readout == "last" and self.arch != "lstm":
             raise ValueError(f"readout 'last' needs arch 'lstm', got arch={self.arch!r}")
         return self
@@ -248,6 +258,58 @@ def feature_stats(ts: TrajectorySet, noise_obs: float, noise_act: float) -> tupl
     return mean.astype(np.float32), np.maximum(np.sqrt(var), STD_FLOOR).astype(np.float32)
 
 
+def policy_mlp(policy: str | Path | None, n_in: int, n_out: int) -> dict[str, Any]:
+    """The actor of a SAC ``policy.zip`` (``None``: the shipped one) as plain weights:
+    ``{"layers": sizes, "weights": [(W, b), ...], "low", "high"}`` (its observation bounds).
+
+    Raises:
+        ConfigError: the actor is not an MLP from ``n_in`` inputs to ``n_out`` tanh actions.
+    """
+    from charsim.policy.controller import load_policy
+
+    model = load_policy(policy)
+    actor = model.policy.actor
+    lin = [m for m in actor.latent_pi if isinstance(m, torch.nn.Linear)]
+    others = [m for m in actor.latent_pi if not isinstance(m, (torch.nn.Linear, torch.nn.ReLU))]
+    if not lin or others or not isinstance(actor.mu, torch.nn.Linear) or getattr(actor, "use_sde", False):
+        raise ConfigError("policy_inputs need a SAC actor made of Linear and ReLU layers with a "
+                          f"linear mean head (policy '{policy or 'shipped'}' has {actor})")
+    lin.append(actor.mu)
+    sizes = (lin[0].in_features, *(m.out_features for m in lin))
+    if sizes[0] != n_in or sizes[-1] != n_out:
+        raise ConfigError(f"policy '{policy or 'shipped'}' maps {sizes[0]} inputs to {sizes[-1]} "
+                          f"actions; the dataset needs {n_in} -> {n_out}")
+    return {"layers": tuple(int(v) for v in sizes),
+            "weights": [(m.weight.detach().clone(), m.bias.detach().clone()) for m in lin],
+            "low": torch.as_tensor(model.observation_space.low, dtype=torch.float32),
+            "high": torch.as_tensor(model.observation_space.high, dtype=torch.float32)}
+
+
+def set_policy(net: IINNet, pol: dict[str, Any]) -> None:
+    """Copy the weights and bounds of :func:`policy_mlp` into ``net``'s frozen policy."""
+    assert net.policy is not None
+    with torch.no_grad():
+        for m, (w, b) in zip([m for m in net.policy if isinstance(m, torch.nn.Linear)], pol["weights"]):
+            m.weight.copy_(w)
+            m.bias.copy_(b)
+        net.policy_low.copy_(pol["low"])
+        net.policy_high.copy_(pol["high"])
+
+
+def anchor_characters(space: CharacterSpace, k: int) -> tuple[tuple[float, ...], ...]:
+    """The ``k`` (1 or 9) anchor characters (c_mu, c_sigma) of ``policy_inputs``."""
+    a, b = float(space.low), float(space.high)
+    sig = 0.5 * (float(space.sigma_low) + float(space.sigma_high))
+    n = space.n
+    pts = [[0.5 * (a + b)] * n]
+    if k == 9:
+        import itertools
+
+        lv = (a + 0.2 * (b - a), a + 0.8 * (b - a))
+        pts += [list(c) for c in itertools.product(lv, repeat=n)]
+    return tuple(tuple(float(v) for v in p) + (sig,) * n for p in pts)
+
+
 def _load_init(net: IINNet, init: str | Path) -> None:
     """Copy the weights of the saved IIN ``init`` into ``net`` (same architecture)."""
     from charsim.iin.model import load_iin
@@ -292,12 +354,19 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     except ConfigError:
         meta = {}
     repeat = 0
-    if cfg.decision_input:
+    if cfg.decision_input or cfg.policy_inputs:
         repeat = decision_repeat_of(meta, data)
+    pol = None
+    anchors: tuple[tuple[float, ...], ...] = ()
+    if cfg.policy_inputs:
+        pol = policy_mlp(cfg.policy or ((meta.get("config") or {}).get("control") or {}).get("model"),
+                         ts.obs_dim + 2 * ts.mu.shape[1], ts.act_dim)
+        anchors = anchor_characters(CharacterSpace(**ch), cfg.policy_inputs)
     spec = IINSpec(arch=cfg.arch, obs_dim=ts.obs_dim, act_dim=ts.act_dim, hidden=cfg.hidden,
                    layers=cfg.layers, obs_names=tuple(meta.get("obs_names", ())),
                    action_names=tuple(meta.get("action_names", ())), decision_repeat=repeat,
-                   encoder=cfg.encoder if cfg.arch == "lstm" else 0, readout=cfg.readout, **ch)
+                   encoder=cfg.encoder if cfg.arch == "lstm" else 0, readout=cfg.readout,
+                   policy_layers=pol["layers"] if pol else (), policy_anchors=anchors, **ch)
     space = spec.space()
     if cfg.relabel > 0 and not meta:
         raise ConfigError(f"relabel needs a dataset with charsim metadata; '{data}' has none")
@@ -307,6 +376,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(seeding.torch_seed(cfg.seed))
     net = IINNet(spec, x_mean, x_std)
+    if pol is not None:
+        set_policy(net, pol)
     if cfg.init is not None:
         _load_init(net, cfg.init)
     ema_net: IINNet | None = None
