@@ -5,7 +5,10 @@
 For 1, 10, 100 and 500 vehicles, times one :meth:`OnlineIIN.update` (one batched LSTM
 step for all vehicles, the running average included) and, as the baseline measured in
 the same run, recomputing each vehicle's whole sequence of ``history`` steps with the
-same network (what an IIN without carried state would do every step). One torch thread,
+same network (what an IIN without carried state would do every step). A net that takes
+decision flags gets one decision per vehicle every ``decision_repeat`` steps, the
+vehicles' schedules staggered (a net with policy inputs runs its policy on those). One
+torch thread,
 best of ``repeats`` rounds of ``steps`` steps. Goal: <= 10 us per vehicle-step at 100
 vehicles, and constant in trajectory length (checked by timing the update after 10 and
 after 1000 steps of history).
@@ -42,19 +45,27 @@ def _net(model: str | None) -> IINNet:
     return IINNet(IINSpec()).eval()  # same architecture as the shipped default, untrained
 
 
+def decisions(net: IINNet, n: int, t: int) -> np.ndarray | None:
+    """Decision flags of ``n`` vehicles at step ``t`` for a net that takes them: one
+    decision every ``decision_repeat`` steps, the vehicles' schedules staggered."""
+    rep = net.spec.decision_repeat
+    return ((np.arange(n) + t) % rep == 0) if rep > 0 else None
+
+
 def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int) -> float:
     """Seconds per update of ``n`` vehicles after ``warm`` steps of history."""
     rng = np.random.default_rng(0)
     ids = [f"v{i}" for i in range(n)]
     on = OnlineIIN(net, capacity=n)
     x = rng.standard_normal((n, net.spec.in_dim)).astype(np.float32)
-    for _ in range(warm):
-        on.update(ids, x)
+    flags = [decisions(net, n, t) for t in range(max(net.spec.decision_repeat, 1))]
+    for t in range(warm):
+        on.update(ids, x, flags[t % len(flags)])
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for _ in range(steps):
-            on.update(ids, x)
+        for t in range(steps):
+            on.update(ids, x, flags[t % len(flags)])
         best = min(best, (time.perf_counter() - t0) / steps)
     return best
 
@@ -62,13 +73,15 @@ def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int) -> flo
 def time_torch_step(net: IINNet, n: int, steps: int, repeats: int) -> float:
     """Seconds per step of ``n`` vehicles through torch's :meth:`IINNet.step`, state carried."""
     x = torch.randn(n, net.spec.in_dim)
+    flags = [decisions(net, n, t) for t in range(max(net.spec.decision_repeat, 1))]
+    flags_t = [None if f is None else torch.from_numpy(f) for f in flags]
     best = float("inf")
     with torch.inference_mode():
-        _, _, state = net.step(x)
+        _, _, state = net.step(x, decision=flags_t[0])
         for _ in range(repeats):
             t0 = time.perf_counter()
-            for _ in range(steps):
-                mu, sg, state = net.step(x, state)
+            for t in range(steps):
+                mu, sg, state = net.step(x, state, decision=flags_t[t % len(flags_t)])
             best = min(best, (time.perf_counter() - t0) / steps)
     return best
 
@@ -76,12 +89,15 @@ def time_torch_step(net: IINNet, n: int, steps: int, repeats: int) -> float:
 def time_recompute(net: IINNet, n: int, history: int, steps: int, repeats: int) -> float:
     """Seconds per step when each step reruns the whole ``history`` of ``n`` vehicles."""
     x = torch.randn(n, history, net.spec.in_dim)
+    dec = None
+    if net.spec.decision_repeat > 0:
+        dec = torch.from_numpy(np.stack([decisions(net, n, t) for t in range(history)], axis=1))
     best = float("inf")
     with torch.inference_mode():
         for _ in range(repeats):
             t0 = time.perf_counter()
             for _ in range(steps):
-                mu, sg, _ = net(x)
+                mu, sg, _ = net(x, decision=dec)
                 _ = mu.mean(dim=1), sg.mean(dim=1)
             best = min(best, (time.perf_counter() - t0) / steps)
     return best
