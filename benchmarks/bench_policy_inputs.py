@@ -1,14 +1,15 @@
-"""What the policy residuals of the policy-input pilot would add to the online IIN step.
+"""What the policy residuals of ``policy_inputs`` add to the online IIN step.
 
     python benchmarks/bench_policy_inputs.py [--anchors 9] [--repeat 5]
 
-The pilot (``scripts/pilot_policy_inputs.py``) gives the LSTM the residuals ã − Π(õ_d, c_j)
-of the shipped policy at K anchor characters, Π evaluated at each decision step (every
-``repeat``-th step) and held in between. Measured here, one thread, for 1 and 100
+An IIN trained with ``policy_inputs: K`` (and the pilot ``scripts/pilot_policy_inputs.py``)
+gets the residuals ã − Π(õ_d, c_j) of the shipped policy at K anchor characters, Π
+evaluated at each decision step (every ``repeat``-th step) and held in between
+(``python benchmarks/bench_iin.py --model RUN`` times such a net whole). Measured here, one thread, for 1 and 100
 vehicles: the shipped online update (:meth:`OnlineIIN.update`, the baseline) and the
 policy's K evaluations per vehicle in NumPy (first layer split into the observation part,
 computed once, and a constant per anchor); the pilot's average step is then baseline +
-policy / repeat (the residual itself and the wider first encoder layer are a few
+policy / repeat, the "pilot step" column (the residual itself and the wider first encoder layer are a few
 thousand multiply-adds more and not counted). Reported as ratios to the baseline.
 """
 
