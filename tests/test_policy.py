@@ -181,7 +181,13 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
         time.sleep(0.5)
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
-    output, _ = proc.communicate(timeout=120)
+    try:
+        output, _ = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:  # show what it was doing instead of a bare timeout
+        proc.kill()
+        output, _ = proc.communicate()
+        pytest.fail("train policy did not stop within 120 s of SIGINT (checkpoint seen: "
+                    f"{(out / 'checkpoints' / 'latest.zip').is_file()}):\n{output.decode()[-2000:]}")
     assert proc.returncode == 130, output.decode()[-2000:]
     assert b"checkpoint saved" in output
     summary = json.loads((out / "training.json").read_text())
