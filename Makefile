@@ -50,8 +50,8 @@ models-policy: $(STAMP)
 	$(VPY) -m charsim.policy.card $(POLICY_RUN) charsim/models "$(POLICY_CMD)"
 
 # Then the IINs on datasets of the shipped policy: training (120 episodes, seed 1) and
-# held-out (30 episodes, seed 9001, never used in training); about an hour on 2 cores
-# (the LSTM alone trains for ~40 min on one core).
+# held-out (30 episodes, seed 9001, never used in training); one to two hours on 2 cores
+# (the LSTM alone trains for 50–100 min on one core, by the machine's speed that day).
 IIN_DATA  := runs/models/data
 DATA_OPTS := --density 200,400,600,800 --min-steps 10 --workers 2 --overwrite -q
 models-iin: $(STAMP)
@@ -67,7 +67,7 @@ models-iin: $(STAMP)
 	done
 
 # Table 1 with a noisy meta-agent (sigma_test = 0.1) and IINs trained at that noise, on
-# the datasets of models-iin (about 17 min): reports/paper_noise0.1/REPORT.md
+# the datasets of models-iin (about 40 min on 2 cores): reports/paper_noise0.1/REPORT.md
 paper-noise: $(STAMP)
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_lstm.train.yaml --noise 0.1 --epochs 40 --out runs/models/iin_lstm_noise0.1 --overwrite
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_ff.train.yaml --noise 0.1 --out runs/models/iin_ff_noise0.1 --overwrite
