@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T6
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T7
 paper:
   quick: false
   n: 1000
@@ -117,43 +117,47 @@ iin_train_base:
   policy: null
   encoder: 0
   supervise: end
+  prefix_weight: 0.0
   readout: mean
+  policy_inputs: 0
+  init: null
+  ema: null
   decision_input: false
 trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 23
-    stopped: early stopping
-    val_accuracy: 0.9569865227988772
-    wall_time_s: 88.1
+    epochs_run: 11
+    stopped: max_minutes
+    val_accuracy: 0.9405525384220432
+    wall_time_s: 126.5
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
-    epochs_run: 28
-    stopped: early stopping
-    val_accuracy: 0.9581819348460309
-    wall_time_s: 109.7
+    epochs_run: 11
+    stopped: max_minutes
+    val_accuracy: 0.940301969081331
+    wall_time_s: 120.0
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 29
-    stopped: early stopping
-    val_accuracy: 0.9553968967627349
-    wall_time_s: 97.5
+    epochs_run: 10
+    stopped: max_minutes
+    val_accuracy: 0.9387973948443071
+    wall_time_s: 122.8
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 27
-    stopped: early stopping
-    val_accuracy: 0.9440162094753982
-    wall_time_s: 101.4
+    epochs_run: 11
+    stopped: max_minutes
+    val_accuracy: 0.9322217515567846
+    wall_time_s: 130.2
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -162,52 +166,52 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9312334994693751
-    wall_time_s: 27.0
+    wall_time_s: 115.8
     length: 10
     noise: 0.0
   lstm_l50_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 27
-    stopped: early stopping
-    val_accuracy: 0.9459422833416594
-    wall_time_s: 53.3
+    epochs_run: 14
+    stopped: max_minutes
+    val_accuracy: 0.938737879808577
+    wall_time_s: 121.4
     length: 50
     noise: 0.0
   lstm_l200_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 13
+    epochs_run: 5
     stopped: max_minutes
-    val_accuracy: 0.9533397597842275
-    wall_time_s: 125.6
+    val_accuracy: 0.9359703305781347
+    wall_time_s: 135.3
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 12
-    stopped: early stopping
+    epochs_run: 6
+    stopped: max_minutes
     val_accuracy: 0.9573160982013127
-    wall_time_s: 116.1
+    wall_time_s: 141.7
     length: 200
     noise: 0.0
   lstm_poisson:
     data: poisson_train.parquet
     arch: lstm
-    epochs_run: 12
-    stopped: early stopping
-    val_accuracy: 0.9681712529192013
-    wall_time_s: 113.9
+    epochs_run: 5
+    stopped: max_minutes
+    val_accuracy: 0.9658079104169943
+    wall_time_s: 135.4
     length: 200
     noise: 0.0
   lstm_gamma:
     data: gamma_train.parquet
     arch: lstm
-    epochs_run: 12
-    stopped: early stopping
+    epochs_run: 6
+    stopped: max_minutes
     val_accuracy: 0.9634317754464564
-    wall_time_s: 115.2
+    wall_time_s: 136.5
     length: 200
     noise: 0.0
 irc:
