@@ -985,6 +985,41 @@ def _policy_net() -> IINNet:
     return net
 
 
+@pytest.mark.parametrize("encoder,mean", [(1, 0.0), (0, 0.0), (1, 2.0e4)])
+def test_kernel_folds_the_inputs_into_the_first_layer_exactly(encoder: int, mean: float) -> None:
+    """StepKernel folds the normalisation, the decision flag and the tiled action of the
+    policy residuals into its first layer (a relu encoder or, without one, the LSTM); a
+    feature whose mean is large against its std is centred instead of folded (the folded
+    bias would cancel in float32): both give the torch step's numbers."""
+    from charsim.iin.kernel import StepKernel
+    from charsim.iin.train import anchor_characters
+
+    torch.manual_seed(4)
+    spec = IINSpec(arch="lstm", obs_dim=5, act_dim=2, hidden=8, encoder=encoder, decision_repeat=3,
+                   readout="last", policy_layers=(11, 16, 2),
+                   policy_anchors=anchor_characters(CharacterSpace(), 9))
+    x_mean = np.linspace(-1, 1, 7).astype(np.float32)
+    x_mean[2] = mean
+    x_std = np.linspace(0.5, 2, 7).astype(np.float32)
+    net = IINNet(spec, x_mean, x_std).eval()
+    for p in net.policy.parameters():  # type: ignore[union-attr]
+        torch.nn.init.normal_(p)
+    kern = StepKernel(net)
+    assert (kern.center is None) == (mean == 0.0)
+    x = torch.randn(3, 10, 7) * 2.0
+    x[..., 2] += mean
+    d = torch.rand(3, 10) < 0.4
+    with torch.no_grad():
+        m, s, _ = net(x, decision=d)
+    st, outs = None, []
+    for t in range(10):
+        o, st = kern(x[:, t].numpy(), st, d[:, t].numpy())
+        outs.append(o)
+    out = np.stack(outs, 1)
+    np.testing.assert_allclose(out[..., :3], m.numpy(), atol=1e-5)
+    np.testing.assert_allclose(out[..., 3:], s.numpy(), atol=1e-5)
+
+
 def test_policy_inputs_hold_the_action_of_the_last_decision() -> None:
     """The residual at step t is ã_t − Π(õ_d): d the last decision step at or before t (the
     window's first step counts as one); the policy is frozen (no trainable weights)."""
@@ -1031,6 +1066,12 @@ def test_policy_input_net_steps_online_as_offline_and_reloads(tmp_path: Path) ->
         o, kst = k(x[:, t].numpy(), kst, d[:, t].numpy())
         kout.append(o[:, :3])
     np.testing.assert_allclose(np.stack(kout, 1), m.numpy(), atol=1e-5)
+    for row in range(4):  # one vehicle at a time: the kernel's B = 1 path
+        kst, kout = None, []
+        for t in range(12):
+            o, kst = k(x[row:row + 1, t].numpy(), kst, d[row:row + 1, t].numpy())
+            kout.append(o[0, :3])
+        np.testing.assert_allclose(np.stack(kout), m[row].numpy(), atol=1e-5)
     online = OnlineIIN(net, capacity=1)  # grows: the held actions move with the slots
     for t in range(12):
         ids = ["a"] if t < 4 else ["a", "late"]

@@ -50,6 +50,9 @@ class IINEstimator(Estimator):
         self._kernel: StepKernel | None = None
         self._sums: np.ndarray | None = None
         self._counts: np.ndarray | None = None
+        self._uses_decisions = self.net.spec.uses_decisions
+        self._readout_last = self.net.spec.readout == "last"
+        self._n = self.net.n
 
     def _estimate(self, x: np.ndarray, mask: np.ndarray,
                   decision: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -72,45 +75,47 @@ class IINEstimator(Estimator):
              decision: Any = None) -> tuple[np.ndarray, np.ndarray]:
         # the network's step in NumPy (StepKernel) and the running sums in NumPy: at B = 1
         # a NumPy op costs ~1 us, a torch op ~5 us
-        if self._sums is None or self._counts is None:
+        sums, counts = self._sums, self._counts
+        if sums is None or counts is None:
             raise RuntimeError("call reset(batch) before step()")
-        b = len(self._sums)
+        b = len(sums)
         xt = np.asarray(x_t, dtype=np.float32)
         if xt.shape != (b, self.in_dim):
             raise ValueError(f"step input has shape {tuple(xt.shape)}; need (B, D) = {(b, self.in_dim)}")
         dec = None
-        if self.net.spec.uses_decisions:
+        if self._uses_decisions:
             if decision is None:
                 raise ValueError(f"{self.name}: this IIN takes decision flags; pass decision (B,)")
             dec = np.asarray(decision, dtype=bool).reshape(b)
-        if self._kernel is None:
-            self._kernel = StepKernel(self.net)
-        vals, state = self._kernel(xt, self._state, dec)
+        kernel = self._kernel
+        if kernel is None:
+            kernel = self._kernel = StepKernel(self.net)
+        vals, state = kernel(xt, self._state, dec)
         if self.lstm and valid is None:  # every window has a pair: the new state is the state
             self._state = state
         elif self.lstm:  # windows without a pair keep their state
             assert state is not None
             v = np.asarray(valid, dtype=bool)[None, :, None]
-            old = self._state if self._state is not None else self._kernel.zeros(b)
+            old = self._state if self._state is not None else kernel.zeros(b)
             kept = [np.where(v, state[0], old[0]), np.where(v, state[1], old[1])]
             if len(state) > 2:  # the held policy actions (B, K·A)
                 kept.append(np.where(v[0], state[2], old[2]))
             self._state = tuple(kept)
-        if self.net.spec.readout == "last":  # the latest output of each window with a pair
+        if self._readout_last:  # the latest output of each window with a pair
             if valid is None:
-                self._sums[:] = vals
-                self._counts[:] = 1.0
+                sums[:] = vals
             else:
                 v = np.asarray(valid, dtype=bool)
-                self._sums[v] = vals[v]
-                self._counts[v] = 1.0
-        elif valid is None:
-            self._sums += vals
-            self._counts += 1.0
+                sums[v] = vals[v]
+            avg = sums.copy()
         else:
-            vm = np.asarray(valid, dtype=np.float64)[:, None]
-            self._sums += vals * vm
-            self._counts += vm
-        avg = self._sums / np.maximum(self._counts, 1.0)
-        n = self.net.n
+            if valid is None:
+                sums += vals
+                counts += 1.0
+            else:
+                vm = np.asarray(valid, dtype=np.float64)[:, None]
+                sums += vals * vm
+                counts += vm
+            avg = sums / np.maximum(counts, 1.0)
+        n = self._n
         return avg[:, :n], avg[:, n:]

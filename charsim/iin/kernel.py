@@ -1,32 +1,45 @@
 """One IIN step in NumPy: the online path's kernel.
 
 :meth:`IINNet.step` is a handful of small torch ops; at the batch sizes the online
-observer runs (one to a few hundred vehicles a step) their per-call dispatch dominates
-(~150 us for one vehicle through torch against ~35 us here for the shipped LSTM, the same
-float32 numbers to ~1e-6). :class:`StepKernel` snapshots a trained net's weights as
-float32 arrays (the LSTM's two gate matrices stacked into one, its two biases summed) and
-runs the same computation: normalise, encoder layers, LSTM cells (or the feed-forward
-layers), head, constraints. It is a snapshot: build a new one after changing the net.
+observer runs (one to a few hundred vehicles a step) their per-call dispatch dominates.
+:class:`StepKernel` snapshots a trained net's weights as float32 arrays, rearranged so
+that one step is as few NumPy calls as the arithmetic allows (each costs ~1-3 us at one
+vehicle, more than its arithmetic), and runs the same computation:
+
+- the input normalisation, the decision flag's weight, the policy residuals' tiled action
+  (ã repeated over the K anchors) and the layer's bias fold into the first layer's
+  weights, so the first layer is one matmul of the raw row [x, decision, held actions, 1];
+- the LSTM's two gate matrices and biases are stacked into one, its gates reordered to
+  (i, f, o, g) with i, f, o pre-scaled by 1/2, so one ``tanh`` over all four gates gives
+  the three sigmoids (σ(x) = (1 + tanh(x / 2)) / 2) and the cell input at once;
+- the head's mean outputs are pre-scaled the same way, so ĉ_mu = low + span σ(y) is one
+  ``tanh`` and one affine map.
+
+The same float32 numbers as the torch step to ~1e-6 (the folding reorders a few sums).
+It is a snapshot: build a new one after changing the net.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from charsim.iin.model import SIGMA_MIN, IINNet
 
 F32 = np.float32
+# fold the input mean into the first layer's bias only while |mean / std| stays below
+# this (beyond it the folded sum cancels badly in float32: centre explicitly instead)
+_FOLD_MEAN_MAX = 64.0
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    # 0.5 (1 + tanh(x / 2)): one ufunc, no overflow for large |x|
-    return F32(0.5) * (F32(1.0) + np.tanh(F32(0.5) * x))
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy().astype(np.float64)
 
 
 def _linear(mod) -> tuple[np.ndarray, np.ndarray]:
-    w = mod.weight.detach().cpu().numpy().astype(F32)
-    b = mod.bias.detach().cpu().numpy().astype(F32)
-    return np.ascontiguousarray(w.T), b.copy()
+    """(W^T (in, out), b (out,)) of an nn.Linear, float64 for folding."""
+    return _np(mod.weight).T.copy(), _np(mod.bias).copy()
 
 
 class StepKernel:
@@ -35,58 +48,100 @@ class StepKernel:
     ``kernel(x, state, decision)`` with x (B, in_dim) raw pairs, ``state`` an (h, c) tuple
     of (layers, B, hidden) float32 arrays (for a net with policy inputs (h, c, p), p (B,
     K · act_dim) the held policy actions, NaN rows: none held yet) or ``None`` (zeros),
-    ``decision`` (B,) flags iff
-    the net takes them; returns (out, state): out (B, 2N) = [ĉ_mu, ĉ_sigma] of this step,
-    float32, and the new state (``None`` for the feed-forward net).
+    ``decision`` (B,) flags iff the net takes them; returns (out, state): out (B, 2N) =
+    [ĉ_mu, ĉ_sigma] of this step, float32, and the new state (``None`` for the
+    feed-forward net).
     """
 
     def __init__(self, net: IINNet) -> None:
         spec = net.spec
-        self.n = net.n
-        self.in_dim = spec.in_dim
+        self.n = n = net.n
+        self.in_dim = d = spec.in_dim
         self.uses_decisions = spec.uses_decisions
         self.sigma_derived = net.sigma_derived
-        self.x_mean = net.x_mean.detach().cpu().numpy().astype(F32)
-        self.x_inv_std = (1.0 / net.x_std.detach().cpu().numpy()).astype(F32)
-        self.low = F32(float(net.low))
-        self.span = F32(float(net.span))
-        self.relu_layers: list[tuple[np.ndarray, np.ndarray]] = []
+        self.obs_dim, self.n_pol = od, npol = spec.obs_dim, spec.n_policy_inputs
+        self.k = len(spec.policy_anchors)
+        mean = _np(net.x_mean)
+        inv_std = 1.0 / _np(net.x_std)
+        fold_mean = bool(np.all(np.abs(mean * inv_std) <= _FOLD_MEAN_MAX))
+        self.center = None if fold_mean else mean.astype(F32)
+
+        # the layers before the head: [(W, b, kind)], kind "relu" or "lstm"
+        layers: list[list] = []
         seq = net.pre if net.rnn is not None else net.enc
         if seq is not None:
-            self.relu_layers = [_linear(m) for m in seq if hasattr(m, "weight")]
-        self.cells: list[tuple[np.ndarray, np.ndarray]] = []
+            layers += [[*_linear(m), "relu"] for m in seq if hasattr(m, "weight")]
         self.layers, self.hidden = 1, spec.hidden
         rnn = net.rnn
         if rnn is not None:
             self.layers = rnn.num_layers
+            hs = rnn.hidden_size
             for k in range(rnn.num_layers):
-                wih = getattr(rnn, f"weight_ih_l{k}").detach().cpu().numpy().astype(F32)
-                whh = getattr(rnn, f"weight_hh_l{k}").detach().cpu().numpy().astype(F32)
-                w = np.ascontiguousarray(np.concatenate([wih.T, whh.T], axis=0))
-                b = np.zeros(4 * rnn.hidden_size, dtype=F32)
+                wih = _np(getattr(rnn, f"weight_ih_l{k}")).T
+                whh = _np(getattr(rnn, f"weight_hh_l{k}")).T
+                b = np.zeros(4 * hs)
                 if rnn.bias:
-                    b = (getattr(rnn, f"bias_ih_l{k}") + getattr(rnn, f"bias_hh_l{k}")).detach().cpu().numpy().astype(F32)
-                self.cells.append((w, b))
-        self.head = [_linear(net.head[0]), _linear(net.head[2])]
+                    b = _np(getattr(rnn, f"bias_ih_l{k}")) + _np(getattr(rnn, f"bias_hh_l{k}"))
+                w = np.concatenate([wih, whh], axis=0)
+                # torch's gate order (i, f, g, o) -> (i, f, o, g); i, f, o halved
+                idx = np.r_[0:2 * hs, 3 * hs:4 * hs, 2 * hs:3 * hs]
+                scale = np.r_[np.full(3 * hs, 0.5), np.ones(hs)]
+                w, b = w[:, idx] * scale, b[idx] * scale
+                if k or layers:  # the bias as a last row, fed by a constant 1 (layer 0: below)
+                    w, b = np.concatenate([w, b[None]], axis=0), None
+                layers.append([w, b, "lstm"])
+
+        # fold the raw input row u = [x, decision, held, 1] into the first layer:
+        # its input is [(x - mean) / std, decision, tile(x_act, K) - held]
+        w0, b0 = layers[0][0], layers[0][1]
+        n_in = d + (1 if self.uses_decisions else 0) + npol  # rows of w0 fed by the input
+        wx = w0[:d] * inv_std[:, None]
+        bias = b0 - (0.0 if not fold_mean else (mean * inv_std) @ w0[:d])
+        rows = [wx]
+        if self.uses_decisions:
+            rows.append(w0[d:d + 1])
+        if npol:
+            wr = w0[n_in - npol:n_in]  # (K·A, out): the residual's rows
+            wa = wr.reshape(self.k, d - od, -1).sum(axis=0)  # the tiled action's rows
+            wx[od:] += wa
+            if not fold_mean:  # the row is fed x - mean: add the action's mean back
+                bias = bias + mean[od:] @ wa
+            rows.append(-wr)
+        rows.append(bias[None])
+        rest = w0[n_in:]  # an LSTM's hidden rows stay below
+        layers[0][0] = np.concatenate(rows[:-1] + [rest, rows[-1]], axis=0)
+        layers[0][1] = None  # the bias is the last row, fed by the constant 1
+        self.net_layers = [(np.ascontiguousarray(w.astype(F32)),
+                            None if b is None else b.astype(F32), kind) for w, b, kind in layers]
+
+        (hw1, hb1), (hw2, hb2) = _linear(net.head[0]), _linear(net.head[2])
+        hw2[:, :n] *= 0.5
+        hb2[:n] *= 0.5
+        self.head = [(np.ascontiguousarray(hw1.astype(F32)), hb1.astype(F32)),
+                     (np.ascontiguousarray(hw2.astype(F32)), hb2.astype(F32))]
+        lo, span = float(net.low), float(net.span)
+        # constants as 0-d arrays: a ufunc takes them ~1 us faster than a scalar
+        self.mu_scale, self.mu_offset = np.array(span / 2, F32), np.array(lo + span / 2, F32)
+        self._zero, self._half = np.array(0.0, F32), np.array(0.5, F32)
+        self._sigma_min = np.array(SIGMA_MIN, F32)
+        self._ones: dict[int, np.ndarray] = {}
+
         # policy inputs: the frozen policy, first layer split into its observation part and
         # a constant per anchor (clipped to the policy's bounds), see IINSpec
-        self.obs_dim, self.n_pol = spec.obs_dim, spec.n_policy_inputs
-        self.k = len(spec.policy_anchors)
         if net.policy is not None:
-            od = spec.obs_dim
             lin = [_linear(m) for m in net.policy if hasattr(m, "weight")]
-            w0, b0 = lin[0]
-            lo = net.policy_low.detach().cpu().numpy().astype(F32)
-            hi = net.policy_high.detach().cpu().numpy().astype(F32)
-            anchors = np.clip(net.anchors.detach().cpu().numpy().astype(F32), lo[od:], hi[od:])
-            self.pol_w0o = np.ascontiguousarray(w0[:od])
-            self.pol_hc = (anchors @ w0[od:] + b0).astype(F32)  # (K, H1)
-            self.pol_rest = lin[1:]
-            self.pol_lo, self.pol_hi = lo[:od], hi[:od]
+            pw0, pb0 = lin[0]
+            plo, phi = _np(net.policy_low), _np(net.policy_high)
+            anchors = np.clip(_np(net.anchors), plo[od:], phi[od:])
+            self.pol_w0o = np.ascontiguousarray(pw0[:od].astype(F32))
+            self.pol_hc = (anchors @ pw0[od:] + pb0).astype(F32)  # (K, H1)
+            self.pol_rest = [(np.ascontiguousarray(w.astype(F32)), b.astype(F32)) for w, b in lin[1:]]
+            self.pol_clip = bool(np.isfinite(plo[:od]).any() or np.isfinite(phi[:od]).any())
+            self.pol_lo, self.pol_hi = plo[:od].astype(F32), phi[:od].astype(F32)
 
     @property
     def recurrent(self) -> bool:
-        return bool(self.cells)
+        return any(kind == "lstm" for *_, kind in self.net_layers)
 
     def zeros(self, batch: int) -> tuple[np.ndarray, ...]:
         """A fresh (h, c) state for ``batch`` windows ((h, c, p) with policy inputs, p NaN:
@@ -96,58 +151,104 @@ class StepKernel:
             return z, z.copy(), np.full((batch, self.n_pol), np.nan, dtype=F32)
         return z, z.copy()
 
+    def _one(self, b: int) -> np.ndarray:
+        one = self._ones.get(b)
+        if one is None:
+            one = self._ones[b] = np.ones((b, 1), dtype=F32)
+        return one
+
     def policy_actions(self, obs: np.ndarray) -> np.ndarray:
         """Π(o, c_j) at every anchor: obs (M, obs_dim) raw -> (M, K · act_dim)."""
-        o = np.clip(np.asarray(obs, dtype=F32), self.pol_lo, self.pol_hi)
-        z = np.maximum((o @ self.pol_w0o)[:, None, :] + self.pol_hc[None], F32(0.0))
+        o = np.asarray(obs, dtype=F32)
+        if self.pol_clip:
+            o = np.minimum(np.maximum(o, self.pol_lo), self.pol_hi)
+        z = (o @ self.pol_w0o)[:, None, :] + self.pol_hc[None]
+        np.maximum(z, self._zero, out=z)
         last = len(self.pol_rest) - 1
         for i, (w, b) in enumerate(self.pol_rest):
-            z = z @ w + b
+            z = z @ w
+            z += b
             if i < last:
-                z = np.maximum(z, F32(0.0))
-        return np.tanh(z).reshape(len(o), -1)
+                np.maximum(z, self._zero, out=z)
+        return np.tanh(z, out=z).reshape(len(o), -1)
 
     def __call__(self, x: np.ndarray, state: tuple[np.ndarray, ...] | None = None,
                  decision: np.ndarray | None = None
                  ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         x = np.asarray(x, dtype=F32)
-        z = (x - self.x_mean) * self.x_inv_std
+        bsz = len(x)
+        one = self._one(bsz)
+        parts = [x if self.center is None else x - self.center]
         if self.uses_decisions:
             if decision is None:
                 raise ValueError("this IIN was trained with decision flags; pass decision (B,)")
-            z = np.concatenate([z, np.asarray(decision, dtype=F32).reshape(len(z), 1)], axis=1)
+            parts.append(np.asarray(decision, dtype=F32).reshape(bsz, 1))
         held = None
         if self.n_pol:
-            assert decision is not None
             if state is None:
-                state = self.zeros(len(z))
-            held = state[2].copy()
-            need = np.asarray(decision, dtype=bool).reshape(-1) | np.isnan(held[:, 0])
-            if need.any():
-                held[need] = self.policy_actions(x[need, : self.obs_dim])
-            res = np.tile(x[:, self.obs_dim:], self.k) - held
-            z = np.concatenate([z, res], axis=1)
-        for w, b in self.relu_layers:
-            z = np.maximum(z @ w + b, F32(0.0))
-        new_state = None
-        if self.cells:
-            if state is None:
-                state = self.zeros(len(z))
-            h0, c0 = state[0], state[1]
-            H = self.hidden
-            hs, cs = [], []
-            for k, (w, b) in enumerate(self.cells):
-                g = np.concatenate([z, h0[k]], axis=1) @ w + b
-                i = _sigmoid(g[:, :H])
-                f = _sigmoid(g[:, H:2 * H])
-                c = f * c0[k] + i * np.tanh(g[:, 2 * H:3 * H])
-                z = _sigmoid(g[:, 3 * H:]) * np.tanh(c)
+                state = self.zeros(bsz)
+            held = state[2]
+            if bsz == 1:  # the common online case: Python scalars, no mask arrays
+                if bool(np.asarray(decision).reshape(-1)[0]) or math.isnan(held[0, 0]):
+                    held = self.policy_actions(x[:, : self.obs_dim])
+            else:
+                need = np.asarray(decision, dtype=bool).reshape(-1) | np.isnan(held[:, 0])
+                if need.all():
+                    held = self.policy_actions(x[:, : self.obs_dim])
+                elif need.any():
+                    held = held.copy()
+                    held[need] = self.policy_actions(x[need, : self.obs_dim])
+            parts.append(held)
+        hs: list[np.ndarray] = []
+        cs: list[np.ndarray] = []
+        H = self.hidden
+        li = 0
+        z = None
+        for i, (w, b, kind) in enumerate(self.net_layers):
+            if kind == "lstm":
+                if state is None:
+                    state = self.zeros(bsz)
+                g = np.concatenate((parts if i == 0 else [z]) + [state[0][li], one], axis=1) @ w
+                np.tanh(g, out=g)  # i, f, o: 2 σ - 1; g: tanh
+                s = g[:, :3 * H]
+                s *= self._half
+                s += self._half
+                c = s[:, H:2 * H] * state[1][li]
+                c += s[:, :H] * g[:, 3 * H:]
+                z = np.tanh(c)
+                z *= s[:, 2 * H:3 * H]
                 hs.append(z)
                 cs.append(c)
-            new_state = (np.stack(hs), np.stack(cs)) if held is None else (np.stack(hs), np.stack(cs), held)
+                li += 1
+            else:
+                if i == 0:
+                    z = np.concatenate(parts + [one], axis=1) @ w
+                else:
+                    z = z @ w
+                    z += b
+                np.maximum(z, self._zero, out=z)
+        new_state = None
+        if hs:
+            if len(hs) == 1:
+                h2, c2 = hs[0][None], cs[0][None]
+            else:
+                h2, c2 = np.stack(hs), np.stack(cs)
+            new_state = (h2, c2) if held is None else (h2, c2, held)
         (w1, b1), (w2, b2) = self.head
-        y = np.maximum(z @ w1 + b1, F32(0.0)) @ w2 + b2
+        y = z @ w1
+        y += b1
+        np.maximum(y, self._zero, out=y)
+        y = y @ w2
+        y += b2
         n = self.n
-        mu = self.low + self.span * _sigmoid(y[:, :n])
-        sigma = np.sqrt(mu) if self.sigma_derived else np.logaddexp(F32(0.0), y[:, n:]) + F32(SIGMA_MIN)
-        return np.concatenate([mu, sigma], axis=1), new_state
+        mu = y[:, :n]
+        np.tanh(mu, out=mu)
+        mu *= self.mu_scale
+        mu += self.mu_offset
+        if self.sigma_derived:
+            np.sqrt(mu, out=y[:, n:])
+        else:
+            sg = y[:, n:]
+            np.logaddexp(self._zero, sg, out=sg)
+            sg += self._sigma_min
+        return y, new_state
