@@ -556,10 +556,14 @@ def _stream(ts, enter: list[int]) -> list[list[tuple[int, int]]]:
             for t in range(horizon)]
 
 
-@pytest.mark.parametrize("arch,window,how", [("lstm", None, "mean"), ("lstm", 5, "mean"),
-                                              ("ff", None, "mean"), ("ff", 5, "mean"),
-                                              ("lstm", None, "last")])
-def test_online_matches_offline(arch: str, window: int | None, how: str) -> None:
+@pytest.mark.parametrize("arch,window,how,shuffle", [("lstm", None, "mean", True), ("lstm", 5, "mean", True),
+                                                      ("ff", None, "mean", True), ("ff", 5, "mean", True),
+                                                      ("lstm", None, "last", True),
+                                                      ("lstm", None, "mean", False)])
+def test_online_matches_offline(arch: str, window: int | None, how: str, shuffle: bool) -> None:
+    """Online = offline, the vehicles entering and leaving; in any order each step, or
+    (``shuffle`` False) in a fixed order, where the slots of an unchanged set of vehicles
+    are reused from the step before."""
     lengths = [9, 3, 17, 1, 12, 6, 14]
     enter = [0, 0, 2, 3, 3, 8, 11]
     ts = pairs_from_frame(make_frame(lengths, seed=4))
@@ -577,7 +581,8 @@ def test_online_matches_offline(arch: str, window: int | None, how: str) -> None
     got_sg = np.full_like(sg_off, np.nan)
     max_active = 0
     for t, present in enumerate(_stream(ts, enter)):
-        present = [present[i] for i in rng.permutation(len(present))]  # any order
+        if shuffle:
+            present = [present[i] for i in rng.permutation(len(present))]  # any order
         ids = [f"veh{k}" for k, _ in present]
         rows = np.array([ts.starts[k] + r for k, r in present], dtype=np.int64)
         m, s = online.update(ids, ts.x[rows])
@@ -613,6 +618,17 @@ def test_online_window_differs_from_full_average_after_window_steps() -> None:
     # the windowed value is the mean of the last 5 per-step outputs
     per_step, _, _ = net(torch.from_numpy(ts.x[None]))
     np.testing.assert_allclose(win[11], per_step[0, 7:12].double().mean(0).numpy(), atol=1e-6)
+
+
+def test_online_update_rejects_a_vehicle_twice_in_one_step() -> None:
+    ts = pairs_from_frame(make_frame([4], seed=7))
+    online = OnlineIIN(tiny_net(seed=7), capacity=2)
+    online.update(["a", "b"], ts.x[:2])
+    online.update(["a", "b"], ts.x[:2])  # the same vehicles again: fine
+    with pytest.raises(ValueError, match="same vehicle id twice"):
+        online.update(["a", "a"], ts.x[:2])
+    with pytest.raises(ValueError, match="shape"):
+        online.update(["a", "b"], ts.x[:3])
 
 
 def test_reentering_vehicle_starts_from_a_fresh_state() -> None:

@@ -162,7 +162,8 @@ class StepKernel:
         o = np.asarray(obs, dtype=F32)
         if self.pol_clip:
             o = np.minimum(np.maximum(o, self.pol_lo), self.pol_hi)
-        z = (o @ self.pol_w0o)[:, None, :] + self.pol_hc[None]
+        # (M, K, H1) laid out as (M·K, H1): one BLAS call per layer, not M small ones
+        z = ((o @ self.pol_w0o)[:, None, :] + self.pol_hc[None]).reshape(len(o) * self.k, -1)
         np.maximum(z, self._zero, out=z)
         last = len(self.pol_rest) - 1
         for i, (w, b) in enumerate(self.pol_rest):

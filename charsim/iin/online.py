@@ -65,6 +65,8 @@ class OnlineIIN:
         self._free: list[int] = []
         self._cap = 0
         self.final: dict[str, Estimate] = {}
+        self._last_ids: list[str] | None = None
+        self._last_slots = np.empty(0, dtype=np.int64)
         self._grow(max(int(capacity), 1))
 
     # ------------------------------------------------------------------ storage
@@ -94,6 +96,17 @@ class OnlineIIN:
         self._cap = cap
 
     def _slots(self, ids: list[str]) -> np.ndarray:
+        # the same vehicles as the step before, in the same order (the common case between
+        # arrivals and departures): their slots are unchanged
+        if self._last_ids is not None and ids == self._last_ids:
+            return self._last_slots
+        out = self._lookup(ids)
+        self._last_ids, self._last_slots = list(ids), out
+        return out
+
+    def _lookup(self, ids: list[str]) -> np.ndarray:
+        if len(set(ids)) != len(ids):
+            raise ValueError("online IIN update got the same vehicle id twice in one step")
         slot = self._slot
         out = np.empty(len(ids), dtype=np.int64)
         for i, vid in enumerate(ids):
@@ -127,11 +140,10 @@ class OnlineIIN:
         Returns:
             (ĉ_mu, ĉ_sigma), each (n, N): the running averages after this step.
         """
+        ids = ids if isinstance(ids, list) else list(ids)
         n = len(ids)
         if n == 0:
             return np.zeros((0, self.n)), np.zeros((0, self.n))
-        if len(set(ids)) != n:
-            raise ValueError("online IIN update got the same vehicle id twice in one step")
         if np.shape(pairs) != (n, self.net.spec.in_dim):
             raise ValueError(f"online IIN update got pairs of shape {np.shape(pairs)}; need "
                              f"({n}, {self.net.spec.in_dim})")
@@ -193,6 +205,7 @@ class OnlineIIN:
                 self.final[vid] = est
             del self._slot[vid]
             self._free.append(s)
+            self._last_ids = None  # a freed slot may go to another vehicle
 
     def estimates(self) -> dict[str, Estimate]:
         """Every vehicle's estimate: final ones and those still driving."""
