@@ -1,5 +1,5 @@
 command: charsim eval paper --train runs/models/data/train.parquet --held-out runs/models/data/held.parquet
-  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T7
+  --train-minutes 2.0 --workers 1 --seed 0 --threads 1 --out runs/paper_T8
 paper:
   quick: false
   n: 1000
@@ -127,37 +127,37 @@ trained:
   lstm_l100_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 13
     stopped: max_minutes
-    val_accuracy: 0.9405525384220432
-    wall_time_s: 126.5
+    val_accuracy: 0.9492915672169044
+    wall_time_s: 123.0
     length: 100
     noise: 0.0
   lstm_l100_s0.05:
     data: train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 13
     stopped: max_minutes
-    val_accuracy: 0.940301969081331
-    wall_time_s: 120.0
+    val_accuracy: 0.9464862868839324
+    wall_time_s: 128.0
     length: 100
     noise: 0.05
   lstm_l100_s0.1:
     data: train.parquet
     arch: lstm
-    epochs_run: 10
+    epochs_run: 11
     stopped: max_minutes
     val_accuracy: 0.9387973948443071
-    wall_time_s: 122.8
+    wall_time_s: 126.4
     length: 100
     noise: 0.1
   lstm_l100_s0.2:
     data: train.parquet
     arch: lstm
-    epochs_run: 11
+    epochs_run: 9
     stopped: max_minutes
-    val_accuracy: 0.9322217515567846
-    wall_time_s: 130.2
+    val_accuracy: 0.9294040996489105
+    wall_time_s: 127.3
     length: 100
     noise: 0.2
   lstm_l10_s0:
@@ -166,34 +166,34 @@ trained:
     epochs_run: 30
     stopped: epochs
     val_accuracy: 0.9312334994693751
-    wall_time_s: 115.8
+    wall_time_s: 104.0
     length: 10
     noise: 0.0
   lstm_l50_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 14
+    epochs_run: 21
     stopped: max_minutes
-    val_accuracy: 0.938737879808577
-    wall_time_s: 121.4
+    val_accuracy: 0.9459422833416594
+    wall_time_s: 124.1
     length: 50
     noise: 0.0
   lstm_l200_s0:
     data: train.parquet
     arch: lstm
-    epochs_run: 5
+    epochs_run: 6
     stopped: max_minutes
-    val_accuracy: 0.9359703305781347
-    wall_time_s: 135.3
+    val_accuracy: 0.9410639368431394
+    wall_time_s: 137.7
     length: 200
     noise: 0.0
   lstm_gaussian:
     data: gaussian_train.parquet
     arch: lstm
-    epochs_run: 6
+    epochs_run: 5
     stopped: max_minutes
-    val_accuracy: 0.9573160982013127
-    wall_time_s: 141.7
+    val_accuracy: 0.9488321143235567
+    wall_time_s: 150.4
     length: 200
     noise: 0.0
   lstm_poisson:
@@ -202,16 +202,16 @@ trained:
     epochs_run: 5
     stopped: max_minutes
     val_accuracy: 0.9658079104169943
-    wall_time_s: 135.4
+    wall_time_s: 134.9
     length: 200
     noise: 0.0
   lstm_gamma:
     data: gamma_train.parquet
     arch: lstm
-    epochs_run: 6
+    epochs_run: 5
     stopped: max_minutes
-    val_accuracy: 0.9634317754464564
-    wall_time_s: 136.5
+    val_accuracy: 0.9598997365052342
+    wall_time_s: 144.4
     length: 200
     noise: 0.0
 irc:

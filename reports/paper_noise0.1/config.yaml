@@ -1,6 +1,6 @@
 command: charsim eval paper --held-out runs/models/data/held.parquet --lstm runs/models/iin_lstm_noise0.1
   --ff runs/models/iin_ff_noise0.1 --noise 0.1 --table1-only --seed 0 --threads 1
-  --out reports/paper_noise0.1
+  --out runs/paper_noise_T8
 paper:
   quick: false
   n: 1000
