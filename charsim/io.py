@@ -110,6 +110,37 @@ def check_out_dir(out: str | Path, overwrite: bool = False) -> Path:
     return out
 
 
+def ensure_dir(path: str | Path) -> Path:
+    """Create directory ``path`` (and its parents) with the usual mode.
+
+    Raises:
+        ConfigError: it cannot be created (naming the path and the reason).
+    """
+    path = Path(path)
+    _check_parent(path)
+    try:
+        path.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create directory '{path}': {exc.strerror}") from None
+    return path
+
+
+def replace_dir(src: str | Path, out: str | Path, overwrite: bool = False) -> Path:
+    """Move the finished directory ``src`` to ``out``; an existing ``out`` is replaced only
+    with ``overwrite`` (and only after the move succeeded)."""
+    src, out = Path(src), Path(out)
+    check_out_dir(out, overwrite)
+    _publish_mode(src, directory=True)
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+        os.replace(out, old / out.name)
+    os.replace(src, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
 @contextmanager
 def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Build a directory under a temporary name and move it to ``out`` when done.
@@ -124,14 +155,7 @@ def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         yield tmp
-        _publish_mode(tmp, directory=True)
-        old = None
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, old / out.name)
-        os.replace(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_dir(tmp, out, overwrite)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

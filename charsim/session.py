@@ -1,22 +1,28 @@
 """A scenario session: the one run loop that the CLI, the service and the evaluation drive.
 
-    session = Session(cfg)                       # or Session(cfg, controller=my_policy)
+    session = build_session(cfg)                 # charsim.pipeline: + the hooks cfg asks for
+    session.record_to("runs/x")                  # optional: stream records to disk as it goes
     with session:
-        for step in session.steps():             # one decision step at a time
+        for step in session.steps():             # one simulation step at a time
             ...                                  # live view, streaming, early stop
-    session.save("runs/x")                       # config.yaml, steps.parquet, summary.json
+    session.save("runs/x")                       # config.yaml, steps.parquet, summary.json...
 
-Hooks (``session.add_hook(fn)``) see every :class:`SessionStep`; the online IIN and
-estimate publishers attach there without the loop knowing about them.
+The loop knows nothing of what watches it. Hooks (``session.add_hook(hook)``) see every
+:class:`SessionStep`; a hook may also bring its own records (``session.table(name)``), a
+``summary(session)`` entry for ``summary.json``, ``vehicle_columns(session)`` to merge into
+``vehicles.parquet`` and ``write(session, directory, vehicles, plot)`` for its own files
+(the online IIN, :class:`charsim.iin.live.LiveInference`, is one).
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
@@ -24,6 +30,8 @@ import pandas as pd
 from charsim import io, spaces
 from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
+from charsim.errors import ConfigError
+from charsim.records import CHUNK_STEPS, RecordTable
 from charsim.sim.world import World
 from charsim.types import Observation, Transition
 
@@ -39,10 +47,17 @@ class SessionStep:
     decided: np.ndarray | None = None  # (n,) bool: the vehicle chose a new action this step
 
 
+class SessionHook(Protocol):
+    """What a session calls on a hook; every method but ``__call__`` is optional."""
+
+    def __call__(self, session: Session, step: SessionStep) -> None: ...
+
+
 Hook = Callable[["Session", SessionStep], None]
 
-INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 _RAW_COLS = ("speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ring")
+INCOMPLETE = "INCOMPLETE"
+"""Marker file in a run directory that is still being written (or was cut short)."""
 
 
 class Session:
@@ -52,19 +67,20 @@ class Session:
         cfg: the scenario.
         controller: a controller object; default: the one named in ``cfg.control``.
         record: keep per-step rows for :meth:`steps_frame` / :meth:`save`.
-        inference: a :class:`~charsim.live.LiveInference` hook; default: built from
-            ``cfg.observer`` / ``cfg.inference`` when ``cfg.inference.enabled``.
+        hooks: hooks to attach, by name (see :meth:`add_hook`).
     """
 
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
-                 record: bool = True, inference: Any = None) -> None:
+                 record: bool = True, hooks: dict[str, Hook] | None = None) -> None:
         self.cfg = cfg
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
         self.world = World(cfg, controller_drives=self.controller.drives)
         self.record = record
-        self._hooks: list[Hook] = []
-        self._rows: list[dict[str, np.ndarray]] = []
+        self.hooks: dict[str, Hook] = {}
+        self._anon = 0
+        self._tables: dict[str, RecordTable] = {}
+        self._stream: tuple[Path, Path, bool, int] | None = None  # staging, out, overwrite, chunk
         self._index = 0
         self._wall = 0.0
         self._started = False
@@ -72,24 +88,30 @@ class Session:
         self._speed_n = 0
         self._return: dict[str, float] = {}
         self._acted: set[str] = set()
-        if inference is None and cfg.inference.enabled:
-            from charsim.live import LiveInference
-
-            inference = LiveInference.from_config(cfg, centre=self.world.centre, record=record)
-        self.inference = inference
-        if inference is not None:
-            self.add_hook(inference)
+        for name, hook in (hooks or {}).items():
+            self.add_hook(hook, name)
 
     # ------------------------------------------------------------------ lifecycle
-    def add_hook(self, fn: Hook) -> None:
-        """Call ``fn(session, step)`` after every decision step."""
-        self._hooks.append(fn)
+    def add_hook(self, fn: Hook, name: str | None = None) -> None:
+        """Call ``fn(session, step)`` after every step; ``fn.attach(session)`` now, if it has
+        one. ``name`` keys it in :attr:`hooks` and its ``summary`` in :meth:`summary`."""
+        if name is None:
+            name = f"_hook{self._anon}"
+            self._anon += 1
+        if name in self.hooks:
+            raise ValueError(f"a hook named '{name}' is already attached")
+        self.hooks[name] = fn
+        attach = getattr(fn, "attach", None)
+        if attach is not None:
+            attach(self)
 
     def start(self) -> Session:
         if not self._started:
             self.controller.reset(self.cfg.sim.seed)
-            if self.inference is not None:
-                self.inference.reset(self.cfg.sim.seed)
+            for hook in self.hooks.values():
+                reset = getattr(hook, "reset", None)
+                if reset is not None:
+                    reset(self.cfg.sim.seed)
             self.world.start()
             self._started = True
         return self
@@ -107,6 +129,11 @@ class Session:
     def total_steps(self) -> int:
         """Simulation steps this session will run."""
         return self.cfg.sim.steps
+
+    @property
+    def index(self) -> int:
+        """Steps run so far."""
+        return self._index
 
     @property
     def finished(self) -> bool:
@@ -153,7 +180,7 @@ class Session:
                 self._return[vid] = self._return.get(vid, 0.0) + float(r)
             if self.record:
                 self._record(step)
-        for hook in self._hooks:
+        for hook in self.hooks.values():
             hook(self, step)
         return step
 
@@ -171,6 +198,51 @@ class Session:
         return self.summary()
 
     # ------------------------------------------------------------------ records
+    def table(self, name: str, columns: list[str] | None = None) -> RecordTable:
+        """The record table ``name`` of this run (created on first use; streamed to disk
+        after :meth:`record_to`). Written as ``<name>.parquet`` by :meth:`save`."""
+        t = self._tables.get(name)
+        if t is None:
+            if self._stream is not None:
+                t = RecordTable(name, self._stream[0], self._stream[3], columns)
+            else:
+                t = RecordTable(name, columns=columns)
+            self._tables[name] = t
+        return t
+
+    def record_to(self, out: str | Path, overwrite: bool = False,
+                  chunk_steps: int = CHUNK_STEPS) -> Path:
+        """Stream this run's records to disk as it goes, into ``<out>.partial/``.
+
+        Every ``chunk_steps`` steps the records so far are written as parquet parts, so
+        memory stays bounded and a crash loses at most one chunk. :meth:`save` (with no
+        ``out``) then completes the directory and moves it to ``out``, or, for a run cut
+        short (``complete=False``), leaves it complete-but-partial at ``<out>.partial``.
+        A ``.partial`` directory left by a run that was killed is replaced.
+
+        Raises:
+            ConfigError: ``out`` cannot become a run directory, or another live run is
+                writing ``<out>.partial``; ``record_to`` after the first step.
+        """
+        if self._index or any(t.rows for t in self._tables.values()):
+            raise ConfigError("record_to must be called before the session's first step")
+        out = io.check_out_dir(out, overwrite)
+        staging = out.parent / f"{out.name}.partial"
+        _clear_stale_partial(staging)
+        io.ensure_dir(staging)
+        (staging / INCOMPLETE).write_text(f"pid {os.getpid()}\nthis run has not finished: its "
+                                          "records so far are in *.parts/\n")
+        (staging / "config.yaml").write_text(self.cfg.to_yaml())
+        self._stream = (staging, out, overwrite, int(chunk_steps))
+        for t in self._tables.values():  # tables hooks opened at attach: stream them too
+            t.stream_to(staging, int(chunk_steps))
+        return staging
+
+    @property
+    def run_dir(self) -> Path | None:
+        """Where :meth:`record_to` is writing (the ``.partial`` directory), if anywhere."""
+        return self._stream[0] if self._stream is not None else None
+
     def _record(self, st: SessionStep) -> None:
         ob, tr = st.observation, st.transition
         n = len(ob)
@@ -200,14 +272,11 @@ class Session:
         for j, name in enumerate(self.cfg.reward.components):
             row[f"r_{name}"] = tr.components[:, j]
         row["reward"] = tr.reward
-        self._rows.append(row)
+        self.table("steps").append(row)
 
     def steps_frame(self) -> pd.DataFrame:
         """Per-step records of every controlled vehicle (one row per vehicle and step)."""
-        if not self._rows:
-            return pd.DataFrame()
-        cols = self._rows[0].keys()
-        return pd.DataFrame({c: np.concatenate([r[c] for r in self._rows]) for c in cols})
+        return self.table("steps").frame()
 
     def vehicles_frame(self) -> pd.DataFrame:
         """One row per vehicle the run inserted (controlled and background)."""
@@ -228,13 +297,14 @@ class Session:
         return pd.DataFrame(rows)
 
     def summary(self) -> dict[str, Any]:
-        """Counts and rates of the run so far (what ``summary.json`` holds)."""
+        """Counts and rates of the run so far (what ``summary.json`` holds); each named
+        hook with a ``summary(session)`` adds its entry under its name."""
         w = self.world
         c = w.counts
         sim_time = w.step_count * w.dt
         bg_inserted = c.inserted - c.inserted_controlled
         bg_coll = c.collisions - c.collisions_controlled
-        return {
+        out: dict[str, Any] = {
             "scenario": self.cfg.name,
             "seed": self.cfg.sim.seed,
             "controller": self.controller.name,
@@ -255,39 +325,97 @@ class Session:
             "mean_speed_controlled_mps": (self._speed_sum / self._speed_n) if self._speed_n else None,
             "obs_names": list(spaces.OBS_NAMES),
             "action_names": list(spaces.ACTION_NAMES),
-            "inference": (self.inference.summary(w, min_steps=INFERENCE_MIN_STEPS)
-                          if self.inference is not None else None),
         }
+        for name, hook in self.hooks.items():
+            fn = getattr(hook, "summary", None)
+            if fn is not None and not name.startswith("_"):
+                out[name] = fn(self)
+        return out
 
-    def save(self, out: str | Path, overwrite: bool = False, plot: bool = True) -> Path:
-        """Write the run directory atomically: config.yaml, steps.parquet,
-        vehicles.parquet, summary.json; with inference also estimates.parquet (one row per
-        vehicle and step), the final estimates in vehicles.parquet and estimates.png
-        (``overwrite`` replaces an existing directory)."""
+    def save(self, out: str | Path | None = None, overwrite: bool = False, plot: bool = True,
+             complete: bool = True) -> Path:
+        """Write the run directory: config.yaml, steps.parquet, vehicles.parquet,
+        summary.json, and each hook's tables and files (the online IIN: estimates.parquet,
+        its final estimates in vehicles.parquet, estimates.png).
+
+        Without :meth:`record_to` the directory is assembled under a temporary name and
+        renamed to ``out`` (``overwrite`` replaces an existing one only then). After
+        :meth:`record_to`, ``out`` is the one given there: the streamed parts are merged
+        and the directory moved into place; with ``complete=False`` (a run cut short) it
+        stays at ``<out>.partial``, readable, with ``"complete": false`` in its summary.
+        Returns where the directory is.
+        """
         summary = self.summary()
-        steps = self.steps_frame()
+        summary["complete"] = bool(complete)
         vehicles = self.vehicles_frame()
-        live = self.inference
-        if live is not None:
-            acc = live.accuracy_frame(self.world)
-            if not acc.empty:
-                keep = ["vehicle_id", "steps"] + [c for c in acc.columns if "_hat_" in c] \
-                    + ["accuracy", "prior_accuracy"]
-                vehicles = vehicles.merge(acc[keep].rename(columns={"steps": "steps_observed"}),
-                                          on="vehicle_id", how="left")
-        with io.staged_dir(out, overwrite=overwrite) as tmp:
-            (tmp / "config.yaml").write_text(self.cfg.to_yaml())
-            steps.to_parquet(tmp / "steps.parquet", index=False)
-            vehicles.to_parquet(tmp / "vehicles.parquet", index=False)
-            if live is not None:
-                est = live.estimates_frame()
-                est.to_parquet(tmp / "estimates.parquet", index=False)
-                if plot:
-                    from charsim.plots import plot_estimates
+        for hook in self.hooks.values():
+            cols = getattr(hook, "vehicle_columns", None)
+            extra = cols(self) if cols is not None else None
+            if extra is not None and not extra.empty:
+                vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
+        self.table("steps")  # every run has its steps table, if empty
 
-                    plot_estimates(est, vehicles, tmp / "estimates.png")
-            io.write_json(tmp / "summary.json", summary)
-        return Path(out)
+        def fill(d: Path) -> None:
+            (d / "config.yaml").write_text(self.cfg.to_yaml())
+            for t in self._tables.values():
+                if t.directory is not None:
+                    t.finish()
+                else:
+                    t.write(d / f"{t.name}.parquet")
+            vehicles.to_parquet(d / "vehicles.parquet", index=False)
+            for hook in self.hooks.values():
+                write = getattr(hook, "write", None)
+                if write is not None:
+                    write(self, d, vehicles, plot)
+            io.write_json(d / "summary.json", summary)
+
+        if self._stream is None:
+            if out is None:
+                raise ValueError("save() needs an output directory (or record_to() first)")
+            with io.staged_dir(out, overwrite=overwrite) as tmp:
+                fill(tmp)
+            return Path(out)
+        staging, target, over, _ = self._stream
+        if out is not None and Path(out) != target:
+            raise ValueError(f"this session records to '{target}'; save() got '{out}'")
+        fill(staging)
+        if not complete:
+            (staging / INCOMPLETE).write_text("this run was cut short: what it recorded up to "
+                                              "then is here; summary.json says complete: false\n")
+            return staging
+        (staging / INCOMPLETE).unlink(missing_ok=True)
+        io.replace_dir(staging, target, overwrite=over or overwrite)
+        for t in self._tables.values():
+            t.moved(target)
+        return target
+
+
+def _clear_stale_partial(staging: Path) -> None:
+    """Remove a ``.partial`` run directory left by a run that is no longer alive."""
+    marker = staging / INCOMPLETE
+    if not staging.exists():
+        return
+    if not marker.is_file():
+        raise ConfigError(f"'{staging}' exists and is not a partial charsim run; move it away")
+    first = marker.read_text().split("\n", 1)[0]
+    if first.startswith("pid "):
+        try:
+            pid = int(first[4:])
+        except ValueError:
+            pid = -1
+        if pid > 0 and pid != os.getpid() and _alive(pid):
+            raise ConfigError(f"'{staging}' is being written by a running process (pid {pid})")
+    shutil.rmtree(staging)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _rate(k: int, n: int) -> float | None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from charsim import __version__
-from charsim.cli.common import set_debug
+from charsim.cli.common import install_signal_handlers, set_debug
 
 app = typer.Typer(
     name="charsim",
@@ -48,4 +48,5 @@ _mount()
 
 
 def main() -> None:
+    install_signal_handlers()
     app()

@@ -11,7 +11,7 @@ from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from charsim.cli.common import console, errors_to_exit
+from charsim.cli.common import Interrupted, console, errors_to_exit
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -73,7 +73,7 @@ def register(app: typer.Typer) -> None:
         from charsim.config import override
         from charsim.controllers import CONTROLLERS
         from charsim.io import check_out_dir
-        from charsim.session import Session
+        from charsim.pipeline import build_session
 
         cfg = resolve_config(config)
         cfg = override(
@@ -98,35 +98,46 @@ def register(app: typer.Typer) -> None:
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
-        session = Session(cfg)
+        session = build_session(cfg)
         with session:
-            progress = Progress(
-                TextColumn("[bold]run[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
-                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                console=console, disable=quiet, transient=False,
-            )
-            task = progress.add_task("run", total=session.total_steps, info="")
-            live_view = session.inference is not None
-            if quiet:
-                for _ in session.steps():
-                    pass
-            else:
-                with Live(_view(session, progress, live_view), console=console,
-                          refresh_per_second=4, transient=False) as live:
-                    for st in session.steps():
-                        progress.advance(task)
-                        if st.index % 10 == 0:
-                            c = session.world.counts
-                            progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
-                                            f"ctrl {len(st.observation):3d}  coll {c.collisions}")
-                            live.update(_view(session, progress, live_view))
-                    live.update(_view(session, progress, live_view))
-            session.save(out_dir, overwrite=overwrite)
+            # records stream into OUT.partial/ as the run goes; moved to OUT when complete
+            session.record_to(out_dir, overwrite=overwrite)
+            live_view = session.hooks.get("inference") is not None
+            try:
+                _loop(session, quiet, live_view)
+            except KeyboardInterrupt:
+                kept = session.save(complete=False)
+                raise Interrupted(f"stopped at step {session.index}/{session.total_steps}; "
+                                  f"what was recorded is in {kept} (summary.json: complete false)") from None
+            session.save()
         _print_summary(session.summary(), out_dir)
-        if session.inference is not None:
+        if session.hooks.get("inference") is not None:
             _print_accuracy(session, quiet)
 
     _ = run
+
+
+def _loop(session, quiet: bool, live_view: bool) -> None:  # noqa: ANN001
+    progress = Progress(
+        TextColumn("[bold]run[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
+        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=console, disable=quiet, transient=False,
+    )
+    task = progress.add_task("run", total=session.total_steps, info="")
+    if quiet:
+        for _ in session.steps():
+            pass
+        return
+    with Live(_view(session, progress, live_view), console=console,
+              refresh_per_second=4, transient=False) as live:
+        for st in session.steps():
+            progress.advance(task)
+            if st.index % 10 == 0:
+                c = session.world.counts
+                progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
+                                f"ctrl {len(st.observation):3d}  coll {c.collisions}")
+                live.update(_view(session, progress, live_view))
+        live.update(_view(session, progress, live_view))
 
 
 def _print_summary(s: dict, out_dir: Path) -> None:
@@ -150,7 +161,7 @@ LIVE_ROWS = 12
 
 def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = False) -> Table:  # noqa: ANN001
     """True vs inferred character of the controlled vehicles (live or at the end)."""
-    live = session.inference
+    live = session.hooks["inference"]
     w = session.world
     n = w.space.n
     t = Table(title=title, title_justify="left")

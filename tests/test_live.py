@@ -24,7 +24,7 @@ from charsim.iin.data import pairs_from_frame, read_pairs
 from charsim.iin.infer import infer_sequences
 from charsim.iin.model import IINNet, IINSpec, load_iin, save_iin
 from charsim.iin.train import IINTrainConfig, train_iin
-from charsim.session import Session
+from charsim.pipeline import build_session
 
 runner = CliRunner()
 TINY = IINTrainConfig(hidden=16, length=30, epochs=2, batches_per_epoch=15, batch=16,
@@ -55,12 +55,12 @@ def model(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def live_run(model: Path):  # noqa: ANN201
     cfg = default_cfg(**{"sim.steps": 300, "sim.seed": 4, "inference.enabled": True,
                          "inference.model": str(model), "inference.publish_interval": 0.1})
-    session = Session(cfg)
+    session = build_session(cfg)
     published: dict[str, float] = {}
     with session:
         for st in session.steps():
             if st.index == 250:
-                live = session.inference
+                live = session.hooks["inference"]
                 for vid in live.online.active[:3]:
                     published[vid] = float(session.world.api.vehicle.getParameter(vid, "charsim.c_mu.1"))
                 expected = {vid: float(live.last[vid][0][0]) for vid in published}
@@ -70,11 +70,11 @@ def live_run(model: Path):  # noqa: ANN201
 def test_live_estimates_equal_offline_inference_on_the_same_pairs(live_run) -> None:  # noqa: ANN001
     session, _, _ = live_run
     steps = session.steps_frame()
-    est = session.inference.estimates_frame()
+    est = session.hooks["inference"].estimates_frame()
     assert len(est) == len(steps) > 100  # noise 0, no range: every controlled vehicle-step
     df = steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0])
     ts = pairs_from_frame(df)
-    mu, sg = infer_sequences(session.inference.net, ts)
+    mu, sg = infer_sequences(session.hooks["inference"].net, ts)
     off = pd.DataFrame({"vehicle_id": np.repeat(ts.vehicle_id, ts.lengths), "step": ts.steps,
                         "mu1": mu[:, 0], "sg3": sg[:, 2]})
     m = est.merge(off, on=["vehicle_id", "step"])
@@ -92,11 +92,11 @@ def test_estimates_are_published_as_sumo_parameters(live_run) -> None:  # noqa: 
 
 def test_estimates_stay_in_the_box_and_final_ones_are_kept(live_run) -> None:  # noqa: ANN001
     session, _, _ = live_run
-    est = session.inference.estimates_frame()
+    est = session.hooks["inference"].estimates_frame()
     mu = est[[f"c_mu_hat_{j}" for j in (1, 2, 3)]].to_numpy()
     assert mu.min() >= 0.0 and mu.max() <= 1.0
     assert est[[f"c_sigma_hat_{j}" for j in (1, 2, 3)]].to_numpy().min() > 0
-    acc = session.inference.accuracy_frame(session.world)
+    acc = session.hooks["inference"].accuracy_frame(session.world)
     n_seen = est.groupby("vehicle_id").size()
     assert set(acc.vehicle_id) == set(n_seen.index)
     assert (acc.set_index("vehicle_id").steps == n_seen.reindex(acc.vehicle_id).to_numpy()).all()
@@ -111,7 +111,7 @@ def test_estimates_stay_in_the_box_and_final_ones_are_kept(live_run) -> None:  #
 def test_partial_visibility_sees_only_vehicles_in_range(model: Path) -> None:
     cfg = default_cfg(**{"sim.steps": 200, "sim.seed": 4, "inference.enabled": True,
                          "inference.model": str(model), "observer.sensing_range": 40.0})
-    session = Session(cfg)
+    session = build_session(cfg)
     rows_seen = 0
     with session:
         for st in session.steps():
@@ -121,7 +121,7 @@ def test_partial_visibility_sees_only_vehicles_in_range(model: Path) -> None:
                 centre = np.array(session.world.centre)
                 inside = {v for v, p in zip(ob.ids, pos) if np.hypot(*(p - centre)) <= 40.0}
                 rows_seen += len(inside)
-    est = session.inference.estimates_frame()
+    est = session.hooks["inference"].estimates_frame()
     assert len(est) == rows_seen
     assert len(est) < len(session.steps_frame())
 
@@ -130,10 +130,10 @@ def test_observer_noise_changes_estimates_and_is_seeded(model: Path) -> None:
     def run(noise: float, seed: int) -> pd.DataFrame:
         cfg = default_cfg(**{"sim.steps": 120, "sim.seed": seed, "inference.enabled": True,
                              "inference.model": str(model), "observer.noise": noise})
-        s = Session(cfg)
+        s = build_session(cfg)
         with s:
             s.run()
-        return s.inference.estimates_frame()
+        return s.hooks["inference"].estimates_frame()
 
     a, b, c = run(0.1, 4), run(0.1, 4), run(0.0, 4)
     pd.testing.assert_frame_equal(a, b)
@@ -304,7 +304,7 @@ def test_decision_flags_and_encoder_live_equals_offline(dataset: Path, tmp_path:
     scen = default_cfg(**{"sim.steps": 200, "sim.seed": 5, "inference.enabled": True,
                           "inference.model": str(tmp_path / "m")})
     seen: set[str] = set()
-    with Session(scen) as session:
+    with build_session(scen) as session:
         for st in session.steps():
             ids = st.observation.ids
             if len(ids):
@@ -313,7 +313,7 @@ def test_decision_flags_and_encoder_live_equals_offline(dataset: Path, tmp_path:
                 assert st.decided.tolist() == want
                 seen.update(ids)
         steps = session.steps_frame()
-        est = session.inference.estimates_frame()
+        est = session.hooks["inference"].estimates_frame()
     ts = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
     mu, _ = infer_sequences(net, ts)
     off = pd.DataFrame({"vehicle_id": np.repeat(ts.vehicle_id, ts.lengths), "step": ts.steps, "mu": mu[:, 0]})
@@ -358,11 +358,11 @@ def test_policy_inputs_are_zero_at_the_true_character_and_live_equals_offline(
     assert net.spec.policy_anchors[0] == (0.5, 0.5, 0.5, 0.1, 0.1, 0.1)
     scen = default_cfg(**{"sim.steps": 200, "sim.seed": 5, "inference.enabled": True,
                           "inference.model": str(tmp_path / "m")})
-    with Session(scen) as session:
+    with build_session(scen) as session:
         for _ in session.steps():
             pass
         steps = session.steps_frame()
-        est = session.inference.estimates_frame()
+        est = session.hooks["inference"].estimates_frame()
     live = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
     mu, _ = infer_sequences(net, live)
     off = pd.DataFrame({"vehicle_id": np.repeat(live.vehicle_id, live.lengths), "step": live.steps,

@@ -8,14 +8,15 @@ into SUMO as vehicle parameters ``charsim.c_mu.<j>``, ``charsim.c_sigma.<j>`` an
 ``charsim.steps`` (readable by any TraCI client: ``vehicle.getParameter(vid,
 "charsim.c_mu.1")``). Vehicles that leave keep their final estimate.
 
-    session = Session(cfg)                    # cfg.inference.enabled -> attached for you
-    live = session.inference
+    session = build_session(cfg)              # charsim.pipeline: attached when cfg.inference.enabled
+    live = session.hooks["inference"]
     live.estimates_frame()                    # one row per vehicle and step
     live.accuracy_frame(session.world)        # final estimate vs truth per vehicle
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -28,9 +29,11 @@ from charsim.iin.online import OnlineIIN
 from charsim.observer import Observer
 
 if TYPE_CHECKING:
+    from charsim.records import RecordTable
     from charsim.session import Session, SessionStep
 
 PARAM_PREFIX = "charsim"
+INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 
 
 def param_keys(n: int) -> list[str]:
@@ -58,7 +61,7 @@ class LiveInference:
         self.publish_every = int(publish_every)
         self.record = record
         self.keys = param_keys(net.n)
-        self._rows: list[dict[str, np.ndarray]] = []
+        self._table: RecordTable | None = None
         self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.steps_done = 0
 
@@ -80,6 +83,18 @@ class LiveInference:
                             pos if oc.sensing_range is not None else None, seed=cfg.sim.seed)
         every = max(1, int(round(inf.publish_interval / cfg.sim.step_length))) if inf.publish else 0
         return cls(net, observer, window=inf.window, publish_every=every, record=record)
+
+    # ------------------------------------------------------------------ the session's calls
+    def estimate_columns(self) -> list[str]:
+        n = self.net.n
+        return (["step", "time", "vehicle_id"] + [f"c_mu_hat_{j + 1}" for j in range(n)]
+                + [f"c_sigma_hat_{j + 1}" for j in range(n)])
+
+    def attach(self, session: Session) -> None:
+        """Keep the per-step estimates in the session's ``estimates`` table (streamed to
+        disk with the run's other records)."""
+        if self.record:
+            self._table = session.table("estimates", columns=self.estimate_columns())
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
@@ -108,7 +123,7 @@ class LiveInference:
                         row[f"c_mu_hat_{j + 1}"] = mu[:, j]
                     for j in range(self.net.n):
                         row[f"c_sigma_hat_{j + 1}"] = sg[:, j]
-                    self._rows.append(row)
+                    self._rows().append(row)
                 if self.publish_every and step.index % self.publish_every == 0:
                     self._publish(session, seen.ids, mu, sg)
             done = [vid for vid, d in zip(tr.ids, tr.done) if d]
@@ -127,14 +142,34 @@ class LiveInference:
             est = self.online.estimate(vid)
             w.set_parameter(vid, keys[-1], str(est.steps if est else 0))
 
+    def _rows(self) -> RecordTable:
+        if self._table is None:  # used without a session table (kept in memory)
+            from charsim.records import RecordTable
+
+            self._table = RecordTable("estimates", columns=self.estimate_columns())
+        return self._table
+
     # ------------------------------------------------------------------ results
     def estimates_frame(self) -> pd.DataFrame:
         """One row per observed vehicle and step: step, time, vehicle_id, c_mu_hat_*, c_sigma_hat_*."""
-        if not self._rows:
-            cols = ["step", "time", "vehicle_id"] + [f"c_mu_hat_{j + 1}" for j in range(self.net.n)] \
-                + [f"c_sigma_hat_{j + 1}" for j in range(self.net.n)]
-            return pd.DataFrame(columns=cols)
-        return pd.DataFrame({c: np.concatenate([r[c] for r in self._rows]) for c in self._rows[0]})
+        return self._rows().frame()
+
+    def vehicle_columns(self, session: Session) -> pd.DataFrame | None:
+        """Final estimate, steps observed and accuracy per controlled vehicle, for
+        ``vehicles.parquet``."""
+        acc = self.accuracy_frame(session.world)
+        if acc.empty:
+            return None
+        keep = ["vehicle_id", "steps"] + [c for c in acc.columns if "_hat_" in c] \
+            + ["accuracy", "prior_accuracy"]
+        return acc[keep].rename(columns={"steps": "steps_observed"})
+
+    def write(self, session: Session, directory: Path, vehicles: pd.DataFrame, plot: bool) -> None:
+        """The run directory's estimates.png (estimates.parquet is the session's table)."""
+        if self.record and plot:
+            from charsim.plots import plot_estimates
+
+            plot_estimates(self.estimates_frame(), vehicles, Path(directory) / "estimates.png")
 
     def accuracy_frame(self, world: Any) -> pd.DataFrame:
         """Per controlled vehicle: true c_mu/c_sigma, final estimate, steps seen, paper accuracy
@@ -161,7 +196,12 @@ class LiveInference:
             rows.append(row)
         return pd.DataFrame(rows)
 
-    def summary(self, world: Any, min_steps: int = 1) -> dict[str, Any]:
+    def summary(self, session: Session) -> dict[str, Any]:
+        """The ``inference`` entry of ``summary.json``: :meth:`accuracy_summary` over vehicles
+        seen at least :data:`INFERENCE_MIN_STEPS` steps."""
+        return self.accuracy_summary(session.world, INFERENCE_MIN_STEPS)
+
+    def accuracy_summary(self, world: Any, min_steps: int = 1) -> dict[str, Any]:
         """Overall accuracy of the final estimates (vehicles seen >= ``min_steps``)."""
         acc = self.accuracy_frame(world)
         if not acc.empty:

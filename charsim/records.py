@@ -1,0 +1,139 @@
+"""Per-step record tables that hold bounded memory: kept in memory, or streamed to disk.
+
+A :class:`RecordTable` collects column blocks (one dict of equal-length arrays per step).
+In memory it concatenates them on demand, as a run always did. Given a directory it writes
+every ``chunk_steps`` blocks as one parquet part ``<dir>/<name>.parts/part-NNNNN.parquet``
+(atomically), so a long run holds at most one chunk in memory and a crash loses at most
+one chunk; :meth:`RecordTable.finish` then merges the parts, in order and one part at a
+time, into ``<dir>/<name>.parquet`` and removes them. Until then the parts are readable on
+their own (``pandas.read_parquet(<dir>/<name>.parts)``).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from charsim import io
+
+Block = dict[str, np.ndarray]
+
+CHUNK_STEPS = 500
+"""Default number of step blocks per parquet part [steps] (50 s at 0.1 s steps)."""
+
+
+class RecordTable:
+    """One table of a run (``steps``, ``estimates``...), appended block by block.
+
+    Args:
+        name: the table's file stem.
+        directory: stream parts into this directory; ``None`` keeps everything in memory.
+        chunk_steps: blocks per part when streaming [steps].
+        columns: column names of the empty table (when nothing was appended).
+    """
+
+    def __init__(self, name: str, directory: str | Path | None = None,
+                 chunk_steps: int = CHUNK_STEPS, columns: list[str] | None = None) -> None:
+        if chunk_steps < 1:
+            raise ValueError(f"chunk_steps={chunk_steps}; need >= 1")
+        self.name = name
+        self.directory = Path(directory) if directory is not None else None
+        self.chunk_steps = int(chunk_steps)
+        self.columns = list(columns) if columns is not None else None
+        self._blocks: list[Block] = []
+        self._parts = 0
+        self._merged: Path | None = None
+        self.rows = 0
+
+    @property
+    def parts_dir(self) -> Path | None:
+        return self.directory / f"{self.name}.parts" if self.directory is not None else None
+
+    def append(self, block: Block) -> None:
+        """Add one block (a dict of equal-length arrays); streams a part when one is full."""
+        self._blocks.append(block)
+        self.rows += len(next(iter(block.values()))) if block else 0
+        if self.directory is not None and len(self._blocks) >= self.chunk_steps:
+            self.flush()
+
+    def _concat(self, blocks: list[Block]) -> pd.DataFrame:
+        if not blocks:
+            return pd.DataFrame(columns=self.columns) if self.columns else pd.DataFrame()
+        return pd.DataFrame({c: np.concatenate([b[c] for b in blocks]) for c in blocks[0]})
+
+    def flush(self) -> None:
+        """Write the blocks held in memory as the next part (streaming tables only)."""
+        if self.directory is None or not self._blocks:
+            return
+        parts = self.parts_dir
+        assert parts is not None
+        parts.mkdir(parents=True, exist_ok=True)
+        io.write_parquet(parts / f"part-{self._parts:05d}.parquet", self._concat(self._blocks))
+        self._parts += 1
+        self._blocks = []
+
+    def frame(self) -> pd.DataFrame:
+        """The whole table (parts on disk, then what is in memory)."""
+        if self._merged is not None:
+            return pd.read_parquet(self._merged)
+        if self._parts == 0:
+            return self._concat(self._blocks)
+        assert self.parts_dir is not None
+        frames = [pd.read_parquet(p) for p in sorted(self.parts_dir.glob("part-*.parquet"))]
+        if self._blocks:
+            frames.append(self._concat(self._blocks))
+        return pd.concat(frames, ignore_index=True)
+
+    def write(self, path: str | Path) -> Path:
+        """Write the whole table to ``path`` (parquet), merging streamed parts one at a time."""
+        path = Path(path)
+        if self._parts == 0:
+            io.write_parquet(path, self._concat(self._blocks))
+            return path
+        self.flush()
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        assert self.parts_dir is not None
+        parts = sorted(self.parts_dir.glob("part-*.parquet"))
+        with io.atomic_path(path, suffix=".parquet") as tmp:
+            writer = None
+            try:
+                for p in parts:
+                    t = pq.read_table(p)
+                    if writer is None:
+                        writer = pq.ParquetWriter(tmp, t.schema)
+                    writer.write_table(t.cast(writer.schema) if t.schema != writer.schema else t)
+            finally:
+                if writer is not None:
+                    writer.close()
+        return path
+
+    def finish(self) -> Path | None:
+        """Streaming tables: merge the parts into ``<dir>/<name>.parquet`` and remove them."""
+        if self.directory is None:
+            return None
+        if self._merged is not None:
+            return self._merged
+        out = self.write(self.directory / f"{self.name}.parquet")
+        if self.parts_dir is not None and self.parts_dir.exists():
+            shutil.rmtree(self.parts_dir, ignore_errors=True)
+        self._merged = out
+        self._blocks = []
+        return out
+
+    def stream_to(self, directory: str | Path, chunk_steps: int = CHUNK_STEPS) -> None:
+        """Stream this (still empty) table into ``directory`` from now on."""
+        if self.rows or self._parts:
+            raise ValueError(f"table '{self.name}' already holds records")
+        self.directory = Path(directory)
+        self.chunk_steps = int(chunk_steps)
+
+    def moved(self, directory: str | Path) -> None:
+        """The finished table's directory was moved to ``directory``."""
+        if self._merged is not None:
+            self._merged = Path(directory) / self._merged.name
+            self.directory = Path(directory)
