@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -269,7 +269,7 @@ class ScenarioConfig(_Model):
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
 
-def _format_validation_error(exc: ValidationError, source: str) -> str:
+def format_validation_error(exc: ValidationError, source: str) -> str:
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
     if err["type"] == "extra_forbidden":
@@ -290,7 +290,39 @@ def build_config(data: dict[str, Any] | None = None, source: str = "config") -> 
     try:
         return ScenarioConfig.model_validate(data or {})
     except ValidationError as exc:
-        raise ConfigError(_format_validation_error(exc, source)) from None
+        raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def as_config(config: ScenarioConfig | dict[str, Any] | None, source: str = "config") -> ScenarioConfig:
+    """A :class:`ScenarioConfig` as it is, or validated from a plain dict (``None`` = defaults)."""
+    if isinstance(config, ScenarioConfig):
+        return config
+    return build_config(config or {}, source=source)
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def load_model(model: type[M], path: str | Path | None, what: str, *, drop: tuple[str, ...] = (),
+               **overrides: Any) -> M:
+    """The one YAML-config loader: read ``path`` (a mapping; ``None`` = all defaults), drop
+    the keys ``drop``, apply the non-``None`` ``overrides`` and validate into ``model``.
+
+    Raises:
+        ConfigError: as :func:`read_yaml_mapping`, or a key unknown / a value invalid (the
+            message names it and ``what``/``path``).
+    """
+    data = read_yaml_mapping(path, what) if path is not None else {}
+    for key in drop:
+        data.pop(key, None)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    source = str(path) if path is not None else what
+    if path is not None and any(v is not None for v in overrides.values()):
+        source = f"{path} + options"
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source)) from None
 
 
 def read_yaml_mapping(path: str | Path, what: str = "config file") -> dict[str, Any]:
@@ -360,3 +392,6 @@ def example_scenarios() -> dict[str, Path]:
         if entry.name.endswith(".yaml"):
             out[entry.name.removesuffix(".yaml")] = Path(str(entry))
     return out
+
+
+_format_validation_error = format_validation_error  # TEMP until the evaluation split lands

@@ -16,11 +16,43 @@ world). Noise is drawn from its own seeded stream, so one root seed gives one no
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from charsim import seeding
 from charsim.errors import ConfigError
+
+
+def add_pair_noise(x: Any, obs_dim: int, sigma_obs: float, sigma_act: float | None, rng: Any) -> Any:
+    """The meta-agent's noise on recorded pairs: x + N(0, sigma) per feature, ``sigma_obs``
+    on the first ``obs_dim`` features (õ) and ``sigma_act`` on the rest (ã).
+
+    The one place where observation noise is added outside a live run: IIN training,
+    offline inference and the paper's windows call it. ``x`` is a numpy array (float32,
+    ``rng`` a numpy Generator) or a torch tensor (``rng`` a torch Generator); one draw for
+    the whole array. Zero noise returns ``x`` itself.
+
+    Raises:
+        ValueError: a negative or non-finite sigma.
+    """
+    sigma_act = sigma_obs if sigma_act is None else sigma_act
+    for name, v in (("sigma_obs", sigma_obs), ("sigma_act", sigma_act)):
+        if not np.isfinite(v) or v < 0:
+            raise ValueError(f"observer noise {name}={v!r}; need a finite number >= 0")
+    if sigma_obs <= 0 and sigma_act <= 0:
+        return x
+    if isinstance(x, np.ndarray):
+        scale = np.empty(x.shape[-1], dtype=np.float32)
+        scale[:obs_dim] = sigma_obs
+        scale[obs_dim:] = sigma_act
+        return x + rng.standard_normal(x.shape, dtype=np.float32) * scale
+    import torch
+
+    tscale = torch.empty(x.shape[-1])
+    tscale[:obs_dim] = sigma_obs
+    tscale[obs_dim:] = sigma_act
+    return x + torch.randn(x.shape, generator=rng) * tscale
 
 
 @dataclass(frozen=True)

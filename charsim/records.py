@@ -94,7 +94,6 @@ class RecordTable:
             io.write_parquet(path, self._concat(self._blocks))
             return path
         self.flush()
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
         assert self.parts_dir is not None

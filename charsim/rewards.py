@@ -55,9 +55,6 @@ class RewardInputs:
     progress: FloatArray
     failed: FloatArray
     gap_leader: FloatArray | None = None
-    accel_sq: FloatArray | None = None
-    """Mean over the decision's SUMO steps of the squared per-step acceleration [m^2/s^4]
-    (tracked only when a component in :data:`SUBSTEP_COMPONENTS` is configured)."""
 
 
 RewardFn = Callable[[RewardInputs, RewardConfig], FloatArray]
@@ -140,27 +137,6 @@ def comfort_accel_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
     """
     jerk = (x.accel - x.prev_accel) / x.dt
     cost = (x.accel / cfg.accel_ref) ** 2 + (jerk / cfg.jerk_ref) ** 2
-    return -np.minimum(cost, cfg.comfort_clip) - cfg.lane_change_cost * x.lane_changed
-
-
-SUBSTEP_COMPONENTS = frozenset({"comfort_rms"})
-"""Components that need :attr:`RewardInputs.accel_sq` (the world tracks it only for them)."""
-
-
-@REWARDS.register("comfort_rms")
-def comfort_rms_reward(x: RewardInputs, cfg: RewardConfig) -> FloatArray:
-    """``comfort_accel`` with the acceleration cost taken per SUMO step: mean over the
-    decision's steps of (a_k / a_ref)^2, plus (jerk / jerk_ref)^2, capped at ``comfort_clip``,
-    minus the lane-change cost.
-
-    With a 0.5 s decision, braking at 4.5 m/s^2 for 0.2 s and coasting the rest averages
-    to 1.8 m/s^2 over the decision, so ``comfort_accel`` charges (1.8/a_ref)^2 for it; what
-    a passenger feels, and what an acceleration std over the 0.1 s steps measures, is the
-    mean of the squares, 8.1 / a_ref^2. Without ``accel_sq`` it equals ``comfort_accel``.
-    """
-    jerk = (x.accel - x.prev_accel) / x.dt
-    a2 = x.accel**2 if x.accel_sq is None else x.accel_sq
-    cost = a2 / cfg.accel_ref**2 + (jerk / cfg.jerk_ref) ** 2
     return -np.minimum(cost, cfg.comfort_clip) - cfg.lane_change_cost * x.lane_changed
 
 

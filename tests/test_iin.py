@@ -777,7 +777,7 @@ def test_train_config_from_yaml(tmp_path: Path) -> None:
     p.write_text("hidden: 16\nunknown_knob: 3\n")
     with pytest.raises(ConfigError, match="unknown_knob"):
         load_iin_train_config(p)
-    with pytest.raises(ConfigError, match="not found"):
+    with pytest.raises(ConfigError, match="IIN training config .*missing.yaml' does not exist"):
         load_iin_train_config(tmp_path / "missing.yaml")
 
 

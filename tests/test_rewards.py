@@ -100,21 +100,5 @@ def test_comfort_accel_cost_is_capped_at_comfort_clip() -> None:
 
 
 def test_unknown_component_lists_valid_names() -> None:
-    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, comfort_rms, safety, safety_headway, speed, speed_linear"):
+    with pytest.raises(RegistryError, match="valid: comfort, comfort_accel, safety, safety_headway, speed, speed_linear"):
         REWARDS.get("sped")
-
-
-def test_comfort_rms_charges_the_mean_square_of_the_step_accelerations() -> None:
-    from dataclasses import replace
-
-    # a decision of 5 steps: two at -4.5 m/s^2, three at 0 -> mean accel -1.8, mean square 8.1
-    x = _inputs(1, accel=[-1.8], prev_accel=[-1.8])
-    cfg = CFG.model_copy(update={"components": ["comfort_rms"], "comfort_clip": 10.0})
-    per_step = replace(x, accel_sq=np.array([8.1]))
-    np.testing.assert_allclose(REWARDS.get("comfort_rms")(per_step, cfg), [-8.1 / 4.0])
-    np.testing.assert_allclose(REWARDS.get("comfort_accel")(per_step, cfg), [-1.8**2 / 4.0])
-    # without the per-step squares it is comfort_accel
-    np.testing.assert_allclose(REWARDS.get("comfort_rms")(x, cfg), REWARDS.get("comfort_accel")(x, cfg))
-    # and it is capped at comfort_clip like comfort_accel
-    tight = cfg.model_copy(update={"comfort_clip": 1.0})
-    np.testing.assert_allclose(REWARDS.get("comfort_rms")(per_step, tight), [-1.0])

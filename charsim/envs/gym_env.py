@@ -20,16 +20,10 @@ import gymnasium as gym
 import numpy as np
 
 from charsim import spaces
-from charsim.config import ScenarioConfig, build_config
+from charsim.config import ScenarioConfig, as_config
 from charsim.errors import ConfigError
 from charsim.sim.world import World
 from charsim.types import CharacterParams
-
-
-def _as_config(config: ScenarioConfig | dict[str, Any] | None) -> ScenarioConfig:
-    if isinstance(config, ScenarioConfig):
-        return config
-    return build_config(config or {}, source="env config")
 
 
 def parse_character(obj: Any, n: int) -> CharacterParams:
@@ -63,7 +57,7 @@ class RoundaboutEnv(gym.Env):
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
                  warmup_s: float = 20.0, max_episode_steps: int = 600) -> None:
-        cfg = _as_config(config)
+        cfg = as_config(config, source="env config")
         demand = cfg.demand.model_copy(update={"controlled_share": 0.0, "controlled_count": None,
                                                "max_controlled": None})
         self.cfg = cfg.model_copy(update={"demand": demand})

@@ -18,7 +18,7 @@ import yaml
 from charsim import __version__
 from charsim.errors import ModelError
 from charsim.io import atomic_path, write_json, write_text
-from charsim.policy.card import _cpu, ship_main
+from charsim.cards import cpu_name, ship_main
 
 
 def build_card(run: Path, command: str) -> dict[str, Any]:
@@ -49,7 +49,7 @@ def build_card(run: Path, command: str) -> dict[str, Any]:
         "stopped": summary["stopped"],
         "trajectories": summary["trajectories"],
         "val_accuracy": summary["val_accuracy"],
-        "cpu": _cpu(),
+        "cpu": cpu_name(),
         "cpu_count": os.cpu_count(),
         "torch_threads": summary.get("torch_threads"),
         "held_out": ev,

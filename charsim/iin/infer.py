@@ -19,20 +19,12 @@ import torch
 from charsim import seeding
 from charsim.iin.data import TrajectorySet
 from charsim.iin.model import IINNet, check_compatible, readout
-from charsim.iin.train import add_noise
+from charsim.observer import add_pair_noise
 
 
 def noisy_copy(ts: TrajectorySet, sigma_obs: float, sigma_act: float | None, seed: int) -> np.ndarray:
     """The set's pairs with observer noise added (seeded), float32 (rows, D)."""
-    sigma_act = sigma_obs if sigma_act is None else sigma_act
-    if sigma_obs < 0 or sigma_act < 0:
-        raise ValueError(f"noise must be >= 0; got {sigma_obs}, {sigma_act}")
-    x = ts.x
-    if sigma_obs == 0 and sigma_act == 0:
-        return x
-    rng = seeding.stream(seed, "infer-noise")
-    scale = np.r_[np.full(ts.obs_dim, sigma_obs), np.full(ts.act_dim, sigma_act)].astype(np.float32)
-    return x + rng.standard_normal(x.shape, dtype=np.float32) * scale
+    return add_pair_noise(ts.x, ts.obs_dim, sigma_obs, sigma_act, seeding.stream(seed, "infer-noise"))
 
 
 def infer_sequences(net: IINNet, ts: TrajectorySet, x: np.ndarray | None = None,
@@ -172,7 +164,7 @@ def evaluate(net: IINNet, ts: TrajectorySet, lengths: list[int], n: int = 2000,
         x, mu, sigma = ts.x[idx], ts.mu[traj], ts.sigma[traj]
         dec = flags[idx] if flags is not None else None
         gen = torch.Generator().manual_seed(seeding.torch_seed(seed) % 2**63 + ln)
-        xt = add_noise(torch.from_numpy(x), ts.obs_dim, noise, na, gen).numpy()
+        xt = add_pair_noise(torch.from_numpy(x), ts.obs_dim, noise, na, gen).numpy()
         m_hat, s_hat = window_estimates(net, xt, mask, decision=dec)
         res.append({"l": int(ln), "noise": float(noise), **score(space, mu, m_hat, sigma, s_hat)})
     return res

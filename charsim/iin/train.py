@@ -29,11 +29,12 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from charsim import seeding
 from charsim.character import CharacterSpace
-from charsim.config import _format_validation_error
+from charsim.config import load_model
+from charsim.observer import add_pair_noise
 from charsim.errors import ConfigError
 from charsim.iin.data import TrajectorySet, read_pairs
 from charsim.iin.model import STD_FLOOR, IINNet, IINSpec, prefix_readout, readout, save_iin
@@ -154,24 +155,10 @@ class IINTrainConfig(BaseModel):
 
 
 def load_iin_train_config(path: str | Path | None, **overrides: Any) -> IINTrainConfig:
-    """Read a YAML training config (or defaults), then apply non-None ``overrides``."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"IIN training config '{p}' not found")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"IIN training config '{p}' is not valid YAML: {str(exc).splitlines()[0]}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"IIN training config '{p}' must be a mapping of fields")
-        data.pop("data", None)
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    try:
-        return IINTrainConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_format_validation_error(exc, str(path or "IIN training config"))) from None
+    """Read a YAML training config (or defaults), then apply non-None ``overrides``.
+
+    A ``data`` key (the dataset a saved ``train.yaml`` was trained on) is ignored."""
+    return load_model(IINTrainConfig, path, "IIN training config", drop=("data",), **overrides)
 
 
 def character_space_of(data: Path) -> dict[str, Any]:
@@ -193,17 +180,6 @@ def decision_repeat_of(meta: dict[str, Any], data: Path | str = "dataset") -> in
     except (KeyError, TypeError, ValueError, ZeroDivisionError):
         raise ConfigError(f"decision_input needs the dataset's decision interval; '{data}' has no "
                           "charsim metadata (decision_interval_s, step_length_s)") from None
-
-
-def add_noise(x: torch.Tensor, obs_dim: int, sigma_obs: float, sigma_act: float,
-              gen: torch.Generator) -> torch.Tensor:
-    """x + N(0, sigma) per feature (observation and action parts separately)."""
-    if sigma_obs <= 0 and sigma_act <= 0:
-        return x
-    scale = torch.empty(x.shape[-1])
-    scale[:obs_dim] = sigma_obs
-    scale[obs_dim:] = sigma_act
-    return x + torch.randn(x.shape, generator=gen) * scale
 
 
 def prefix_average(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -402,7 +378,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     tflags = train.decision_flags(repeat) if repeat else None
     vdec_t = torch.from_numpy(val.decision_flags(repeat)[vidx]) if repeat else None
     vgen = torch.Generator().manual_seed(1234567 + cfg.seed)
-    vx_t = add_noise(torch.from_numpy(vx), ts.obs_dim, cfg.noise, na, vgen)
+    vx_t = add_pair_noise(torch.from_numpy(vx), ts.obs_dim, cfg.noise, na, vgen)
     vmask_t = torch.from_numpy(vmask)
     vmu_t = torch.from_numpy(vmu).float()
     vsig_t = torch.from_numpy(vsig).float()
@@ -432,7 +408,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                     mu, sig = mu.copy(), sig.copy()
                     mu[:k_relabel], sig[:k_relabel] = m2, s2
                     x[:k_relabel, :, ts.obs_dim:] = relabeller.actions(idx[:k_relabel], m2, s2)
-                xt = add_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
+                xt = add_pair_noise(torch.from_numpy(x), ts.obs_dim, cfg.noise, na, gen)
                 dec = torch.from_numpy(tflags[idx]) if tflags is not None else None
                 loss, _ = window_loss(net, xt, torch.from_numpy(mask), torch.from_numpy(mu).float(),
                                       torch.from_numpy(sig).float(), cfg.loss, dec, cfg.supervise,

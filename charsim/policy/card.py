@@ -12,10 +12,7 @@ comes from those files.
 from __future__ import annotations
 
 import json
-import platform
 import shutil
-import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,17 +20,8 @@ import yaml
 
 from charsim import __version__
 from charsim.errors import ModelError
+from charsim.cards import cpu_name, ship_main
 from charsim.io import atomic_path, write_json, write_text
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def shipped_file(run: Path) -> Path:
@@ -75,7 +63,7 @@ def build_card(run: Path, command: str) -> dict[str, Any]:
         "selection": None if sel is None else {
             k: sel[k] for k in ("seeds", "rule", "chosen", "candidates", "wall_time_s", "workers")},
         "total_time_min": round((summary["wall_time_s"] + (sel["wall_time_s"] if sel else 0.0)) / 60.0, 1),
-        "cpu": _cpu(),
+        "cpu": cpu_name(),
         "cpu_count": os.cpu_count(),
         "torch_threads": summary.get("torch_threads"),
         "training": {k: train[k] for k in ("steps", "slots", "densities", "sac")},
@@ -165,18 +153,6 @@ def ship(run: str | Path, dest: str | Path, command: str) -> Path:
     write_json(dest / "policy.card.json", card)
     write_text(dest / "policy.card.md", card_markdown(card))
     return dest / "policy.zip"
-
-
-def ship_main(ship_fn: Callable[[str, str, str], Path], module: str) -> None:  # pragma: no cover
-    """``python -m MODULE RUN_DIR DEST_DIR 'COMMAND'``: ship with a card, exit 2 on bad input."""
-    if len(sys.argv) != 4:
-        sys.stderr.write(f"usage: python -m {module} RUN_DIR DEST_DIR 'COMMAND'\n")
-        sys.exit(2)
-    try:
-        ship_fn(sys.argv[1], sys.argv[2], sys.argv[3])
-    except ModelError as exc:
-        sys.stderr.write(f"error: {exc}\n")
-        sys.exit(2)
 
 
 if __name__ == "__main__":  # pragma: no cover - exercised by `make models`

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from charsim import seeding
-from charsim.config import ScenarioConfig, _format_validation_error
+from charsim.config import ScenarioConfig, load_model, read_yaml_mapping
 from charsim.errors import ConfigError, ModelError
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,7 @@ def default_training_scenario() -> ScenarioConfig:
     from charsim.config import build_config
 
     path = Path(str(resources.files("charsim.models") / "policy.train.yaml"))
-    data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    data = read_yaml_mapping(path, "training config")
     return build_config(data["scenario"], source=str(path))
 
 
@@ -108,30 +108,15 @@ def training_scenario_of(model: str | Path | None) -> ScenarioConfig:
         for d in (here, here.parent):
             f = d / "train.yaml"
             if f.is_file():
-                data = yaml.safe_load(f.read_text(encoding="utf-8"))
-                if isinstance(data, dict) and isinstance(data.get("scenario"), dict):
+                data = read_yaml_mapping(f, "training config")
+                if isinstance(data.get("scenario"), dict):
                     return build_config(data["scenario"], source=str(f))
     return default_training_scenario()
 
 
 def load_train_config(path: str | Path | None, **overrides: Any) -> TrainConfig:
     """Training config from YAML (or defaults) with ``None``-skipping overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"training config '{p}' does not exist")
-        try:
-            data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
-        except (yaml.YAMLError, UnicodeDecodeError):
-            raise ConfigError(f"training config '{p}' is not valid YAML") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"training config '{p}' must hold a mapping of keys")
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    try:
-        return TrainConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_format_validation_error(exc, str(path or "training config"))) from None
+    return load_model(TrainConfig, path, "training config", **overrides)
 
 
 class _Progress:

@@ -29,7 +29,6 @@ from charsim import seeding, spaces
 from charsim.config import ScenarioConfig
 from charsim.errors import ConfigError, SimulationError
 from charsim.rewards import (
-    SUBSTEP_COMPONENTS,
     RewardInputs,
     fixed_reward,
     reward_components,
@@ -119,7 +118,6 @@ class World:
         self.space = cfg.character.space()
         self.dt = cfg.sim.step_length
         self.repeat = cfg.action_repeat
-        self._track_substeps = bool(SUBSTEP_COMPONENTS.intersection(cfg.reward.components))
         self.decision_dt = self.dt * self.repeat
         self.conn: Connection | None = None
         self._sumo_errors = exception_types()
@@ -432,18 +430,8 @@ class World:
         start_lane = [(a.last_edge, a.last_lane) for a in agents]
         k = self.repeat if steps is None else int(steps)
         n = len(agents)
-        track = self._track_substeps and k > 1 and n > 0
-        if track:  # squared acceleration of every SUMO step (reward comfort_rms)
-            v_last = np.asarray(prev.raw["speed"], dtype=float).copy()
-            sq, cnt = np.zeros(n), np.zeros(n)
-        for s in range(k):
+        for _ in range(k):
             self._sim_step()
-            if track and s < k - 1:  # the last step's speed comes from observe() below
-                v = self._running_speeds(agents)
-                ok = np.isfinite(v)
-                sq[ok] += ((v[ok] - v_last[ok]) / self.dt) ** 2
-                cnt[ok] += 1.0
-                v_last[ok] = v[ok]
         ob = self.observe()
         # rows of the acting vehicles in the new observation; -1: gone (use their last values)
         row = {vid: i for i, vid in enumerate(ob.ids)}
@@ -464,11 +452,6 @@ class World:
         outcomes: list[Outcome] = [a.outcome for a in agents]
         dt = k * self.dt
         accel = (speed - prev.raw["speed"]) / dt
-        accel_sq = None
-        if track:
-            sq[here] += ((speed[here] - v_last[here]) / self.dt) ** 2
-            cnt[here] += 1.0
-            accel_sq = np.where(cnt > 0, sq / np.maximum(cnt, 1.0), accel**2)
         prev_accel = np.fromiter((a.prev_accel for a in agents), dtype=float, count=n)
         failed = np.fromiter((o == "collision" or o == "teleport" for o in outcomes), dtype=float, count=n)
         inputs = RewardInputs(
@@ -476,7 +459,7 @@ class World:
             dt=dt, time_gap_leader=now("time_gap_leader"),
             time_gap_follower=now("time_gap_follower"), lane_changed=np.abs(lane_change).astype(float),
             progress=np.maximum(now("route_pos") - prev.raw["route_pos"], 0.0), failed=failed,
-            gap_leader=now("gap_leader"), accel_sq=accel_sq,
+            gap_leader=now("gap_leader"),
         )
         comps = reward_components(inputs, self.cfg.reward)
         weights = np.array([a.weights for a in agents], dtype=float).reshape(n, self.space.n)
@@ -498,18 +481,6 @@ class World:
             reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
             lane_change=lane_change,
         )
-
-    def _running_speeds(self, agents: list[Any]) -> np.ndarray:
-        """Current speed of each agent still driving; NaN for those that ended [m/s]."""
-        get_speed = (self.conn.fast_vehicle if self.conn is not None else self.api.vehicle).getSpeed
-        out = np.full(len(agents), np.nan)
-        for i, a in enumerate(agents):
-            if a.outcome == "running":
-                try:
-                    out[i] = get_speed(a.vid)
-                except self._sumo_errors:
-                    pass
-        return out
 
     def run_to(self, steps: int) -> None:
         """Advance SUMO with no decisions (warm-up) for ``steps`` steps."""
