@@ -84,19 +84,17 @@ import pyarrow.parquet as pq
 from charsim import __version__, io, spaces
 from charsim.config import ScenarioConfig, build_config
 from charsim.errors import ConfigError
+from charsim.schema import DATASET_FORMAT as FORMAT
+from charsim.schema import METADATA_KEY, OUTCOMES, read_metadata, sidecar_path
+from charsim.schema import dataset_schema as schema
 
-FORMAT = "charsim-trajectories/1"
-"""Identifier of this schema, stored in the metadata."""
-
-METADATA_KEY = b"charsim"
-"""Key of the dataset metadata (a JSON object) in the parquet schema metadata."""
+__all__ = ["FORMAT", "METADATA_KEY", "DatasetSummary", "episode_seed", "generate", "read_metadata",
+           "schema", "sidecar_path"]
 
 MODES = ("expected", "sampled")
 DEFAULT_EPISODE_S = 180.0
 """Default episode length [s]."""
 
-_N_CHAR = 3  # the character space is 3-D (ScenarioConfig enforces 3 reward components)
-_OUTCOMES = ("arrived", "collision", "teleport", "unfinished")
 
 Progress = Callable[[int, int], None]
 
@@ -143,52 +141,6 @@ def episode_seed(seed: int, k: int) -> int:
     """Root seed (``sim.seed``) of episode ``k`` of a dataset with root ``seed``."""
     state = np.random.SeedSequence([int(seed), 0xDA7A, int(k)]).generate_state(1)[0]
     return int(state % (2**31 - 1))
-
-
-def sidecar_path(out: str | Path) -> Path:
-    """The JSON sidecar of dataset ``out``: ``<out>.json`` (``x.parquet`` -> ``x.parquet.json``)."""
-    out = Path(out)
-    return out.with_name(out.name + ".json")
-
-
-def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The dataset metadata stored in a dataset's parquet schema.
-
-    Raises:
-        ConfigError: the file is missing, not parquet, or not a charsim dataset.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"dataset '{p}' does not exist")
-    try:
-        meta = pq.read_schema(p).metadata or {}
-    except (pa.ArrowException, OSError) as exc:
-        raise ConfigError(f"dataset '{p}' is not a parquet file: {exc}") from None
-    if METADATA_KEY not in meta:
-        raise ConfigError(f"'{p}' is a parquet file without charsim dataset metadata")
-    return json.loads(meta[METADATA_KEY])
-
-
-def schema(components: Sequence[str] = ("speed", "safety", "comfort"),
-           metadata: dict[str, Any] | None = None) -> pa.Schema:
-    """The pyarrow schema of a dataset (see the module docstring)."""
-    f64, f32, i64 = pa.float64(), pa.float32(), pa.int64()
-    fields: list[tuple[str, pa.DataType]] = [
-        ("traj_id", i64), ("episode", i64), ("vehicle_id", pa.string()), ("step", i64),
-        ("time", f64), ("density", f64), ("mode", pa.string()),
-    ]
-    fields += [(f"c_mu_{j + 1}", f64) for j in range(_N_CHAR)]
-    fields += [(f"c_sigma_{j + 1}", f64) for j in range(_N_CHAR)]
-    fields += [(f"c_{j + 1}", f64) for j in range(_N_CHAR)]
-    fields += [(f"obs_{j}", f32) for j in range(spaces.OBS_DIM)]
-    fields += [(f"act_{j}", f32) for j in range(spaces.ACTION_DIM)]
-    fields += [("speed", f64), ("accel", f64), ("lane", pa.int8()), ("gap_leader", f64),
-               ("time_gap_leader", f64), ("lane_change", pa.int8()), ("in_ring", pa.bool_()),
-               ("collision", pa.bool_()), ("teleport", pa.bool_())]
-    fields += [(f"r_{c}", f64) for c in components]
-    fields += [("reward", f64), ("outcome", pa.string())]
-    md = {METADATA_KEY: json.dumps(metadata, sort_keys=True).encode()} if metadata else None
-    return pa.schema(fields, metadata=md)
 
 
 @dataclass(frozen=True)
@@ -391,7 +343,7 @@ def generate(
 
     # -- run and write, episode by episode in episode order
     state = {"next_id": 0, "rows": 0, "dropped": 0}
-    outcomes = {o: 0 for o in _OUTCOMES}
+    outcomes = {o: 0 for o in OUTCOMES}
 
     def write(writer: pq.ParquetWriter, df: pd.DataFrame) -> None:
         if df.empty:

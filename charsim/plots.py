@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from charsim import schema
+
 NAMES = ("speed", "safety", "comfort")
 
 
@@ -28,6 +30,7 @@ def plot_estimates(estimates: pd.DataFrame, vehicles: pd.DataFrame, path: str | 
     """
     plt = pyplot()
     n = sum(1 for c in estimates.columns if c.startswith("c_mu_hat_"))
+    hat, true = schema.mu_hat_cols(n), schema.mu_cols(n)
     counts = estimates.groupby("vehicle_id").size().sort_values(ascending=False)
     chosen = list(counts.index[:k])
     truth = vehicles.set_index("vehicle_id") if "vehicle_id" in vehicles else pd.DataFrame()
@@ -39,8 +42,8 @@ def plot_estimates(estimates: pd.DataFrame, vehicles: pd.DataFrame, path: str | 
             d = estimates[estimates.vehicle_id == vid]
             t = d["time"].to_numpy() - d["time"].to_numpy()[0]
             col = colours[i % len(colours)]
-            ax.plot(t, d[f"c_mu_hat_{j + 1}"].to_numpy(), color=col, lw=1.5, label=str(vid))
-            key = f"c_mu_{j + 1}"
+            ax.plot(t, d[hat[j]].to_numpy(), color=col, lw=1.5, label=str(vid))
+            key = true[j]
             if vid in truth.index and key in truth.columns and np.isfinite(truth.at[vid, key]):
                 ax.axhline(float(truth.at[vid, key]), color=col, ls="--", lw=1.0)
         name = NAMES[j] if j < len(NAMES) else f"c{j + 1}"

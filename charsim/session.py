@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
-from charsim import io, spaces
+from charsim import io, schema, spaces
 from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
@@ -55,7 +55,6 @@ class SessionHook(Protocol):
 
 Hook = Callable[["Session", SessionStep], None]
 
-_RAW_COLS = ("speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ring")
 INCOMPLETE = "INCOMPLETE"
 """Marker file in a run directory that is still being written (or was cut short)."""
 
@@ -254,23 +253,23 @@ class Session:
             "time": np.full(n, st.time - self.world.dt, dtype=np.float64),
             "vehicle_id": np.array(ob.ids, dtype=object),
         }
-        for j in range(nchar):
-            row[f"c_mu_{j + 1}"] = mu[:, j]
-        for j in range(nchar):
-            row[f"c_sigma_{j + 1}"] = sigma[:, j]
-        for j in range(nchar):
-            row[f"c_{j + 1}"] = tr.weights[:, j]
-        for j in range(ob.obs.shape[1]):
-            row[f"obs_{j}"] = ob.obs[:, j]
-        for j in range(tr.actions.shape[1]):
-            row[f"act_{j}"] = tr.actions[:, j]
-        for c in _RAW_COLS:
+        for j, c in enumerate(schema.mu_cols(nchar)):
+            row[c] = mu[:, j]
+        for j, c in enumerate(schema.sigma_cols(nchar)):
+            row[c] = sigma[:, j]
+        for j, c in enumerate(schema.weight_cols(nchar)):
+            row[c] = tr.weights[:, j]
+        for j, c in enumerate(schema.obs_cols(ob.obs.shape[1])):
+            row[c] = ob.obs[:, j]
+        for j, c in enumerate(schema.act_cols(tr.actions.shape[1])):
+            row[c] = tr.actions[:, j]
+        for c in schema.RAW_COLUMNS:
             row[c] = ob.raw[c]
         row["lane_change"] = tr.lane_change.astype(np.int8)
         row["collision"] = np.array([o == "collision" for o in tr.outcome])
         row["teleport"] = np.array([o == "teleport" for o in tr.outcome])
         for j, name in enumerate(self.cfg.reward.components):
-            row[f"r_{name}"] = tr.components[:, j]
+            row[schema.reward_col(name)] = tr.components[:, j]
         row["reward"] = tr.reward
         self.table("steps").append(row)
 
@@ -290,9 +289,11 @@ class Session:
                 "return": self._return.get(rec.vehicle_id, np.nan),
             }
             if rec.character is not None:
-                for j, (m, s) in enumerate(zip(rec.character.mu, rec.character.sigma)):
-                    row[f"c_mu_{j + 1}"] = float(m)
-                    row[f"c_sigma_{j + 1}"] = float(s)
+                n = len(rec.character.mu)
+                for cm, cs, m, s in zip(schema.mu_cols(n), schema.sigma_cols(n),
+                                        rec.character.mu, rec.character.sigma):
+                    row[cm] = float(m)
+                    row[cs] = float(s)
             rows.append(row)
         return pd.DataFrame(rows)
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from charsim import schema
 from charsim.cli.common import console, errors_to_exit
 
 
@@ -50,7 +51,7 @@ def register(app: typer.Typer) -> None:
         df = infer_frame(net, ts, noise=noise, noise_action=noise_action, seed=seed, window=window)
         write_parquet(out, df)
         last = ts.starts + ts.lengths - 1
-        mu_hat = df[[f"c_mu_hat_{j + 1}" for j in range(net.n)]].to_numpy()[last]
+        mu_hat = df[schema.mu_hat_cols(net.n)].to_numpy()[last]
         space = net.spec.space()
         acc = space.accuracy(ts.mu, mu_hat)
         prior = space.accuracy(ts.mu, np.broadcast_to(space.prior_mean(), ts.mu.shape))

@@ -11,6 +11,7 @@ from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from charsim import schema
 from charsim.cli.common import Interrupted, console, errors_to_exit
 
 
@@ -181,8 +182,8 @@ def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = Fal
     acc = acc.sort_values("steps", ascending=False).head(rows)
     for r in acc.itertuples(index=False):
         cells = [str(r.vehicle_id), str(r.steps)]
-        for j in range(n):
-            cells += [f"{getattr(r, f'c_mu_{j + 1}'):.2f}", f"{getattr(r, f'c_mu_hat_{j + 1}'):.2f}"]
+        for c, ch in zip(schema.mu_cols(n), schema.mu_hat_cols(n)):
+            cells += [f"{getattr(r, c):.2f}", f"{getattr(r, ch):.2f}"]
         cells += [f"{r.accuracy:.3f}", f"{r.prior_accuracy:.3f}"]
         t.add_row(*cells)
     return t

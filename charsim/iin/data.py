@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from charsim import schema
 from charsim.errors import ConfigError
 
 
@@ -137,8 +138,7 @@ def read_pairs(path: str | Path, n_char: int = 3) -> TrajectorySet:
     except Exception:  # pyarrow raises ArrowInvalid/OSError for non-parquet files
         raise ConfigError(f"dataset '{p}' is not a parquet file") from None
     obs_c, act_c = pair_columns(schema_cols)
-    need = ["traj_id", "step"] + [f"c_mu_{j}" for j in range(1, n_char + 1)] \
-        + [f"c_sigma_{j}" for j in range(1, n_char + 1)]
+    need = ["traj_id", "step", *schema.mu_cols(n_char), *schema.sigma_cols(n_char)]
     missing = [c for c in need if c not in schema_cols]
     if missing or not obs_c or not act_c:
         what = missing or ["obs_*" if not obs_c else "act_*"]
@@ -167,8 +167,8 @@ def pairs_from_frame(df: pd.DataFrame, n_char: int = 3) -> TrajectorySet:
                           "pairs must be finite numbers")
     first = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
     lengths = np.diff(np.r_[first, len(tid)]).astype(np.int64)
-    mu = df[[f"c_mu_{j}" for j in range(1, n_char + 1)]].to_numpy(np.float64)[order][first]
-    sigma = df[[f"c_sigma_{j}" for j in range(1, n_char + 1)]].to_numpy(np.float64)[order][first]
+    mu = df[schema.mu_cols(n_char)].to_numpy(np.float64)[order][first]
+    sigma = df[schema.sigma_cols(n_char)].to_numpy(np.float64)[order][first]
     if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma))):
         raise ConfigError("dataset has a non-finite c_mu or c_sigma; characters must be finite numbers")
     vid = (df["vehicle_id"].to_numpy()[order][first] if "vehicle_id" in df.columns

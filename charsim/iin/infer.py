@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from charsim import seeding
+from charsim import schema, seeding
 from charsim.iin.data import TrajectorySet
 from charsim.iin.model import IINNet, check_compatible, readout
 from charsim.observer import add_pair_noise
@@ -87,10 +87,10 @@ def infer_frame(net: IINNet, ts: TrajectorySet, noise: float = 0.0, noise_action
         "vehicle_id": ts.vehicle_id[traj_row].astype(str),
         "step": ts.steps.astype(np.int64),
     })
-    for j in range(net.n):
-        df[f"c_mu_hat_{j + 1}"] = mu[:, j]
-    for j in range(net.n):
-        df[f"c_sigma_hat_{j + 1}"] = sg[:, j]
+    for j, c in enumerate(schema.mu_hat_cols(net.n)):
+        df[c] = mu[:, j]
+    for j, c in enumerate(schema.sigma_hat_cols(net.n)):
+        df[c] = sg[:, j]
     return df
 
 

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from charsim import schema
 from charsim.config import ScenarioConfig
 from charsim.errors import ConfigError
 from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
@@ -86,9 +87,7 @@ class LiveInference:
 
     # ------------------------------------------------------------------ the session's calls
     def estimate_columns(self) -> list[str]:
-        n = self.net.n
-        return (["step", "time", "vehicle_id"] + [f"c_mu_hat_{j + 1}" for j in range(n)]
-                + [f"c_sigma_hat_{j + 1}" for j in range(n)])
+        return schema.estimate_columns(self.net.n)
 
     def attach(self, session: Session) -> None:
         """Keep the per-step estimates in the session's ``estimates`` table (streamed to
@@ -119,10 +118,10 @@ class LiveInference:
                         "time": np.full(n, step.time - session.world.dt),
                         "vehicle_id": np.array(seen.ids, dtype=object),
                     }
-                    for j in range(self.net.n):
-                        row[f"c_mu_hat_{j + 1}"] = mu[:, j]
-                    for j in range(self.net.n):
-                        row[f"c_sigma_hat_{j + 1}"] = sg[:, j]
+                    for j, c in enumerate(schema.mu_hat_cols(self.net.n)):
+                        row[c] = mu[:, j]
+                    for j, c in enumerate(schema.sigma_hat_cols(self.net.n)):
+                        row[c] = sg[:, j]
                     self._rows().append(row)
                 if self.publish_every and step.index % self.publish_every == 0:
                     self._publish(session, seen.ids, mu, sg)
@@ -185,12 +184,12 @@ class LiveInference:
             sg = np.asarray(rec.character.sigma, dtype=float)
             row: dict[str, Any] = {"vehicle_id": vid, "steps": est.steps,
                                    "outcome": rec.outcome if rec.outcome != "running" else "unfinished"}
-            for j in range(space.n):
-                row[f"c_mu_{j + 1}"] = mu[j]
-                row[f"c_mu_hat_{j + 1}"] = est.mu[j]
-            for j in range(space.n):
-                row[f"c_sigma_{j + 1}"] = sg[j]
-                row[f"c_sigma_hat_{j + 1}"] = est.sigma[j]
+            for j, (c, ch) in enumerate(zip(schema.mu_cols(space.n), schema.mu_hat_cols(space.n))):
+                row[c] = mu[j]
+                row[ch] = est.mu[j]
+            for j, (c, ch) in enumerate(zip(schema.sigma_cols(space.n), schema.sigma_hat_cols(space.n))):
+                row[c] = sg[j]
+                row[ch] = est.sigma[j]
             row["accuracy"] = float(space.accuracy(mu, est.mu))
             row["prior_accuracy"] = float(space.accuracy(mu, prior))
             rows.append(row)

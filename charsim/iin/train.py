@@ -163,7 +163,7 @@ def load_iin_train_config(path: str | Path | None, **overrides: Any) -> IINTrain
 
 def character_space_of(data: Path) -> dict[str, Any]:
     """The character section a dataset was generated with (from its metadata)."""
-    from charsim.datasets import read_metadata
+    from charsim.schema import read_metadata
 
     try:
         meta = read_metadata(data)
@@ -323,7 +323,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     if cfg.loss == "kl" and float(ts.sigma.min()) <= 0:
         raise ConfigError("loss 'kl' needs c_sigma > 0 for every trajectory, but the dataset has "
                           "c_sigma = 0 (deterministic characters); use loss 'ce' or 'mse'")
-    from charsim.datasets import read_metadata
+    from charsim.schema import read_metadata
 
     try:
         meta = read_metadata(data)
