@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 SUMO_FREE = ["charsim.character", "charsim.rewards", "charsim.spaces", "charsim.config",
-             "charsim.types", "charsim.seeding", "charsim.io", "charsim.controllers"]
+             "charsim.types", "charsim.seeding", "charsim.io", "charsim.controllers",
+             "charsim.observer", "charsim.schema", "charsim.records", "charsim.iin",
+             "charsim.iin.train", "charsim.iin.infer", "charsim.iin.live", "charsim.estimators"]
 
 
 def _run(code: str, env: dict[str, str] | None = None) -> str:
