@@ -66,12 +66,11 @@ or an interrupt leaves no partial dataset.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import multiprocessing
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -81,7 +80,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from charsim import __version__, io, spaces
+from charsim import __version__, io, parallel, spaces
 from charsim.config import ScenarioConfig, build_config
 from charsim.errors import ConfigError
 
@@ -438,43 +437,17 @@ def generate(
     return summary
 
 
-def _results(jobs: list[_Episode], workers: int, progress: Progress | None):  # noqa: ANN202
+def _results(jobs: list[_Episode], workers: int, progress: Progress | None) -> Iterator[pd.DataFrame]:
     """Yield the frames of ``jobs`` in episode order, computed by ``workers`` processes."""
     total = len(jobs)
     if progress is not None:
         progress(0, total)
-    if workers <= 1:
-        for i, job in enumerate(jobs):
-            df = _run_episode(job)
-            if progress is not None:
-                progress(i + 1, total)
+    on_done = (lambda k: progress(k, total)) if progress is not None else None
+    # at most 2 x workers episodes in flight or waiting to be written: bounds memory
+    with contextlib.closing(parallel.imap(_run_episode, jobs, workers, ordered=True,
+                                          window=2 * workers, on_done=on_done)) as frames:
+        for _, df in frames:
             yield df
-        return
-    # 'spawn': a fresh interpreter per worker, no libsumo state inherited from this one.
-    ctx = multiprocessing.get_context("spawn")
-    window = 2 * workers  # episodes in flight or waiting to be written, bounds memory
-    done_frames: dict[int, pd.DataFrame] = {}
-    pending: dict[Future[pd.DataFrame], int] = {}
-    submitted = written = finished = 0
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-    try:
-        while written < total:
-            while submitted < total and submitted - written < window:
-                pending[ex.submit(_run_episode, jobs[submitted])] = submitted
-                submitted += 1
-            if written not in done_frames:
-                ready, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in ready:
-                    k = pending.pop(fut)
-                    done_frames[k] = fut.result()  # re-raises a worker's error here
-                    finished += 1
-                    if progress is not None:
-                        progress(finished, total)
-                continue
-            yield done_frames.pop(written)
-            written += 1
-    finally:
-        ex.shutdown(wait=True, cancel_futures=True)
 
 
 __all__ = [

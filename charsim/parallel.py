@@ -1,0 +1,226 @@
+"""Run independent jobs in worker processes (or on Ray), the one pool helper of charsim.
+
+Dataset generation, density sweeps and checkpoint selection each run many independent
+simulations. libsumo allows one simulation per process, so the work goes to processes:
+
+- :func:`imap` maps a picklable function over jobs in ``spawn``-started processes
+  (fresh interpreters: no libsumo state inherited), yielding results as they finish or
+  in job order; ``workers <= 1`` runs everything in this process.
+- :func:`ray_session` and :func:`ray_imap` do the same on a Ray cluster (or a local
+  instance) for ``charsim eval densities --backend ray``.
+
+Every child has an owner (DESIGN rule 13):
+
+- An error in a job, an error in the caller's loop, Ctrl-C (``KeyboardInterrupt``) or the
+  caller closing the generator cancels what has not started and interrupts the running
+  jobs (SIGINT, so their ``finally`` blocks close SUMO; SIGTERM, then SIGKILL, after a
+  grace period), then re-raises. Nothing is left running.
+- Workers watch their parent: a worker whose parent dies (even by SIGKILL, which no
+  ``finally`` survives) interrupts itself and exits within about a second; once every
+  worker is gone, multiprocessing's resource tracker (which only waits for its pipe to
+  close) exits too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any, TypeVar
+
+from charsim.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+PARENT_POLL_S = 0.2
+"""How often a worker checks that its parent is alive [s]."""
+GRACE_S = 5.0
+"""How long an interrupted worker may take to finish its ``finally`` blocks [s]."""
+ORPHAN_GRACE_S = 2.0
+"""How long a worker whose parent died may take to finish its ``finally`` blocks [s]."""
+
+__all__ = ["GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session", "watch_parent"]
+
+
+def watch_parent(parent_pid: int, poll_s: float = PARENT_POLL_S,
+                 grace_s: float = ORPHAN_GRACE_S) -> None:
+    """Exit this process once its parent ``parent_pid`` is gone (a daemon thread polls).
+
+    The parent's death reparents this process, so ``os.getppid()`` changes. The watcher
+    then raises SIGINT in this process (its job's ``finally`` blocks close SUMO) and, if
+    the process still runs after ``grace_s``, ends it with ``os._exit``.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        log.warning("worker %d: parent %d is gone; exiting", os.getpid(), parent_pid)
+        with contextlib.suppress(OSError):
+            os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(grace_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="charsim-parent-watch", daemon=True).start()
+
+
+def _init_worker(parent_pid: int) -> None:
+    # A parent started as a background job of a non-interactive shell ignores SIGINT, and
+    # spawned children inherit that: restore the default so an interrupt reaches the job.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    watch_parent(parent_pid)
+
+
+def _stop_workers(ex: ProcessPoolExecutor, grace_s: float) -> None:
+    """Cancel queued jobs and interrupt the running ones; every worker is gone afterwards."""
+    # ``_processes`` is the executor's own table of its workers (CPython 3.8+); the public
+    # API has no way to interrupt a running job.
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            with contextlib.suppress(OSError):
+                os.kill(p.pid, signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(deadline - time.monotonic(), 0.0))
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+            p.join(1.0)
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+    ex.shutdown(wait=True)
+
+
+def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool = False,
+         window: int | None = None, on_done: Callable[[int], None] | None = None,
+         grace_s: float = GRACE_S) -> Iterator[tuple[int, R]]:
+    """Yield ``(index, fn(jobs[index]))`` for every job, computed by ``workers`` processes.
+
+    Args:
+        fn: a picklable (module-level) function of one job.
+        jobs: the jobs, picklable.
+        workers: processes; ``<= 1`` runs the jobs one by one in this process.
+        ordered: yield in job order (results that finish early wait in memory); else as
+            they finish.
+        window: at most this many jobs submitted but not yet yielded (bounds the memory
+            of finished results); ``None``: all at once.
+        on_done: called with the number of finished jobs after each one finishes.
+        grace_s: see :data:`GRACE_S`.
+
+    Raises:
+        Whatever a job raised (re-raised here, in the caller's process): the remaining
+        jobs are cancelled and the running ones interrupted first.
+    """
+    total = len(jobs)
+    if workers <= 1:
+        for i, job in enumerate(jobs):
+            res = fn(job)
+            if on_done is not None:
+                on_done(i + 1)
+            yield i, res
+        return
+    if window is not None and window < 1:
+        raise ValueError(f"window={window}; need >= 1 (or None)")
+    limit = total if window is None else window
+    ctx = multiprocessing.get_context("spawn")
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(os.getpid(),))
+    pending: dict[Future[R], int] = {}
+    ready: dict[int, R] = {}
+    submitted = yielded = finished = 0
+    try:
+        while yielded < total:
+            while submitted < total and submitted - yielded < limit:
+                pending[ex.submit(fn, jobs[submitted])] = submitted
+                submitted += 1
+            nxt = yielded if ordered else next(iter(ready), None)
+            if nxt is None or nxt not in ready:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    k = pending.pop(fut)
+                    ready[k] = fut.result()  # re-raises a worker's error here
+                    finished += 1
+                    if on_done is not None:
+                        on_done(finished)
+                continue
+            res = ready.pop(nxt)
+            yielded += 1
+            yield nxt, res
+    except BaseException:  # an error, Ctrl-C or the caller closing the generator
+        _stop_workers(ex, grace_s)
+        raise
+    ex.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def ray_session(workers: int, address: str | None = None) -> Iterator[Any]:
+    """Connect to the Ray cluster at ``address``, or start a local instance with ``workers``
+    CPUs; yields the ``ray`` module.
+
+    A local instance listens on loopback only and is shut down at the end; an instance that
+    was already running (or a cluster) is left as it was.
+
+    Raises:
+        ConfigError: ray is not installed, or the cluster cannot be reached.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("backend 'ray' needs the ray package: "
+                          "pip install 'charsim[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                              "logging_level": logging.WARNING}
+        try:
+            if address is not None:
+                ray.init(address=address, **kw)
+            else:
+                ray.init(num_cpus=workers, _node_ip_address="127.0.0.1",
+                         object_store_memory=128 * 1024**2, **kw)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"cannot connect to {where}: {msg}") from None
+        started = True
+    try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J]) -> Iterator[R]:
+    """Yield ``fn(job)`` for every job as its Ray task finishes (one CPU each, no retries).
+
+    A job's own exception is re-raised as itself (not Ray's wrapper); on any exit before
+    the end the remaining tasks are cancelled.
+    """
+    task = ray.remote(num_cpus=1, max_retries=0)(fn)
+    refs = [task.remote(j) for j in jobs]
+    try:
+        while refs:
+            ready, refs = ray.wait(refs, num_returns=1)
+            try:
+                res = ray.get(ready[0])
+            except ray.exceptions.RayTaskError as exc:
+                cause = getattr(exc, "cause", None)
+                if isinstance(cause, Exception):  # the job's own error, not Ray's wrapper
+                    raise cause from None
+                raise
+            yield res
+    finally:
+        for r in refs:
+            ray.cancel(r, force=True)

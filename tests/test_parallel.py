@@ -1,0 +1,106 @@
+"""The process-pool helper: results, errors, early exit, and no worker outliving its parent."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from charsim import parallel
+
+
+def _session_pids(sid: int) -> set[int]:
+    """Pids of the live (not zombie) processes in session ``sid``."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        # pid (comm) state ppid pgrp session ...; comm may hold spaces: split after ')'
+        fields = stat[stat.rindex(")") + 2:].split()
+        if fields[0] != "Z" and int(fields[3]) == sid:
+            out.add(int(d.name))
+    return out
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_imap_gives_every_result_ordered_or_not(workers: int) -> None:
+    jobs = [4.0, 9.0, 16.0, 25.0, 36.0]
+    done: list[int] = []
+    ordered = list(parallel.imap(math.sqrt, jobs, workers, ordered=True, window=2,
+                                 on_done=done.append))
+    assert ordered == [(0, 2.0), (1, 3.0), (2, 4.0), (3, 5.0), (4, 6.0)]
+    assert done == [1, 2, 3, 4, 5]
+    unordered = list(parallel.imap(math.sqrt, jobs, workers))
+    assert sorted(unordered) == ordered
+    assert multiprocessing.active_children() == []
+
+
+def test_imap_error_interrupts_running_jobs_and_leaves_no_worker() -> None:
+    t0 = time.monotonic()
+    # time.sleep("x") raises TypeError at once; the other two would sleep 60 s
+    with pytest.raises(TypeError):
+        list(parallel.imap(time.sleep, [60, 60, "x"], 3))
+    assert time.monotonic() - t0 < 30
+    assert multiprocessing.active_children() == []
+
+
+def test_closing_the_generator_early_stops_the_workers() -> None:
+    t0 = time.monotonic()
+    with contextlib.closing(parallel.imap(time.sleep, [0, 60, 60], 2)) as it:
+        assert next(it) == (0, None)
+    assert time.monotonic() - t0 < 30
+    assert multiprocessing.active_children() == []
+
+
+def test_imap_rejects_a_bad_window() -> None:
+    with pytest.raises(ValueError, match="window=0"):
+        list(parallel.imap(math.sqrt, [1.0], 2, window=0))
+
+
+SCRIPT = """
+import sys, time
+from charsim import parallel
+it = parallel.imap(time.sleep, [0, 120, 120], 2)
+next(it)  # the quick job is back: both workers are running
+print("ready", flush=True)
+next(it)
+"""
+
+
+def test_sigkill_of_the_parent_leaves_no_worker_and_no_resource_tracker() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    sid = proc.pid
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "ready"
+        before = _session_pids(sid) - {sid}
+        # two workers and multiprocessing's resource tracker
+        assert len(before) >= 3, before
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 10.0
+        left = _session_pids(sid)
+        while left and time.monotonic() < deadline:
+            time.sleep(0.1)
+            left = _session_pids(sid)
+        assert left == set(), f"left running after the parent died: {sorted(left)}"
+    finally:
+        for pid in _session_pids(sid):  # only on failure: clean up what the test started
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
