@@ -35,7 +35,7 @@ def policy(
     from charsim.config import override
     from charsim.io import write_json
     from charsim.policy.controller import PolicyController
-    from charsim.policy.evaluate import evaluate_policy
+    from charsim.evaluation.policy import evaluate_policy
     from charsim.policy.train import training_scenario_of
 
     cfg = resolve_config(config) if config else training_scenario_of(model)
@@ -93,7 +93,7 @@ def checkpoints(
 
     Writes RUN/selection.json and RUN/policy_selected.zip (what `make models` ships).
     """
-    from charsim.policy.select import candidates, select_checkpoint
+    from charsim.evaluation.checkpoints import candidates, select_checkpoint
 
     if not run.is_dir():
         raise ValueError(f"run directory '{run}' does not exist")
@@ -165,7 +165,7 @@ def iin(
     """
     from charsim.iin.data import read_pairs
     from charsim.iin.model import check_compatible, load_iin, shipped_iin_path
-    from charsim.iin.report import iin_report
+    from charsim.evaluation.iin import iin_report
     from charsim.io import write_json
 
     ls = _int_list(lengths, "--lengths", low=1)
@@ -255,7 +255,7 @@ def densities(
     """
     from datetime import datetime
 
-    from charsim.evaluation.densities import run_sweep, sweep_from
+    from charsim.evaluation.sweep import run_sweep, sweep_from
 
     nets = None
     if net:

@@ -25,7 +25,7 @@ from typer.testing import CliRunner
 
 from charsim.cli.app import app
 from charsim.errors import ConfigError
-from charsim.evaluation import densities as dens
+from charsim.evaluation import sweep as dens
 from charsim.iin.model import IINNet, IINSpec, save_iin
 
 runner = CliRunner()
@@ -97,12 +97,33 @@ def test_bad_spec_values_name_the_value(data: dict, named: str) -> None:
 
 
 def test_library_module_does_not_import_libsumo() -> None:
-    code = "import sys, charsim.evaluation.densities; print('libsumo' in sys.modules)"
+    code = "import sys, charsim.evaluation.sweep; print('libsumo' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.stdout.strip() == "False", proc.stderr
 
 
+def test_sweep_lock_is_exclusive_and_removed_when_the_sweep_ends(tmp_path: Path) -> None:
+    from charsim.evaluation.sweep.store import LOCK_FILE, locked
+
+    with locked(tmp_path):
+        assert (tmp_path / LOCK_FILE).is_file()
+        with pytest.raises(ConfigError, match="another sweep is running"):
+            with locked(tmp_path):
+                pass
+        assert (tmp_path / LOCK_FILE).is_file()  # the refused one leaves the holder's lock
+    assert not (tmp_path / LOCK_FILE).exists()
+    with pytest.raises(RuntimeError, match="cell failed"):
+        with locked(tmp_path):
+            raise RuntimeError("cell failed")
+    assert list(tmp_path.iterdir()) == []
+
+
 # ---------------------------------------------------------------------------- the CLI sweep
+
+
+def test_finished_sweep_leaves_no_lock_file(full: Path) -> None:
+    assert (full / "results.parquet").is_file()
+    assert not (full / ".sweep.lock").exists()
 
 
 def test_cli_sweep_writes_files_columns_and_consistent_numbers(full: Path) -> None:

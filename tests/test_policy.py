@@ -20,7 +20,7 @@ from charsim import spaces
 from charsim.cli.app import app
 from charsim.errors import ConfigError, ModelError
 from charsim.policy.controller import PolicyController, load_policy, shipped_policy_path
-from charsim.policy.evaluate import behaviour_correlations, trajectory_metrics
+from charsim.evaluation.metrics import behaviour_correlations, trajectory_metrics
 from charsim.policy.train import TrainConfig, default_training_scenario, train_policy
 from charsim.policy.vecenv import SlotReplayBuffer, SlotVecEnv
 from charsim.session import Session
@@ -333,7 +333,7 @@ def test_checkpoint_selection_measures_every_snapshot_and_ships_the_best(trained
     import shutil
 
     from charsim.policy.card import build_card, shipped_file
-    from charsim.policy.select import candidates, score, select_checkpoint
+    from charsim.evaluation.checkpoints import candidates, score, select_checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)

@@ -4,7 +4,7 @@ SAC's behaviour drifts between checkpoints: in our runs the correlations of char
 behaviour rose and fell by 0.1 between snapshots 200k transitions apart, while the
 returns kept rising. So the shipped policy is chosen the way any model is: every
 snapshot ``RUN/checkpoints/step_*.zip`` (and the final ``RUN/policy.zip``) is measured by
-:func:`~charsim.policy.evaluate.evaluate_policy` on *validation* seeds, and the best one
+:func:`~charsim.evaluation.policy.evaluate_policy` on *validation* seeds, and the best one
 is copied to ``RUN/policy_selected.zip``. The model card then measures that one again on
 separate held-out seeds, so the selection cannot flatter the reported numbers.
 
@@ -17,15 +17,15 @@ for the behaviour, so it can be limited to the best few by score (``finalists``)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shutil
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from charsim import parallel
 from charsim.errors import ModelError
 from charsim.io import atomic_path, write_json
 
@@ -69,40 +69,31 @@ def _scenario(path: str, density: float, controlled_share: float, steps: int) ->
         "control.controller": "policy", "control.model": path})
 
 
-def _behaviour_one(path: str, seeds: list[int], density: float, controlled_share: float, steps: int,
-                   min_steps: int) -> dict[str, Any]:
+def _behaviour_one(job: tuple[Any, ...]) -> dict[str, Any]:
+    from charsim.evaluation.policy import behaviour_report
     from charsim.policy.controller import PolicyController
-    from charsim.policy.evaluate import behaviour_report
 
+    path, seeds, density, controlled_share, steps, min_steps = job
     cfg = _scenario(path, density, controlled_share, steps)
     return behaviour_report(cfg, PolicyController(path), seeds, min_steps=min_steps)
 
 
-def _universality_one(path: str, seeds: list[int], density: float, controlled_share: float, steps: int
-                      ) -> dict[str, Any]:
+def _universality_one(job: tuple[Any, ...]) -> dict[str, Any]:
+    from charsim.evaluation.policy import universality_report
     from charsim.policy.controller import PolicyController
-    from charsim.policy.evaluate import universality_report
 
+    path, seeds, density, controlled_share, steps = job
     cfg = _scenario(path, density, controlled_share, steps)
     return universality_report(cfg, PolicyController(path), seeds)
 
 
-def _map(fn: Callable[..., dict[str, Any]], jobs: list[tuple[Any, ...]], workers: int,
-         tick: Callable[[], None]) -> list[dict[str, Any]]:
-    """``fn(*job)`` for every job, in ``workers`` spawn processes (libsumo: one sim each)."""
-    if workers == 1:
-        out = []
-        for job in jobs:
-            out.append(fn(*job))
-            tick()
-        return out
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futs = [pool.submit(fn, *job) for job in jobs]
-        res = []
-        for f in futs:
-            res.append(f.result())
-            tick()
-        return res
+def _map(fn: Callable[[tuple[Any, ...]], dict[str, Any]], jobs: list[tuple[Any, ...]],
+         workers: int, tick: Callable[[], None]) -> list[dict[str, Any]]:
+    """``fn(job)`` for every job, in job order, in ``workers`` spawn processes (libsumo: one
+    sim each; ``1``: this process)."""
+    with contextlib.closing(parallel.imap(fn, jobs, workers, ordered=True,
+                                          on_done=lambda _k: tick())) as results:
+        return [res for _, res in results]
 
 
 def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400.0,

@@ -17,6 +17,8 @@ Three measurements on fresh simulations (seeds not used in training):
    bootstrap interval above 0.
 3. **It drives**: the share of controlled vehicles reaching their exit without collision or
    teleport, beside the collision rate of SUMO's own drivers in the same simulations.
+
+The behaviour signatures themselves live in :mod:`charsim.evaluation.metrics`.
 """
 
 from __future__ import annotations
@@ -26,50 +28,20 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from charsim import seeding
 from charsim.config import ScenarioConfig
-from charsim.evaluation.densities import GAP_RANGE_M, MOVING_MPS
+from charsim.evaluation.metrics import MOVING_MPS, behaviour_correlations, trajectory_metrics
 from charsim.types import Observation
 
+__all__ = [
+    "MOVING_SPEED", "bar_of", "behaviour_correlations", "behaviour_report", "bootstrap_ci",
+    "evaluate_policy", "trajectory_metrics", "universality_report",
+]
 
 MOVING_SPEED = MOVING_MPS
 """Slowest speed at which a step's time gap gap/v counts in ``mean_time_gap`` [m/s]; the
 same rule as the traffic measures of ``charsim eval densities``."""
-
-
-def trajectory_metrics(steps: pd.DataFrame, min_steps: int = 1) -> pd.DataFrame:
-    """One row per controlled vehicle: character and behaviour summaries.
-
-    Columns: vehicle_id, c_mu_1..3, c_sigma_1..3, n_steps, mean_speed [m/s],
-    mean_time_gap [s] (steps with a leader within 100 m while moving at >= ``MOVING_SPEED``),
-    mean_time_gap_all [s] (every step with a leader within 100 m), accel_std [m/s^2].
-    """
-    if steps.empty:
-        return pd.DataFrame()
-    df = steps.copy()
-    near = df["gap_leader"] <= GAP_RANGE_M
-    df["tg_all"] = df["time_gap_leader"].where(near)
-    df["tg"] = df["time_gap_leader"].where(near & (df["speed"] >= MOVING_SPEED))
-    keys = ["vehicle_id"] + [f"c_mu_{j}" for j in (1, 2, 3)] + [f"c_sigma_{j}" for j in (1, 2, 3)]
-    g = df.groupby(keys, sort=False)
-    out = g.agg(n_steps=("step", "size"), mean_speed=("speed", "mean"),
-                mean_time_gap=("tg", "mean"), mean_time_gap_all=("tg_all", "mean"),
-                accel_std=("accel", "std")).reset_index()
-    return out[out.n_steps >= min_steps].reset_index(drop=True)
-
-
-def behaviour_correlations(traj: pd.DataFrame) -> dict[str, float]:
-    """Spearman rho of each character component with its behavioural signature."""
-    tg = traj.dropna(subset=["mean_time_gap"])
-    tg_all = traj.dropna(subset=["mean_time_gap_all"])
-    return {
-        "rho_c1_speed": float(stats.spearmanr(traj.c_mu_1, traj.mean_speed).statistic),
-        "rho_c2_time_gap": float(stats.spearmanr(tg.c_mu_2, tg.mean_time_gap).statistic),
-        "rho_c2_time_gap_all": float(stats.spearmanr(tg_all.c_mu_2, tg_all.mean_time_gap_all).statistic),
-        "rho_c3_accel_std": float(stats.spearmanr(traj.c_mu_3, traj.accel_std).statistic),
-    }
 
 
 class _Conditioned:
