@@ -171,7 +171,7 @@ def test_build_failure_leaves_existing_out_untouched(tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "net.xml"
     out.write_text("old")
-    monkeypatch.setattr("charsim.network.sumo_binary", lambda name: "/bin/false")
+    monkeypatch.setattr("charsim.network.build.sumo_binary", lambda name: "/bin/false")
     with pytest.raises(NetworkError, match=r"netconvert failed \(exit 1\)"):
         build_roundabout(RoundaboutSpec(), out)
     assert out.read_text() == "old"

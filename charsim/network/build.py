@@ -1,0 +1,304 @@
+"""Build the parametric roundabout: its plain-XML sources and SUMO's ``netconvert``.
+
+Geometry of the built roundabout (right-hand traffic, counter-clockwise ring): arm
+``i`` points at ``360 * i / arms`` degrees from east. Node ``r<i>`` is where arm ``i``
+meets the ring, node ``f<i>`` is its fringe (dead-end) node. Edge ``in_<i>`` runs
+``f<i> -> r<i>``, ``out_<i>`` runs ``r<i> -> f<i>`` and ``ring_<i>_<i+1>`` is the ring
+arc ``r<i> -> r<i+1>`` (a polyline, so its length is the real arc length).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import sumolib
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from charsim.errors import ConfigError, NetworkError
+from charsim.network.inspect import load_net
+from charsim.sumo_paths import sumo_binary, sumo_home
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SOURCE_STEM", "RoundaboutSpec", "build_roundabout", "write_sources"]
+
+#: Base name of the plain-XML sources (``<stem>.nod.xml``, ``<stem>.edg.xml``).
+SOURCE_STEM = "roundabout"
+
+# Fixed netconvert options of the built roundabout. No turnarounds: a U-turn on a
+# roundabout is a full lap of the ring, not a reversal at the arm's mouth or the fringe.
+_NETCONVERT_OPTIONS = ("--no-turnarounds", "true", "--roundabouts.guess", "false")
+
+# Shortest ring arc / arm [m] left between junctions that still counts as a road.
+_MIN_EDGE_M = 5.0
+
+# Largest angle [deg] between two shape points of a ring arc.
+_ARC_STEP_DEG = 5.0
+
+
+# ---------------------------------------------------------------------------- spec
+
+
+class RoundaboutSpec(BaseModel):
+    """Parameters of the generated roundabout; out-of-range values raise ConfigError.
+
+    Example: ``RoundaboutSpec(arms=3, ring_lanes=1, radius=20.0)``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+    radius: float = Field(35.0, ge=10.0, le=200.0)
+    """Radius of the ring carriageway's centre line, the circle through the ring nodes [m]."""
+    ring_lanes: int = Field(2, ge=1, le=4)
+    """Lanes on the circulating ring [-]."""
+    arms: int = Field(4, ge=3, le=6)
+    """Number of two-way arms, evenly spaced around the ring [-]."""
+    arm_length: float = Field(200.0, ge=20.0, le=2000.0)
+    """Length of each arm from its fringe node to the ring node [m]."""
+    arm_lanes: int = Field(2, ge=1, le=4)
+    """Lanes per direction on each arm [-]."""
+    speed: float = Field(13.89, ge=1.0, le=40.0)
+    """Speed limit on the arms, and on the ring unless ``ring_speed`` is set [m/s]."""
+    ring_speed: float | None = Field(None, ge=1.0, le=40.0)
+    """Speed limit on the ring; ``None`` means the same as ``speed`` [m/s]."""
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise ConfigError(_spec_error_line(exc)) from None
+
+    @classmethod
+    def model_validate(cls, obj: Any, **kwargs: Any) -> RoundaboutSpec:  # type: ignore[override]
+        """Validate a mapping (e.g. from YAML); errors raise ConfigError like ``__init__``."""
+        try:
+            return super().model_validate(obj, **kwargs)
+        except ValidationError as exc:
+            raise ConfigError(_spec_error_line(exc)) from None
+
+    @property
+    def ring_speed_mps(self) -> float:
+        """Effective ring speed limit [m/s]."""
+        return self.speed if self.ring_speed is None else self.ring_speed
+
+    @classmethod
+    def valid_range(cls, name: str) -> tuple[float, float] | None:
+        """Inclusive ``(low, high)`` bounds of field ``name``; ``None`` if it has none."""
+        info = cls.model_fields.get(name)
+        if info is None:
+            return None
+        lo = hi = None
+        for m in info.metadata:
+            lo = getattr(m, "ge", lo)
+            hi = getattr(m, "le", hi)
+        return (lo, hi) if lo is not None and hi is not None else None
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _spec_error_line(exc: ValidationError) -> str:
+    """One line for the first problem pydantic found (field, value, what is valid)."""
+    err = exc.errors()[0]
+    inner = err.get("ctx", {}).get("error")
+    if isinstance(inner, ConfigError):  # model_validate runs __init__, which already said it
+        return str(inner)
+    name = ".".join(str(p) for p in err["loc"]) or "roundabout"
+    value = err.get("input")
+    if err["type"] == "extra_forbidden":
+        return (f"unknown roundabout parameter {name!r}; "
+                f"valid: {', '.join(RoundaboutSpec.model_fields)}")
+    rng = RoundaboutSpec.valid_range(name)
+    if rng is None:
+        return f"{name}={value!r} is invalid: {err['msg']}"
+    if err["type"] in {"greater_than_equal", "less_than_equal"}:
+        return f"{name}={_fmt(value)} is out of range; valid: {_fmt(rng[0])}..{_fmt(rng[1])}"
+    return f"{name}={value!r} is invalid ({err['msg']}); valid: {_fmt(rng[0])}..{_fmt(rng[1])}"
+
+
+# --------------------------------------------------------------------- build / sources
+
+
+def _xml_num(v: float) -> str:
+    return f"{round(v, 2) + 0.0:.2f}"  # + 0.0 turns -0.0 into 0.0
+
+
+def _node_xy(spec: RoundaboutSpec, i: int, radius: float) -> tuple[float, float]:
+    a = 2.0 * math.pi * i / spec.arms
+    return radius * math.cos(a), radius * math.sin(a)
+
+
+def _arc_shape(spec: RoundaboutSpec, i: int) -> str:
+    """Polyline of the ring arc from arm ``i`` to arm ``i+1`` (counter-clockwise)."""
+    a0 = 2.0 * math.pi * i / spec.arms
+    span = 2.0 * math.pi / spec.arms
+    steps = max(2, math.ceil(math.degrees(span) / _ARC_STEP_DEG))
+    pts = []
+    for k in range(steps + 1):
+        a = a0 + span * k / steps
+        pts.append(f"{_xml_num(spec.radius * math.cos(a))},{_xml_num(spec.radius * math.sin(a))}")
+    return " ".join(pts)
+
+
+def _ring_edge_id(spec: RoundaboutSpec, i: int) -> str:
+    return f"ring_{i}_{(i + 1) % spec.arms}"
+
+
+def _write_xml(root: ET.Element, path: Path) -> None:
+    ET.indent(root, space="    ")
+    tree = ET.ElementTree(root)
+    with open(path, "wb") as fh:
+        tree.write(fh, encoding="UTF-8", xml_declaration=True)
+        fh.write(b"\n")
+
+
+def write_sources(
+    spec: RoundaboutSpec, directory: Path, stem: str = SOURCE_STEM
+) -> tuple[Path, Path]:
+    """Write the plain-XML node and edge files of ``spec`` for netconvert.
+
+    The edge file carries an explicit ``<roundabout nodes=... edges=.../>`` element, so
+    the ring is a roundabout for SUMO without guessing.
+
+    Args:
+        spec: roundabout parameters.
+        directory: existing directory to write into.
+        stem: base name of the files.
+
+    Returns:
+        Paths of ``<stem>.nod.xml`` and ``<stem>.edg.xml``.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ConfigError(f"output directory '{directory}' does not exist; create it first")
+    n = spec.arms
+    comment = (
+        f" charsim roundabout: radius={_fmt(spec.radius)} m, ring_lanes={spec.ring_lanes},"
+        f" arms={n}, arm_length={_fmt(spec.arm_length)} m, arm_lanes={spec.arm_lanes},"
+        f" speed={_fmt(spec.speed)} m/s, ring_speed={_fmt(spec.ring_speed_mps)} m/s."
+        " Generated by charsim.network.write_sources; edit the spec, not this file. "
+    )
+
+    nodes = ET.Element("nodes")
+    nodes.append(ET.Comment(comment))
+    for i in range(n):
+        x, y = _node_xy(spec, i, spec.radius)
+        ET.SubElement(nodes, "node", id=f"r{i}", x=_xml_num(x), y=_xml_num(y), type="priority")
+    for i in range(n):
+        x, y = _node_xy(spec, i, spec.radius + spec.arm_length)
+        ET.SubElement(nodes, "node", id=f"f{i}", x=_xml_num(x), y=_xml_num(y),
+                      type="priority", fringe="outer")
+
+    edges = ET.Element("edges")
+    edges.append(ET.Comment(comment))
+    arm = {"numLanes": str(spec.arm_lanes), "speed": _xml_num(spec.speed), "priority": "2"}
+    for i in range(n):
+        ET.SubElement(edges, "edge", {"id": f"in_{i}", "from": f"f{i}", "to": f"r{i}", **arm})
+        ET.SubElement(edges, "edge", {"id": f"out_{i}", "from": f"r{i}", "to": f"f{i}", **arm})
+    # spreadType=center: the node circle is the carriageway's centre line, so ``radius``
+    # is the ring radius a driver would name (lane centres at radius +- k * lane width).
+    ring = {"numLanes": str(spec.ring_lanes), "speed": _xml_num(spec.ring_speed_mps),
+            "priority": "3", "spreadType": "center"}
+    for i in range(n):
+        ET.SubElement(edges, "edge", {"id": _ring_edge_id(spec, i), "from": f"r{i}",
+                                      "to": f"r{(i + 1) % n}", "shape": _arc_shape(spec, i),
+                                      **ring})
+    ET.SubElement(edges, "roundabout", nodes=" ".join(f"r{i}" for i in range(n)),
+                  edges=" ".join(_ring_edge_id(spec, i) for i in range(n)))
+
+    nod_path = directory / f"{stem}.nod.xml"
+    edg_path = directory / f"{stem}.edg.xml"
+    _write_xml(nodes, nod_path)
+    _write_xml(edges, edg_path)
+    return nod_path, edg_path
+
+
+def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
+    """Build the roundabout of ``spec`` with netconvert and write it to ``out``.
+
+    The write is atomic: netconvert runs in a scratch directory and the result is
+    renamed into place, so a failed build leaves ``out`` untouched (or absent).
+
+    Args:
+        spec: roundabout parameters.
+        out: target ``.net.xml`` path; its directory must exist.
+
+    Returns:
+        ``out`` as an absolute path.
+
+    Raises:
+        ConfigError: the directory of ``out`` does not exist.
+        NetworkError: netconvert failed or produced no roundabout.
+    """
+    out = Path(out).absolute()
+    if not out.parent.is_dir():
+        raise ConfigError(f"output directory '{out.parent}' does not exist; create it first")
+    with tempfile.TemporaryDirectory(prefix="charsim-net-") as tmp:
+        tmpdir = Path(tmp)
+        nod, edg = write_sources(spec, tmpdir)
+        net_name = f"{SOURCE_STEM}.net.xml"
+        # Relative names and cwd=tmp keep scratch paths out of the net's header.
+        cmd = [sumo_binary("netconvert"), "--node-files", nod.name, "--edge-files", edg.name,
+               "--output-file", net_name, *_NETCONVERT_OPTIONS]
+        log.debug("running %s", " ".join(cmd))
+        env = {**os.environ, "SUMO_HOME": str(sumo_home())}
+        try:
+            proc = subprocess.run(cmd, cwd=tmpdir, env=env, capture_output=True, text=True,
+                                  timeout=120, check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise NetworkError(f"netconvert could not run: {exc}") from None
+        for line in proc.stderr.splitlines():
+            if line.strip():
+                log.debug("netconvert: %s", line)
+        built = tmpdir / net_name
+        if proc.returncode != 0 or not built.is_file():
+            msg = next((ln for ln in proc.stderr.splitlines() if "Error" in ln),
+                       proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "")
+            raise NetworkError(f"netconvert failed (exit {proc.returncode}): {msg}")
+        _check_built(spec, load_net(built))
+        _atomic_copy(built, out)
+    log.info("wrote %s", out)
+    return out
+
+
+def _check_built(spec: RoundaboutSpec, net: sumolib.net.Net) -> None:
+    """Reject geometry netconvert could only realise with degenerate edges."""
+    if not net.getRoundabouts():
+        raise NetworkError("netconvert produced a network without a <roundabout>")
+    ring = min(net.getEdge(_ring_edge_id(spec, i)).getLength() for i in range(spec.arms))
+    if ring < _MIN_EDGE_M:
+        raise NetworkError(
+            f"radius={_fmt(spec.radius)} m is too small for {spec.arms} arms with "
+            f"{spec.arm_lanes} arm lanes and {spec.ring_lanes} ring lanes: the ring between "
+            f"two arms is {ring:.1f} m long after the junctions (need >= {_fmt(_MIN_EDGE_M)} m); "
+            "increase radius or reduce arms/lanes"
+        )
+    arm = min(net.getEdge(f"{d}_{i}").getLength() for i in range(spec.arms) for d in ("in", "out"))
+    if arm < _MIN_EDGE_M:
+        raise NetworkError(
+            f"arm_length={_fmt(spec.arm_length)} m is too short: arms are {arm:.1f} m long after "
+            f"the junctions (need >= {_fmt(_MIN_EDGE_M)} m); increase arm_length"
+        )
+
+
+def _atomic_copy(src: Path, dst: Path) -> None:
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        shutil.copyfile(src, tmp)
+        shutil.copymode(src, tmp)  # mkstemp's 0600 would make the net private
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
