@@ -36,6 +36,7 @@ from charsim.rewards import (
     total_reward,
 )
 from charsim.sim.backend import Connection, exception_types, sumo_command
+from charsim.sim.observation import ObservationBuilder, RouteGeom
 from charsim.types import CharacterParams, Observation, Outcome, RunCounts, Transition, VehicleRecord
 
 log = logging.getLogger(__name__)
@@ -43,31 +44,6 @@ log = logging.getLogger(__name__)
 CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
 _FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
-# getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
-# (index of the gap in observe()'s raw row, getNeighbors mode) for left leader/follower and
-# right leader/follower, by which side lanes exist: index = has_right + 2 * has_left
-_NEIGH_SLOTS = (
-    (),
-    ((18, 3), (20, 1)),
-    ((14, 2), (16, 0)),
-    ((14, 2), (16, 0), (18, 3), (20, 1)),
-)
-
-
-@dataclass
-class _RouteGeom:
-    """Route geometry for cheap along-route positions."""
-
-    rid: str
-    edges: tuple[str, ...]
-    index: dict[str, int]
-    # Plain tuples, not arrays: they are indexed per vehicle and step, where numpy
-    # scalar indexing costs more than the SUMO call it serves.
-    start: tuple[float, ...]  # [m] cumulative start offset of each edge (internal lanes ignored)
-    length: tuple[float, ...]  # [m]
-    entry_pos: float  # [m] start of the first ring edge (0 if none)
-    exit_pos: float  # [m] start of the ring exit edge (route end if none)
-    ring_mask: tuple[bool, ...]
 
 
 @dataclass
@@ -75,7 +51,7 @@ class _Agent:
     """State the world keeps per controlled vehicle."""
 
     vid: str
-    route: _RouteGeom
+    route: RouteGeom
     params: CharacterParams
     weights: np.ndarray  # reward weights: expected character or momentary c_t
     momentary: np.ndarray  # c_t (= expected character in ``expected`` mode)
@@ -202,7 +178,7 @@ class World:
         api = self.api
         info = self.net_info
         routes = list(info.routes)
-        self.routes: dict[str, _RouteGeom] = {}
+        self.routes: dict[str, RouteGeom] = {}
         self.routes_by_entry: dict[str, list[str]] = {}
         ring = info.ring_edges
         for i, r in enumerate(routes):
@@ -218,9 +194,9 @@ class World:
                 exit_pos = float(starts[last + 1]) if last + 1 < len(starts) else float(lengths.sum())
             else:
                 entry_pos, exit_pos = 0.0, float(lengths.sum())
-            geom = _RouteGeom(rid, tuple(r.edges), {e: j for j, e in enumerate(r.edges)},
-                              tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
-                              tuple(bool(m) for m in mask))
+            geom = RouteGeom(rid, tuple(r.edges), {e: j for j, e in enumerate(r.edges)},
+                             tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
+                             tuple(bool(m) for m in mask))
             self.routes[rid] = geom
             self.routes_by_entry.setdefault(r.entry, []).append(rid)
         self.entries = sorted(self.routes_by_entry)
@@ -233,9 +209,8 @@ class World:
             raise ConfigError(
                 f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
             ) from None
-        self._lane_speed: dict[str, float] = {}
-        self._edge_lanes: dict[str, int] = {}
-        self._offset_cache: dict[tuple[str, str], float] = {}
+        self._observation = ObservationBuilder(self._min_gap, self._vmax,
+                                               self.cfg.character.mode == "sampled", self.space.n)
 
     # ------------------------------------------------------------------ demand
     def _arrival_rate(self) -> float:
@@ -518,166 +493,14 @@ class World:
         self._obs_cache = None
 
     # ------------------------------------------------------------------ observation
-    def _lane_info(self, lane_id: str, edge: str) -> tuple[float, int]:
-        api = self.api
-        vmax = self._lane_speed.get(lane_id)
-        if vmax is None:
-            vmax = float(api.lane.getMaxSpeed(lane_id))
-            self._lane_speed[lane_id] = vmax
-        n = self._edge_lanes.get(edge)
-        if n is None:
-            n = int(api.edge.getLaneNumber(edge))
-            self._edge_lanes[edge] = n
-        return vmax, n
-
-    def _route_offset(self, vid: str, lane_id: str, rid: str) -> float:
-        """Lanes to move (+ left) so the route can be followed without a forced change later.
-
-        0 when the current lane reaches as far along the route as any lane of the edge.
-        Cached per (lane, route): SUMO measures these lengths from the lane's start.
-        """
-        key = (lane_id, rid)
-        off = self._offset_cache.get(key)
-        if off is None:
-            best = self.api.vehicle.getBestLanes(vid)
-            lengths = {int(d[0].rsplit("_", 1)[1]): float(d[1]) for d in best}
-            mine = lengths.get(int(lane_id.rsplit("_", 1)[1]), 0.0)
-            target = max(lengths, key=lambda k: (lengths[k], -abs(k - int(lane_id.rsplit("_", 1)[1]))))
-            if mine >= lengths[target] - 1.0:
-                off = 0.0
-            else:
-                off = float(np.sign(target - int(lane_id.rsplit("_", 1)[1])))
-            self._offset_cache[key] = off
-        return off
-
     def observe(self) -> Observation:
         """Observations of every controlled vehicle now in the network (cached per step).
 
-        The per-vehicle loop only gathers raw numbers from SUMO (about a dozen cheap
-        calls) into one flat row of Python floats; all normalisation is done once,
-        vectorised, at the end. (Per-element numpy writes cost more than the calls.)
+        Built by :class:`~charsim.sim.observation.ObservationBuilder`.
         """
-        if self._obs_cache is not None:
-            return self._obs_cache
-        veh = self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
-        get_speed = veh.getSpeed
-        get_acc = veh.getAcceleration
-        get_road = veh.getRoadID
-        get_lane = veh.getLaneID
-        get_pos = veh.getLanePosition
-        get_leader = veh.getLeader
-        get_follower = veh.getFollower
-        get_neigh = veh.getNeighbors
-        gr = spaces.GAP_RANGE
-        nan = math.nan
-        lane_speed, edge_lanes, offsets = self._lane_speed, self._edge_lanes, self._offset_cache
-        speeds: dict[str, float] = {}
-        agents = list(self._active.values())
-        ids = list(self._active)
-        n = len(ids)
-        rows: list[list[float]] = []
-        for agent in agents:
-            vid = agent.vid
-            g = agent.route
-            v = get_speed(vid)
-            speeds[vid] = v
-            road = get_road(vid)
-            lane_id = get_lane(vid)
-            lane_pos = get_pos(vid)
-            if road[:1] == ":":
-                ridx = min(max(veh.getRouteIndex(vid), 0), len(g.edges) - 1)
-                pos = g.start[ridx] + g.length[ridx] + lane_pos
-                in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
-                vmax = lane_speed.get(lane_id) or self._lane_info(lane_id, road)[0]
-                lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
-            else:
-                ridx = g.index.get(road, 0)
-                pos = g.start[ridx] + lane_pos
-                in_ring = g.ring_mask[ridx]
-                vmax = lane_speed.get(lane_id)
-                lanes = edge_lanes.get(road)
-                if vmax is None or lanes is None:
-                    vmax, lanes = self._lane_info(lane_id, road)
-                lane_idx = int(lane_id[lane_id.rindex("_") + 1:])
-                offset = offsets.get((lane_id, g.rid))
-                if offset is None:
-                    offset = self._route_offset(vid, lane_id, g.rid)
-                agent.last_edge = road
-                agent.last_lane = lane_idx
-                agent.last_lanes = lanes
-                agent.last_offset = offset
-            agent.speed = v
-            agent.route_pos = pos
-            agent.dist_to_entry = g.entry_pos - pos
-            agent.internal = road[:1] == ":"
-            # raw row: 10 own values, then (gap, speed) of the six neighbours
-            row = [v, get_acc(vid), lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
-                   in_ring, offset, vmax, pos,
-                   nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
-            # leader and follower unrolled: this loop is the world's hot path
-            res = get_leader(vid, gr)
-            if res and res[0]:
-                nid = res[0]
-                s = speeds.get(nid)
-                row[10] = res[1]
-                row[11] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            res = get_follower(vid, gr)
-            if res and res[0]:
-                nid = res[0]
-                s = speeds.get(nid)
-                row[12] = res[1]
-                row[13] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            for k, mode in _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]:
-                neigh = get_neigh(vid, mode)
-                if neigh:
-                    nid, dist = min(neigh, key=_second) if len(neigh) > 1 else neigh[0]
-                    s = speeds.get(nid)
-                    row[k] = dist
-                    row[k + 1] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            rows.append(row)
-        a = np.array(rows, dtype=float).reshape(n, 22)
-        v_a, acc_a, lane_a, lanes_a = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-        ring_a = a[:, 6]
-        gaps = a[:, 10::2]
-        nsp = a[:, 11::2]
-        bump = gaps + self._min_gap  # bumper-to-bumper [m]; NaN = nobody found
-        obs = np.empty((n, spaces.OBS_DIM), dtype=np.float32)
-        obs[:, 0] = v_a / spaces.V_REF
-        obs[:, 1] = acc_a / spaces.A_REF
-        obs[:, 2] = np.where(lanes_a > 1, lane_a / np.maximum(lanes_a - 1, 1), 0.0)
-        obs[:, 3] = lanes_a / spaces.MAX_LANES
-        obs[:, 4] = np.maximum(a[:, 4], 0.0) / spaces.D_REF
-        obs[:, 5] = np.maximum(a[:, 5], 0.0) / spaces.D_REF
-        obs[:, 6] = ring_a
-        obs[:, 7] = a[:, 7]
-        found = ~np.isnan(gaps)
-        # fmin/fmax treat NaN (nobody found) as missing: the gap becomes 1, dv is masked
-        obs[:, 8::2] = np.fmax(np.fmin(bump / gr, 1.0), 0.0)
-        obs[:, 9::2] = np.where(found, (nsp - v_a[:, None]) / spaces.V_REF, 0.0)
-        # ufuncs, not np.clip: np.clip's Python layers cost more than the work on ~50 rows
-        np.minimum(obs, spaces.OBS_HIGH, out=obs)
-        np.maximum(obs, spaces.OBS_LOW, out=obs)
-        vsafe = np.maximum(v_a, 0.1)
-        raw = {
-            "speed": v_a,
-            "accel": acc_a,
-            "lane": lane_a,
-            "gap_leader": bump[:, 0],
-            "time_gap_leader": bump[:, 0] / vsafe,
-            "time_gap_follower": bump[:, 1] / np.maximum(nsp[:, 1], 0.1),
-            "in_ring": ring_a,
-            "v_target": np.minimum(a[:, 8], self._vmax),
-            "route_pos": a[:, 9].copy(),
-        }
-        nchar = self.space.n
-        pchar = np.zeros((n, 2 * nchar), dtype=np.float32)
-        if n:
-            if self.cfg.character.mode == "sampled":
-                pchar[:, :nchar] = [a.momentary for a in agents]
-            else:
-                pchar[:, :nchar] = [a.params.mu for a in agents]
-                pchar[:, nchar:] = [a.params.sigma for a in agents]
-        self._obs_cache = Observation(ids=ids, obs=obs, policy_character=pchar, raw=raw)
+        if self._obs_cache is None:
+            veh = self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
+            self._obs_cache = self._observation.build(self.api, veh, self._active)
         return self._obs_cache
 
     # ------------------------------------------------------------------ reporting
@@ -726,7 +549,3 @@ class World:
                 if rec.depart_time is None:
                     self.counts.pending += 1
         return self.counts
-
-
-def _second(t: tuple[str, float]) -> float:
-    return t[1]
