@@ -72,11 +72,30 @@ def watch_parent(parent_pid: int, poll_s: float = PARENT_POLL_S,
     threading.Thread(target=watch, name="charsim-parent-watch", daemon=True).start()
 
 
+_busy = False  # in a worker: a job is running
+
+
+def _on_sigint(signum: int, frame: Any) -> None:
+    if _busy:
+        raise KeyboardInterrupt  # the job's finally blocks run (SUMO is closed)
+    os._exit(1)  # idle: nothing to clean up; exit quietly rather than print a traceback
+
+
 def _init_worker(parent_pid: int) -> None:
-    # A parent started as a background job of a non-interactive shell ignores SIGINT, and
-    # spawned children inherit that: restore the default so an interrupt reaches the job.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Our own handler also replaces an inherited SIG_IGN (a parent started as a background
+    # job of a non-interactive shell ignores SIGINT, and spawned children inherit that).
+    signal.signal(signal.SIGINT, _on_sigint)
     watch_parent(parent_pid)
+
+
+def _run_job(fn: Callable[[J], R], job: J) -> R:
+    """Run one job in a worker, marked busy (see :func:`_on_sigint`)."""
+    global _busy
+    _busy = True
+    try:
+        return fn(job)
+    finally:
+        _busy = False
 
 
 def _stop_workers(ex: ProcessPoolExecutor, grace_s: float) -> None:
@@ -142,7 +161,7 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     try:
         while yielded < total:
             while submitted < total and submitted - yielded < limit:
-                pending[ex.submit(fn, jobs[submitted])] = submitted
+                pending[ex.submit(_run_job, fn, jobs[submitted])] = submitted
                 submitted += 1
             nxt = yielded if ordered else next(iter(ready), None)
             if nxt is None or nxt not in ready:

@@ -104,3 +104,51 @@ def test_sigkill_of_the_parent_leaves_no_worker_and_no_resource_tracker() -> Non
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_pool_helper_and_metrics_do_not_import_the_simulator() -> None:
+    code = ("import sys, charsim.parallel, charsim.evaluation.metrics; "
+            "print(sorted(m for m in ('libsumo', 'traci', 'charsim.sim.world') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.strip() == "[]", proc.stderr
+
+
+INTERRUPTED = """
+import multiprocessing, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with SIGINT ignored
+from charsim import parallel
+it = parallel.imap(time.sleep, [0, 120, 120], 2)
+next(it)
+print("ready", flush=True)
+try:
+    next(it)
+except KeyboardInterrupt:
+    print("interrupted", len(multiprocessing.active_children()), flush=True)
+"""
+
+
+def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", INTERRUPTED], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sid = proc.pid
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        os.kill(proc.pid, signal.SIGINT)  # the parent alone, as `kill -INT` does
+        out, err = proc.communicate(timeout=30)
+        assert time.monotonic() - t0 < 15
+        assert out.strip() == "interrupted 0"
+        assert "Traceback" not in err  # interrupted workers exit quietly
+        assert proc.returncode == 0
+        deadline = time.monotonic() + 10.0
+        while _session_pids(sid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _session_pids(sid) == set()
+    finally:
+        for pid in _session_pids(sid):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
