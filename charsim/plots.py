@@ -10,7 +10,8 @@ import pandas as pd
 NAMES = ("speed", "safety", "comfort")
 
 
-def _plt():  # noqa: ANN202 - the pyplot module
+def pyplot():  # noqa: ANN201 - the pyplot module
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -26,7 +27,7 @@ def plot_estimates(estimates: pd.DataFrame, vehicles: pd.DataFrame, path: str | 
     One panel per character component; solid lines are the running estimates, dashed lines
     the true c_mu of the same vehicle (from ``vehicles``: columns vehicle_id, c_mu_<j>).
     """
-    plt = _plt()
+    plt = pyplot()
     n = sum(1 for c in estimates.columns if c.startswith("c_mu_hat_"))
     counts = estimates.groupby("vehicle_id").size().sort_values(ascending=False)
     chosen = list(counts.index[:k])

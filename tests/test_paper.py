@@ -229,7 +229,7 @@ def test_online_update_times_the_same_number_of_steps_for_any_window_length() ->
     state per window, round again when they hold fewer), valid steps only; None offline."""
     import numpy as np
 
-    from charsim.evaluation.paper import _online_update
+    from charsim.evaluation.paper.timing import online_update as _online_update
 
     x = np.arange(3 * 4 * 2, dtype=np.float32).reshape(3, 4, 2)
     mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)
@@ -272,7 +272,7 @@ def test_interleaved_speedup_alternates_one_fit_and_a_block_of_updates() -> None
     window i's valid pairs (a fresh state when they run out); the ratio of medians."""
     import numpy as np
 
-    from charsim.evaluation.paper import _interleaved_speedup
+    from charsim.evaluation.paper.timing import interleaved_speedup as _interleaved_speedup
 
     x = np.arange(3 * 4 * 2, dtype=np.float32).reshape(3, 4, 2)
     mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from charsim.plots import NAMES, _plt
+from charsim.plots import NAMES, pyplot
 
 FAMILY_COLOURS = {"poisson": "tab:blue", "gaussian": "tab:red", "gamma": "tab:green", "truncnorm": "tab:purple"}
 METHOD_COLOURS = {"Proposed (LSTM)": "tab:green", "Proposed (Feedforward)": "tab:blue", "VI": "tab:pink"}
@@ -22,13 +22,13 @@ def _save(fig, path: str | Path) -> Path:  # noqa: ANN001
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 
 def _curves(df: pd.DataFrame, x: str, by: str, label: str, xlabel: str, title: str, path: str | Path,
             logx: bool = False) -> Path:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.4, 3.8))
     for key, g in df.groupby(by):
         g = g.sort_values(x)
@@ -60,7 +60,7 @@ def fig3(df: pd.DataFrame, path: str | Path) -> Path:
 
 def _true_vs_inferred(df: pd.DataFrame, n_char: int, by: str, colours: dict[str, str], title: str,
                       path: str | Path, styles: dict[int, tuple[str, str]] | None = None) -> Path:
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, n_char, figsize=(4.2 * n_char, 3.8), squeeze=False)
     for j in range(1, n_char + 1):
         ax = axes[0, j - 1]
