@@ -26,7 +26,8 @@ from charsim.sim.world import World
 from charsim.types import CharacterParams
 
 
-def _as_config(config: ScenarioConfig | dict[str, Any] | None) -> ScenarioConfig:
+def as_config(config: ScenarioConfig | dict[str, Any] | None) -> ScenarioConfig:
+    """A scenario from a :class:`ScenarioConfig`, a plain dict or ``None`` (the defaults)."""
     if isinstance(config, ScenarioConfig):
         return config
     return build_config(config or {}, source="env config")
@@ -63,7 +64,7 @@ class RoundaboutEnv(gym.Env):
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
                  warmup_s: float = 20.0, max_episode_steps: int = 600) -> None:
-        cfg = _as_config(config)
+        cfg = as_config(config)
         demand = cfg.demand.model_copy(update={"controlled_share": 0.0, "controlled_count": None,
                                                "max_controlled": None})
         self.cfg = cfg.model_copy(update={"demand": demand})

@@ -19,7 +19,7 @@ from pettingzoo import ParallelEnv
 
 from charsim import spaces
 from charsim.config import ScenarioConfig
-from charsim.envs.gym_env import _as_config
+from charsim.envs.gym_env import as_config
 from charsim.sim.world import World
 from charsim.types import Observation
 
@@ -37,7 +37,7 @@ class RoundaboutParallelEnv(ParallelEnv):
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
                  max_agents: int = 8, max_cycles: int = 2000) -> None:
-        cfg = _as_config(config)
+        cfg = as_config(config)
         demand = cfg.demand.model_copy(update={"max_controlled": int(max_agents)})
         self.cfg = cfg.model_copy(update={"demand": demand})
         self.world = World(self.cfg, controller_drives=True)

@@ -48,9 +48,9 @@ def _check_int(name: str, v: Any, low: int) -> int:
     return int(v)
 
 
-def _policy_fit_setup(est: Estimator, *, k: Any, lr: Any, samples: Any, chunk: Any, seed: Any,
-                      likelihood: PolicyLikelihood | None, policy: Any, space: CharacterSpace | None,
-                      noise_obs: float, noise_act: float | None, model_noise: float, mode: str) -> None:
+def policy_fit_setup(est: Estimator, *, k: Any, lr: Any, samples: Any, chunk: Any, seed: Any,
+                     likelihood: PolicyLikelihood | None, policy: Any, space: CharacterSpace | None,
+                     noise_obs: float, noise_act: float | None, model_noise: float, mode: str) -> None:
     """What IRC and VI share: checked iteration settings and the policy likelihood."""
     est.k = _check_int("k", k, 1)
     est.lr = _check_pos("lr", lr)
@@ -131,9 +131,9 @@ class IRC(Estimator):
                  likelihood: PolicyLikelihood | None = None) -> None:
         self.segment = _check_int("segment", segment, 1)
         self.restarts = _check_int("restarts", restarts, 1)
-        _policy_fit_setup(self, k=k, lr=lr, samples=samples, chunk=chunk, seed=seed,
-                          likelihood=likelihood, policy=policy, space=space, noise_obs=noise_obs,
-                          noise_act=noise_act, model_noise=model_noise, mode=mode)
+        policy_fit_setup(self, k=k, lr=lr, samples=samples, chunk=chunk, seed=seed,
+                         likelihood=likelihood, policy=policy, space=space, noise_obs=noise_obs,
+                         noise_act=noise_act, model_noise=model_noise, mode=mode)
         if self.lik.mode == "sampled":
             check_reparam(self.space, "IRC on sampled-mode data")
         sp = self.space
