@@ -392,6 +392,3 @@ def example_scenarios() -> dict[str, Path]:
         if entry.name.endswith(".yaml"):
             out[entry.name.removesuffix(".yaml")] = Path(str(entry))
     return out
-
-
-_format_validation_error = format_validation_error  # TEMP until the evaluation split lands

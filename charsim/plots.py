@@ -12,7 +12,8 @@ from charsim import schema
 NAMES = ("speed", "safety", "comfort")
 
 
-def pyplot():  # noqa: ANN202 - the pyplot module
+def pyplot():  # noqa: ANN201 - the pyplot module
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -60,6 +61,3 @@ def plot_estimates(estimates: pd.DataFrame, vehicles: pd.DataFrame, path: str | 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-_plt = pyplot  # TEMP until the evaluation split lands
