@@ -32,7 +32,7 @@ test: $(TSTAMP)
 
 # Rebuild the shipped default network from its plain-XML sources.
 nets: $(STAMP)
-	$(VENV)/bin/charsim net build --out sumo_nets/roundabout.net.xml
+	$(VENV)/bin/charsim net build --out sumo_nets/roundabout.net.xml --overwrite
 
 # Retrain the shipped policy with the project's own commands, measure it on held-out
 # seeds and ship it with its model card (about an hour on 2 cores).

@@ -18,7 +18,11 @@ from charsim.errors import ConfigError
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # allow_inf_nan=False: NaN and inf are refused as "must be a finite number" while the
+    # float is parsed, before any bound (NaN compares false with everything, so ``ge=0``
+    # would report "nan should be >= 0").
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False,
+                              allow_inf_nan=False)
 
 
 class SimConfig(_Model):
@@ -276,6 +280,8 @@ def _format_validation_error(exc: ValidationError, source: str) -> str:
         return f"{source}: unknown key {loc!r}"
     value = err.get("input")
     msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "finite_number":
+        msg = "must be a finite number"
     if isinstance(value, dict):
         return f"{source}: {loc}: {msg}"
     return f"{source}: {loc}={value!r}: {msg}"
@@ -294,11 +300,16 @@ def build_config(data: dict[str, Any] | None = None, source: str = "config") -> 
 
 
 def read_yaml_mapping(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    """Read a YAML file that must hold a mapping (an empty file is ``{}``), not yet validated.
+    """Read a YAML file that must hold a mapping, not yet validated.
+
+    An empty file (or one with only comments) is refused, not read as ``{}``: it is far
+    more often a truncated or wrong file than a wish for the built-in field defaults,
+    which also differ from the shipped ``default`` scenario a command uses without
+    ``--config``. A file holding ``{}`` asks for the field defaults explicitly.
 
     Raises:
         ConfigError: ``"<what> '<path>' ..."``: missing, a directory, not UTF-8, unreadable,
-            malformed YAML (with its line) or not a mapping.
+            malformed YAML (with its line), empty or not a mapping.
     """
     p = Path(path)
     if p.is_dir():
@@ -316,7 +327,8 @@ def read_yaml_mapping(path: str | Path, what: str = "config file") -> dict[str, 
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{what} '{p}' is not valid YAML{where}") from None
     if data is None:
-        return {}
+        raise ConfigError(f"{what} '{p}' is empty; write {{}} in it to use every field's "
+                          "default, or give a file with the keys to set")
     if not isinstance(data, dict):
         raise ConfigError(f"{what} '{p}' must hold a mapping of keys, got {type(data).__name__}")
     return data

@@ -243,7 +243,7 @@ def _check_out(out: Path, overwrite: bool) -> None:
         if p.exists() and not overwrite:
             raise ConfigError(f"output file '{p}' already exists; "
                               "choose another --out or pass --overwrite")
-    io._check_parent(out, create=False)  # the nearest existing ancestor: a writable directory
+    io._check_parent(out, create=False, probe=True)  # written to: a full disk fails here
 
 
 def _densities(density: float | Sequence[float] | None, cfg: ScenarioConfig,

@@ -15,6 +15,11 @@ class ConfigError(CharsimError, ValueError):
     """A scenario/config value is invalid (unknown key, out-of-range number, bad YAML)."""
 
 
+class OutputError(ConfigError):
+    """An output location cannot be created or written (missing parent, not a directory,
+    read-only, full disk), or exists where the command must not replace it."""
+
+
 class NetworkError(CharsimError):
     """A SUMO network file is missing, unreadable, not a SUMO net, or unusable."""
 
@@ -25,6 +30,10 @@ class ModelError(CharsimError):
 
 class SimulationError(CharsimError):
     """SUMO refused to start or failed while running."""
+
+
+class SimulationLost(SimulationError):
+    """The connection to SUMO broke mid-run (the SUMO process died or closed the socket)."""
 
 
 class RegistryError(CharsimError, KeyError):

@@ -17,7 +17,7 @@ from typing import Any
 
 import pandas as pd
 
-from charsim.errors import ConfigError
+from charsim.errors import OutputError
 
 
 def _umask() -> int:
@@ -31,21 +31,77 @@ def _publish_mode(path: Path, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
 
 
-def _check_parent(path: Path, create: bool = True) -> None:
-    """Check (and with ``create`` make) the parent directory of an output path."""
+def _probe(directory: Path) -> None:
+    """Write and remove a small hidden file in ``directory``.
+
+    The only reliable test that output can land there: ``os.access`` says yes to root on
+    ``/proc`` and on a full disk, and knows nothing of read-only mounts or quotas.
+
+    Raises:
+        OutputError: the file cannot be created or written (with the OS reason).
+    """
+    try:
+        fd, name = tempfile.mkstemp(prefix=".charsim-probe-", dir=directory)
+    except OSError as exc:
+        raise OutputError(f"cannot write into '{directory}': {exc.strerror or exc}") from None
+    try:
+        os.write(fd, b"\0" * _PROBE_BYTES)
+    except OSError as exc:
+        raise OutputError(f"cannot write into '{directory}': {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+        os.unlink(name)
+
+
+#: Bytes the probe writes [B]: one page, so a full disk shows before the work starts.
+_PROBE_BYTES = 4096
+
+
+def _check_parent(path: Path, create: bool = True, probe: bool = False) -> None:
+    """Check (and with ``create`` make) the parent directory of an output path.
+
+    With ``probe`` the nearest existing ancestor is really written to (see :func:`_probe`).
+    """
     parent = path.parent if str(path.parent) else Path(".")
-    probe = parent
-    while not probe.exists():  # the nearest existing ancestor decides
-        probe = probe.parent
-    if not probe.is_dir():
-        raise ConfigError(f"output path '{path}': '{probe}' is not a directory")
-    if not os.access(probe, os.W_OK):
-        raise ConfigError(f"output directory '{probe}' is not writable")
+    probe_dir = parent
+    while not probe_dir.exists() and probe_dir != probe_dir.parent:  # the nearest existing ancestor decides
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise OutputError(f"output path '{path}': '{probe_dir}' is not a directory")
+    if not os.access(probe_dir, os.W_OK):
+        raise OutputError(f"output directory '{probe_dir}' is not writable")
+    if probe:
+        _probe(probe_dir)
     if create:
         try:
             parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ConfigError(f"cannot create output directory '{parent}': {exc.strerror}") from None
+            raise OutputError(f"cannot create output directory '{parent}': {exc.strerror}") from None
+
+
+def check_out_file(out: str | Path, overwrite: bool = False, suffix: str | None = None) -> Path:
+    """Fail early (before any work) if ``out`` cannot become a new output file.
+
+    Writes nothing that stays: the check creates and removes one small file beside ``out``.
+
+    Args:
+        out: the file a command will write (atomically, at its end).
+        overwrite: an existing file may be replaced.
+        suffix: required file name ending (e.g. ``".parquet"``), or ``None``.
+
+    Raises:
+        OutputError: ``out`` is a directory, exists (without ``overwrite``), has the wrong
+            suffix, or its directory cannot be created or written.
+    """
+    out = Path(out)
+    if out.is_dir():
+        raise OutputError(f"output '{out}' is a directory; give a file path")
+    if suffix is not None and not out.name.endswith(suffix):
+        raise OutputError(f"output '{out}' must end in {suffix}")
+    if out.exists() and not overwrite:
+        raise OutputError(f"output '{out}' already exists; choose another --out or pass --overwrite")
+    _check_parent(out, create=False, probe=True)
+    return out
 
 
 @contextmanager
@@ -97,16 +153,17 @@ def check_out_dir(out: str | Path, overwrite: bool = False) -> Path:
     """Fail early if ``out`` cannot become a fresh run directory.
 
     Raises:
-        ConfigError: ``out`` exists and is not an empty directory (unless ``overwrite``
-            and it is a directory), or its parent is unusable.
+        OutputError: ``out`` exists and is not an empty directory (unless ``overwrite``
+            and it is a directory), or its parent cannot be created or written (probed by
+            writing, so a read-only place or a full disk fails here, not after the work).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ConfigError(f"output path '{out}' exists and is not a directory")
+        raise OutputError(f"output path '{out}' exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not overwrite:
-        raise ConfigError(f"output directory '{out}' already exists and is not empty; "
+        raise OutputError(f"output directory '{out}' already exists and is not empty; "
                           "choose another --out or pass --overwrite")
-    _check_parent(out, create=False)
+    _check_parent(out, create=False, probe=True)
     return out
 
 
@@ -117,7 +174,7 @@ def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     With ``overwrite`` an existing ``out`` is replaced only once the new one is complete.
 
     Raises:
-        ConfigError: ``out`` exists and is not an empty directory (and not ``overwrite``).
+        OutputError: ``out`` exists and is not an empty directory (and not ``overwrite``).
     """
     out = check_out_dir(out, overwrite)
     _check_parent(out)

@@ -253,26 +253,43 @@ def write_sources(
     return nod_path, edg_path
 
 
-def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
+def build_roundabout(spec: RoundaboutSpec, out: Path, overwrite: bool = True,
+                     sources: Path | None = None) -> Path:
     """Build the roundabout of ``spec`` with netconvert and write it to ``out``.
 
     The write is atomic: netconvert runs in a scratch directory and the result is
-    renamed into place, so a failed build leaves ``out`` untouched (or absent).
+    renamed into place, so a failed build leaves ``out`` untouched (or absent). Every
+    output is checked before netconvert runs, so a bad one writes nothing.
 
     Args:
         spec: roundabout parameters.
         out: target ``.net.xml`` path; its directory must exist.
+        overwrite: replace an existing ``out`` (and existing source files).
+        sources: also write the plain-XML sources (``roundabout.nod.xml``,
+            ``roundabout.edg.xml``) into this existing directory.
 
     Returns:
         ``out`` as an absolute path.
 
     Raises:
-        ConfigError: the directory of ``out`` does not exist.
+        ConfigError: the directory of ``out`` or ``sources`` does not exist, an output is a
+            directory, exists (without ``overwrite``) or cannot be written.
         NetworkError: netconvert failed or produced no roundabout.
     """
+    from charsim.io import check_out_file
+
     out = Path(out).absolute()
     if not out.parent.is_dir():
         raise ConfigError(f"output directory '{out.parent}' does not exist; create it first")
+    targets = [out]
+    if sources is not None:
+        sources = Path(sources)
+        if not sources.is_dir():
+            what = "is not a directory" if sources.exists() else "does not exist; create it first"
+            raise ConfigError(f"sources directory '{sources}' {what}")
+        targets += [sources / f"{SOURCE_STEM}.nod.xml", sources / f"{SOURCE_STEM}.edg.xml"]
+    for t in targets:
+        check_out_file(t, overwrite)
     with tempfile.TemporaryDirectory(prefix="charsim-net-") as tmp:
         tmpdir = Path(tmp)
         nod, edg = write_sources(spec, tmpdir)
@@ -297,6 +314,9 @@ def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
             raise NetworkError(f"netconvert failed (exit {proc.returncode}): {msg}")
         _check_built(spec, load_net(built))
         _atomic_copy(built, out)
+        if sources is not None:
+            for src in (nod, edg):
+                _atomic_copy(src, sources / src.name)
     log.info("wrote %s", out)
     return out
 

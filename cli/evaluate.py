@@ -6,10 +6,11 @@ import json
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from charsim.cli.common import console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, on_interrupt
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Evaluate models against their measured bars.")
@@ -33,11 +34,13 @@ def policy(
     """
     from charsim.cli.run import resolve_config
     from charsim.config import override
-    from charsim.io import write_json
+    from charsim.io import check_out_file, write_json
     from charsim.policy.controller import PolicyController
     from charsim.policy.evaluate import evaluate_policy
     from charsim.policy.train import training_scenario_of
 
+    if out is not None:
+        check_out_file(out, overwrite=True)  # a bad --out fails now, not after the simulations
     cfg = resolve_config(config) if config else training_scenario_of(model)
     cfg = override(cfg, **{"demand.density": density if density is not None else 400.0,
                            "demand.controlled_share": controlled_share,
@@ -95,8 +98,11 @@ def checkpoints(
     """
     from charsim.policy.select import candidates, select_checkpoint
 
+    from charsim.io import check_out_file
+
     if not run.is_dir():
         raise ValueError(f"run directory '{run}' does not exist")
+    check_out_file(run / "selection.json", overwrite=True)  # RUN must take the results
     seed_list = _seed_list(seeds)
     if density <= 0:
         raise ValueError(f"--density {density}; need > 0 veh/h per entry")
@@ -116,7 +122,7 @@ def checkpoints(
                                 steps=steps, workers=workers, min_transitions=min_transitions,
                                 finalists=finalists,
                                 progress=lambda k, tot: progress.update(task, completed=k))
-    t = Table(title=f"checkpoints of {run} on validation seeds {res['seeds']}")
+    t = Table(title=f"checkpoints of {escape(str(run))} on validation seeds {res['seeds']}")
     for c in ("transitions", "rho c1 speed", "rho c2 gap", "rho c3 accel", "gain c vs c' [95% CI]", "success", "score"):
         t.add_column(c, justify="right")
     for r in res["candidates"]:
@@ -129,7 +135,7 @@ def checkpoints(
                   f"{r['rho_c3_accel_std']:.3f}", gain,
                   f"{r['success_rate_controlled']:.3f}", f"{r['score']:+.3f}")
     console.print(t)
-    console.print(f"chosen: {res['chosen']:,} transitions -> {run / 'policy_selected.zip'} "
+    console.print(f"chosen: {res['chosen']:,} transitions -> {escape(str(run / 'policy_selected.zip'))} "
                   f"({res['wall_time_s'] / 60:.1f} min)")
 
 
@@ -166,8 +172,10 @@ def iin(
     from charsim.iin.data import read_pairs
     from charsim.iin.model import check_compatible, load_iin, shipped_iin_path
     from charsim.iin.report import iin_report
-    from charsim.io import write_json
+    from charsim.io import check_out_file, write_json
 
+    if out is not None:
+        check_out_file(out, overwrite=True)  # a bad --out fails now, not after the evaluation
     ls = _int_list(lengths, "--lengths", low=1)
     ns = _float_list(noises, "--noises")
     if n < 1:
@@ -272,6 +280,8 @@ def densities(
         warmup_s=float(warmup) if warmup is not None else None,
     )
     out_dir = out or Path("runs") / datetime.now().strftime("densities-%Y%m%d-%H%M%S")
+    on_interrupt(f"finished cells are kept in '{out_dir / 'cells'}'; rerun the same command "
+                 "to resume")
     progress = Progress(TextColumn("[bold]eval densities[/]"), BarColumn(),
                         TextColumn("{task.completed}/{task.total} cells"), TextColumn("{task.fields[info]}"),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet)
@@ -309,7 +319,7 @@ def densities(
                   f"{row.collisions}/{row.teleports}")
     console.print(t)
     console.print(f"ran {res.ran} cells, skipped {res.skipped} already finished, in {res.wall_time_s:.1f} s; "
-                  f"results in [bold]{out_dir}[/] (SUMMARY.md, results.parquet)")
+                  f"results in [bold]{escape(str(out_dir))}[/] (SUMMARY.md, results.parquet)")
 
 
 @app.command("paper")
@@ -402,4 +412,4 @@ def paper(
         console.print(f"  {_ok(v)}  {k}")
     for k, v in summary.get("informative", {}).items():
         console.print(f"  ({'met' if v else 'not met'}, informative)  {k}")
-    console.print(f"report in [bold]{out}[/] (REPORT.md) after {summary['wall_time_s']:.0f} s")
+    console.print(f"report in [bold]{escape(str(out))}[/] (REPORT.md) after {summary['wall_time_s']:.0f} s")

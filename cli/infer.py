@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from charsim.cli.common import console, errors_to_exit
 
@@ -34,17 +35,13 @@ def register(app: typer.Typer) -> None:
         from charsim.iin.data import read_pairs
         from charsim.iin.infer import infer_frame
         from charsim.iin.model import load_iin, shipped_iin_path
-        from charsim.io import check_out_dir, write_parquet
+        from charsim.io import check_out_file, write_parquet
 
         if noise < 0 or (noise_action is not None and noise_action < 0):
             raise ConfigError(f"noise={noise if noise < 0 else noise_action}; need >= 0")
         if window is not None and window < 1:
             raise ConfigError(f"window={window}; need >= 1 steps")
-        if out.exists() and not overwrite:
-            raise ConfigError(f"output '{out}' already exists; choose another --out or pass --overwrite")
-        if out.suffix != ".parquet":
-            raise ConfigError(f"output '{out}' must end in .parquet")
-        check_out_dir(out.parent if str(out.parent) else Path("."), overwrite=True)
+        check_out_file(out, overwrite, suffix=".parquet")  # before the work: a bad --out loses nothing
         net = load_iin(model if model is not None else shipped_iin_path("lstm"))
         ts = read_pairs(data)
         df = infer_frame(net, ts, noise=noise, noise_action=noise_action, seed=seed, window=window)
@@ -54,7 +51,7 @@ def register(app: typer.Typer) -> None:
         space = net.spec.space()
         acc = space.accuracy(ts.mu, mu_hat)
         prior = space.accuracy(ts.mu, np.broadcast_to(space.prior_mean(), ts.mu.shape))
-        console.print(f"{len(ts)} trajectories, {len(df):,} rows -> [bold]{out}[/]; accuracy of the "
+        console.print(f"{len(ts)} trajectories, {len(df):,} rows -> [bold]{escape(str(out))}[/]; accuracy of the "
                       f"final estimates {acc.mean():.4f} (prior-mean guess {prior.mean():.4f})")
 
     _ = infer

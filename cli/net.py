@@ -6,10 +6,12 @@ import json
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
+from rich.text import Text
 
 from charsim.cli.common import console, err_console, errors_to_exit
-from charsim.network import NetInfo, RoundaboutSpec, build_roundabout, inspect_net, write_sources
+from charsim.network import SOURCE_STEM, NetInfo, RoundaboutSpec, build_roundabout, inspect_net
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Build and check SUMO networks.")
@@ -42,17 +44,20 @@ def build(
     sources: Path | None = typer.Option(
         None, help="Also write the plain-XML sources (roundabout.nod.xml, roundabout.edg.xml) "
                    "into this existing directory."),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace an existing --out (and existing source files)."),
 ) -> None:
     """Build a roundabout network with SUMO's netconvert."""
     spec = RoundaboutSpec(radius=radius, ring_lanes=ring_lanes, arms=arms, arm_length=arm_length,
                           arm_lanes=arm_lanes, speed=speed, ring_speed=ring_speed)
-    path = build_roundabout(spec, out)
+    # every output is checked before netconvert runs: a bad one writes nothing
+    path = build_roundabout(spec, out, overwrite=overwrite, sources=sources)
     if sources is not None:
-        nod, edg = write_sources(spec, sources)
-        console.print(f"sources: {nod}, {edg}", highlight=False, soft_wrap=True)
+        nod, edg = (sources / f"{SOURCE_STEM}.nod.xml", sources / f"{SOURCE_STEM}.edg.xml")
+        console.print(Text(f"sources: {nod}, {edg}"), highlight=False, soft_wrap=True)
     info = inspect_net(path)
     console.print(
-        f"[bold green]built[/] {path}: {spec.arms} arms x {spec.arm_lanes} lanes, "
+        f"[bold green]built[/] {escape(str(path))}: {spec.arms} arms x {spec.arm_lanes} lanes, "
         f"ring r={spec.radius:g} m x {spec.ring_lanes} lanes, "
         f"{spec.speed:g}/{spec.ring_speed_mps:g} m/s (arms/ring); "
         f"{len(info.entry_edges)} entries, {len(info.exit_edges)} exits, "
@@ -77,7 +82,7 @@ def check(
         typer.echo(json.dumps(info.to_dict(), indent=2))
         _print_warnings(info)
         return
-    table = Table(title=f"network {info.path}", show_header=False, title_justify="left")
+    table = Table(title=f"network {escape(str(info.path))}", show_header=False, title_justify="left")
     table.add_column("item", style="bold")
     table.add_column("value")
     for k, rb in enumerate(info.roundabouts):
@@ -101,4 +106,4 @@ def check(
 
 def _print_warnings(info: NetInfo) -> None:
     for w in info.warnings:
-        err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+        err_console.print(Text.assemble(("warning:", "yellow"), " ", w), highlight=False, soft_wrap=True)

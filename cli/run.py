@@ -6,12 +6,13 @@ from datetime import datetime
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from charsim.cli.common import console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, interrupted
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -99,29 +100,34 @@ def register(app: typer.Typer) -> None:
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         session = Session(cfg)
-        with session:
-            progress = Progress(
-                TextColumn("[bold]run[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
-                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                console=console, disable=quiet, transient=False,
-            )
-            task = progress.add_task("run", total=session.total_steps, info="")
-            live_view = session.inference is not None
-            if quiet:
-                for _ in session.steps():
-                    pass
-            else:
-                with Live(_view(session, progress, live_view), console=console,
-                          refresh_per_second=4, transient=False) as live:
-                    for st in session.steps():
-                        progress.advance(task)
-                        if st.index % 10 == 0:
-                            c = session.world.counts
-                            progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
-                                            f"ctrl {len(st.observation):3d}  coll {c.collisions}")
-                            live.update(_view(session, progress, live_view))
-                    live.update(_view(session, progress, live_view))
-            session.save(out_dir, overwrite=overwrite)
+        try:
+            with session:  # SUMO is stopped on every way out
+                progress = Progress(
+                    TextColumn("[bold]run[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=console, disable=quiet, transient=False,
+                )
+                task = progress.add_task("run", total=session.total_steps, info="")
+                live_view = session.inference is not None
+                if quiet:
+                    for _ in session.steps():
+                        pass
+                else:
+                    with Live(_view(session, progress, live_view), console=console,
+                              refresh_per_second=4, transient=False) as live:
+                        for st in session.steps():
+                            progress.advance(task)
+                            if st.index % 10 == 0:
+                                c = session.world.counts
+                                progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
+                                                f"ctrl {len(st.observation):3d}  coll {c.collisions}")
+                                live.update(_view(session, progress, live_view))
+                        live.update(_view(session, progress, live_view))
+                session.save(out_dir, overwrite=overwrite)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
+            raise interrupted(
+                f"stopped at step {session.world.step_count} of {session.total_steps}; SUMO stopped; "
+                f"nothing was written to '{out_dir}' (a run is saved when it completes)") from None
         _print_summary(session.summary(), out_dir)
         if session.inference is not None:
             _print_accuracy(session, quiet)
@@ -130,7 +136,7 @@ def register(app: typer.Typer) -> None:
 
 
 def _print_summary(s: dict, out_dir: Path) -> None:
-    t = Table(title=f"charsim run — {s['scenario']} (seed {s['seed']}, {s['controller']})")
+    t = Table(title=f"charsim run — {escape(str(s['scenario']))} (seed {s['seed']}, {s['controller']})")
     t.add_column("")
     t.add_column("all", justify="right")
     t.add_column("controlled", justify="right")
@@ -142,7 +148,7 @@ def _print_summary(s: dict, out_dir: Path) -> None:
     t.add_row("mean speed [m/s]", "", f"{ms:.2f}" if ms is not None else "-")
     console.print(t)
     console.print(f"simulated {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall; "
-                  f"results in [bold]{out_dir}[/]")
+                  f"results in [bold]{escape(str(out_dir))}[/]")
 
 
 LIVE_ROWS = 12

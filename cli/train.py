@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from charsim.cli.common import console, errors_to_exit, fail
+from charsim.cli.common import console, errors_to_exit, fail, interrupt_code, on_interrupt
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Train models: the universal policy and the IIN.")
@@ -48,24 +49,32 @@ def policy(
         TextColumn("return {task.fields[ret]}  {task.fields[out]}"), TimeElapsedColumn(),
         TimeRemainingColumn(), console=console,
     )
-    with progress:
-        task = progress.add_task("train", total=total, ret="-", out="")
+    tasks: list = []
+    on_interrupt(f"nothing was written to '{run_dir}' yet" if resume is None
+                 else f"'{run_dir}' is unchanged")
 
-        def report(d: dict) -> None:
-            o = d["outcomes"]
-            fin = sum(o.values()) or 1
-            progress.update(task, completed=d["steps"],
-                            ret=f"{d['return']:.2f}" if d["return"] is not None else "-",
-                            out=f"arrived {o.get('arrived', 0) / fin:.0%} collided {o.get('collision', 0) / fin:.0%}")
+    def report(d: dict) -> None:
+        if not tasks:  # the bar starts once every input is checked and SAC is running
+            progress.start()
+            tasks.append(progress.add_task("train", total=total, ret="-", out=""))
+        o = d["outcomes"]
+        fin = sum(o.values()) or 1
+        progress.update(tasks[0], completed=d["steps"],
+                        ret=f"{d['return']:.2f}" if d["return"] is not None else "-",
+                        out=f"arrived {o.get('arrived', 0) / fin:.0%} collided {o.get('collision', 0) / fin:.0%}")
 
+    try:
         summary = train_policy(tcfg, run_dir, resume=resume is not None, report=report,
                                steps=steps)
+    finally:
+        if tasks:
+            progress.stop()
     if summary["interrupted"]:
         console.print(f"interrupted at {summary['steps']:,} transitions; checkpoint saved. "
-                      f"Continue with: charsim train policy --resume {run_dir}")
-        raise typer.Exit(code=130)
+                      f"Continue with: charsim train policy --resume {escape(str(run_dir))}")
+        raise typer.Exit(code=interrupt_code())
     console.print(f"trained {summary['steps']:,} transitions in {summary['wall_time_s'] / 60:.1f} min; "
-                  f"model: [bold]{run_dir / 'policy.zip'}[/]")
+                  f"model: [bold]{escape(str(run_dir / 'policy.zip'))}[/]")
 
 
 @app.command("iin")
@@ -105,26 +114,33 @@ def iin(
         TextColumn("[bold]train iin[/]"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} batches"),
         TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
     )
-    with progress:
-        task = progress.add_task("iin", total=total, info="")
-        state = {"val": "-"}
+    tasks: list = []
+    state = {"val": "-"}
+    on_interrupt(f"nothing was written to '{run_dir}' (interrupted before training started)")
 
-        def report(d: dict) -> None:
-            if "val_loss" in d:
-                b = d["best"]
-                state["val"] = (f"val loss {d['val_loss']:.4f} acc {d['val_accuracy']:.4f} "
-                                f"(best epoch {b['epoch']})")
-                return
-            progress.update(task, completed=d["epoch"] * cfg.batches_per_epoch + d["batch"] + 1,
-                            info=f"epoch {d['epoch']} loss {d['loss']:.4f}  {state['val']}")
+    def report(d: dict) -> None:
+        if not tasks:  # the bar starts with the first batch: an input error prints one line only
+            progress.start()
+            tasks.append(progress.add_task("iin", total=total, info=""))
+        if "val_loss" in d:
+            b = d["best"]
+            state["val"] = (f"val loss {d['val_loss']:.4f} acc {d['val_accuracy']:.4f} "
+                            f"(best epoch {b['epoch']})")
+            return
+        progress.update(tasks[0], completed=d["epoch"] * cfg.batches_per_epoch + d["batch"] + 1,
+                        info=f"epoch {d['epoch']} loss {d['loss']:.4f}  {state['val']}")
 
+    try:
         summary = train_iin(data, cfg, run_dir, report=report, overwrite=overwrite)
+    finally:
+        if tasks:
+            progress.stop()
     if summary["interrupted"]:
         console.print(f"interrupted after {summary['epochs_run']} epochs; best epoch kept in "
-                      f"{run_dir / 'iin.pt'}")
-        raise typer.Exit(code=130)
+                      f"{escape(str(run_dir / 'iin.pt'))}")
+        raise typer.Exit(code=interrupt_code())
     acc = summary["val_accuracy"]
     console.print(f"trained {summary['epochs_run']} epochs ({summary['stopped']}) in "
                   f"{summary['wall_time_s'] / 60:.1f} min; validation accuracy "
                   f"{acc:.4f} (prior guess {summary['val_prior_accuracy']:.4f}); "
-                  f"model: [bold]{run_dir / 'iin.pt'}[/]")
+                  f"model: [bold]{escape(str(run_dir / 'iin.pt'))}[/]")

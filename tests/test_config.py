@@ -99,8 +99,18 @@ def test_non_default_config_round_trips_through_yaml_file(tmp_path: Path) -> Non
     assert back.character.high == pytest.approx(2.5)
 
 
-def test_empty_yaml_file_gives_defaults(tmp_path: Path) -> None:
-    assert load_config(_write(tmp_path, "# only a comment\n")) == ScenarioConfig()
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "---\n"])
+def test_empty_yaml_file_is_refused_with_the_way_to_defaults(tmp_path: Path, text: str) -> None:
+    # an empty file is a truncated or wrong file far more often than a wish for the field
+    # defaults (which are not the shipped 'default' scenario either): refuse, say how
+    with pytest.raises(ConfigError) as exc:
+        load_config(_write(tmp_path, text))
+    msg = _one_line(exc)
+    assert "is empty" in msg and "{}" in msg and str(tmp_path) in msg
+
+
+def test_braces_yaml_file_gives_the_field_defaults(tmp_path: Path) -> None:
+    assert load_config(_write(tmp_path, "{}\n")) == ScenarioConfig()
 
 
 def test_yaml_values_are_applied(tmp_path: Path) -> None:

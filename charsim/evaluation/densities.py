@@ -707,7 +707,7 @@ def _check_out(out: Path, record: dict[str, Any], overwrite: bool) -> bool:
     """
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output path '{out}' exists and is not a directory")
-    io._check_parent(out, create=False)
+    io._check_parent(out, create=False, probe=True)
     if not out.exists() or not any(out.iterdir()):
         return False
     spec_file = out / SPEC_FILE
@@ -733,16 +733,33 @@ def _check_out(out: Path, record: dict[str, Any], overwrite: bool) -> bool:
 
 @contextlib.contextmanager
 def _locked(out: Path) -> Iterator[None]:
-    """One sweep per directory at a time (the OS drops the lock if the process dies)."""
-    f = open(out / _LOCK, "a")  # noqa: SIM115 - held for the whole sweep
-    try:
+    """One sweep per directory at a time (the OS drops the lock if the process dies).
+
+    The lock file is removed when the sweep ends (while still held, so a sweep that opened
+    it meanwhile sees that its file is gone and takes a fresh one).
+    """
+    path = out / _LOCK
+    for _ in range(3):
+        f = open(path, "a")  # noqa: SIM115 - held for the whole sweep
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
+            f.close()
             raise ConfigError(f"another sweep is running in '{out}'; wait for it or "
                               "choose another --out") from None
+        try:
+            same = os.fstat(f.fileno()).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        f.close()  # the sweep before us removed this file after we opened it: retry
+    else:  # pragma: no cover - three sweeps finishing in a row under our feet
+        raise ConfigError(f"another sweep is running in '{out}'; wait for it or choose another --out")
+    try:
         yield
     finally:
+        path.unlink(missing_ok=True)
         f.close()
 
 

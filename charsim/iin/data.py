@@ -9,6 +9,7 @@ and a mask that says which steps are real.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,35 @@ def pair_columns(frame_cols: list[str] | pd.Index) -> tuple[list[str], list[str]
     obs = sorted((c for c in cols if c.startswith("obs_") and c[4:].isdigit()), key=lambda c: int(c[4:]))
     act = sorted((c for c in cols if c.startswith("act_") and c[4:].isdigit()), key=lambda c: int(c[4:]))
     return obs, act
+
+
+#: Largest magnitude of a pair feature the IIN takes as it is [normalised units]; larger
+#: finite values are clipped to it. Every documented feature lies within [-3, 3]
+#: (:mod:`charsim.spaces`); far beyond that, float32 sums inside the network overflow to
+#: inf - inf = NaN, so an absurd but finite input would give no estimate at all.
+PAIR_LIMIT = 1.0e4
+
+
+def checked_pairs(x: np.ndarray, where: str) -> np.ndarray:
+    """``x`` (..., D) if every value is finite, with values beyond :data:`PAIR_LIMIT` clipped.
+
+    One reduction in the common case (all finite and in range): cheap enough for the
+    online IIN's per-step update.
+
+    Raises:
+        ValueError: a NaN or infinite value; the message names its row and column.
+    """
+    a = np.asarray(x)
+    if a.size == 0:
+        return a
+    m = float(np.max(np.abs(a)))
+    if m <= PAIR_LIMIT:  # False for NaN as well
+        return a
+    if not math.isfinite(m):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise ValueError(f"{where}: non-finite value {a[tuple(bad)]} at row {tuple(int(i) for i in bad[:-1])}, "
+                         f"pair column {int(bad[-1])}; (o, a) pairs must be finite numbers")
+    return np.clip(a, -PAIR_LIMIT, PAIR_LIMIT)
 
 
 @dataclass
@@ -125,17 +155,21 @@ def read_pairs(path: str | Path, n_char: int = 3) -> TrajectorySet:
     """Read a dataset parquet (``charsim data generate``) into a :class:`TrajectorySet`.
 
     Raises:
-        ConfigError: missing file, not a parquet file, or without the columns needed.
+        ConfigError: missing file, not a parquet file, no rows, a needed column missing,
+            twice, or not numeric, a non-finite value, or a (traj_id, step) key twice; the
+            one-line message names the file and the column.
     """
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"dataset '{p}' not found; make one with 'charsim data generate'")
     try:
-        schema_cols = pq.read_schema(p).names
+        schema = pq.read_schema(p)
     except Exception:  # pyarrow raises ArrowInvalid/OSError for non-parquet files
         raise ConfigError(f"dataset '{p}' is not a parquet file") from None
+    schema_cols = schema.names
     obs_c, act_c = pair_columns(schema_cols)
     need = ["traj_id", "step"] + [f"c_mu_{j}" for j in range(1, n_char + 1)] \
         + [f"c_sigma_{j}" for j in range(1, n_char + 1)]
@@ -145,32 +179,58 @@ def read_pairs(path: str | Path, n_char: int = 3) -> TrajectorySet:
         raise ConfigError(f"dataset '{p}' lacks column(s) {', '.join(what)}; "
                           "expected the schema of 'charsim data generate'")
     cols = need + obs_c + act_c + (["vehicle_id"] if "vehicle_id" in schema_cols else [])
+    for c in cols:
+        if schema_cols.count(c) > 1:
+            raise ConfigError(f"dataset '{p}' has column '{c}' {schema_cols.count(c)} times")
+        t = schema.field(c).type
+        if c == "vehicle_id":
+            continue
+        ok = pa.types.is_integer(t) if c in ("traj_id", "step") else (
+            pa.types.is_integer(t) or pa.types.is_floating(t))
+        if not ok:
+            need_t = "integers" if c in ("traj_id", "step") else "numbers"
+            raise ConfigError(f"dataset '{p}' column '{c}' holds {t}; need {need_t}")
     df = pd.read_parquet(p, columns=cols)
-    return pairs_from_frame(df, n_char)
+    return pairs_from_frame(df, n_char, source=f"dataset '{p}'")
 
 
-def pairs_from_frame(df: pd.DataFrame, n_char: int = 3) -> TrajectorySet:
-    """A :class:`TrajectorySet` from a dataset frame (rows in any order)."""
+def pairs_from_frame(df: pd.DataFrame, n_char: int = 3, source: str = "dataset") -> TrajectorySet:
+    """A :class:`TrajectorySet` from a dataset frame (rows in any order).
+
+    Raises:
+        ConfigError: no rows, a non-finite value or a (traj_id, step) key twice
+            (``source`` names the data in the message).
+    """
     obs_c, act_c = pair_columns(df.columns)
     if df.empty:
-        raise ConfigError("dataset has no rows")
+        raise ConfigError(f"{source} has no rows")
     tid = df["traj_id"].to_numpy()
     step = df["step"].to_numpy()
     order = np.lexsort((step, tid))
     tid = tid[order]
+    dup = np.flatnonzero((tid[1:] == tid[:-1]) & (step[order][1:] == step[order][:-1]))
+    if len(dup):
+        k = dup[0]
+        raise ConfigError(f"{source} has {len(dup)} duplicated (traj_id, step) key(s), e.g. "
+                          f"traj_id {tid[k]} step {step[order][k]}; every step of a trajectory "
+                          "must appear once")
     x = np.ascontiguousarray(
         np.concatenate([df[obs_c].to_numpy(np.float32), df[act_c].to_numpy(np.float32)], axis=1)[order])
     if not np.all(np.isfinite(x)):
         bad = np.argwhere(~np.isfinite(x))[0]
         col = (obs_c + act_c)[bad[1]]
-        raise ConfigError(f"dataset has a non-finite value in column '{col}' (trajectory {tid[bad[0]]}); "
+        raise ConfigError(f"{source} has a non-finite value in column '{col}' (trajectory {tid[bad[0]]}); "
                           "pairs must be finite numbers")
     first = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
     lengths = np.diff(np.r_[first, len(tid)]).astype(np.int64)
-    mu = df[[f"c_mu_{j}" for j in range(1, n_char + 1)]].to_numpy(np.float64)[order][first]
-    sigma = df[[f"c_sigma_{j}" for j in range(1, n_char + 1)]].to_numpy(np.float64)[order][first]
-    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma))):
-        raise ConfigError("dataset has a non-finite c_mu or c_sigma; characters must be finite numbers")
+    char_c = [f"c_mu_{j}" for j in range(1, n_char + 1)] + [f"c_sigma_{j}" for j in range(1, n_char + 1)]
+    chars = df[char_c].to_numpy(np.float64)
+    if not np.all(np.isfinite(chars)):
+        col = char_c[int(np.argwhere(~np.isfinite(chars))[0][1])]
+        raise ConfigError(f"{source} has a non-finite value in column '{col}'; characters must be "
+                          "finite numbers")
+    mu = chars[:, :n_char][order][first]
+    sigma = chars[:, n_char:][order][first]
     vid = (df["vehicle_id"].to_numpy()[order][first] if "vehicle_id" in df.columns
            else np.array([str(t) for t in tid[first]], dtype=object))
     return TrajectorySet(x, first.astype(np.int64), lengths, mu, sigma, tid[first], len(obs_c),

@@ -17,7 +17,7 @@ import pandas as pd
 import torch
 
 from charsim import seeding
-from charsim.iin.data import TrajectorySet
+from charsim.iin.data import TrajectorySet, checked_pairs
 from charsim.iin.model import IINNet, check_compatible, readout
 from charsim.iin.train import add_noise
 
@@ -52,7 +52,7 @@ def infer_sequences(net: IINNet, ts: TrajectorySet, x: np.ndarray | None = None,
     if last and window is not None:
         raise ValueError(f"window={window} averages the last per-step outputs, but this IIN reads "
                          "its estimate from the latest output (readout 'last'); use window=None")
-    x = ts.x if x is None else x
+    x = checked_pairs(ts.x if x is None else x, "IIN inference")
     n = net.n
     mu_out = np.zeros((len(x), n))
     sg_out = np.zeros((len(x), n))
@@ -108,6 +108,7 @@ def window_estimates(net: IINNet, x: np.ndarray, mask: np.ndarray | None = None,
     net's readout (their average, or the last valid one).
 
     ``decision`` (B, L): the decision flags, for a net that takes them."""
+    x = checked_pairs(x, "IIN inference")
     mus, sgs = [], []
     if net.spec.uses_decisions and decision is None:
         raise ValueError("this IIN takes decision flags; pass decision (B, L)")

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from charsim.iin.data import checked_pairs
 from charsim.iin.kernel import StepKernel
 from charsim.iin.model import IINNet
 
@@ -139,6 +140,11 @@ class OnlineIIN:
 
         Returns:
             (ĉ_mu, ĉ_sigma), each (n, N): the running averages after this step.
+
+        Raises:
+            ValueError: wrong shape, or a NaN/inf in ``pairs`` (named by row and column;
+                no state changes). Finite values beyond ``charsim.iin.data.PAIR_LIMIT``
+                are clipped to it.
         """
         ids = ids if isinstance(ids, list) else list(ids)
         n = len(ids)
@@ -147,6 +153,7 @@ class OnlineIIN:
         if np.shape(pairs) != (n, self.net.spec.in_dim):
             raise ValueError(f"online IIN update got pairs of shape {np.shape(pairs)}; need "
                              f"({n}, {self.net.spec.in_dim})")
+        pairs = checked_pairs(pairs, "online IIN update")  # NaN/inf refused, absurd values clipped
         dec = None
         if self.net.spec.uses_decisions:
             if decision is None or np.shape(decision) != (n,):

@@ -161,9 +161,12 @@ def load_iin_train_config(path: str | Path | None, **overrides: Any) -> IINTrain
         if not p.is_file():
             raise ConfigError(f"IIN training config '{p}' not found")
         try:
-            data = yaml.safe_load(p.read_text()) or {}
+            data = yaml.safe_load(p.read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(f"IIN training config '{p}' is not valid YAML: {str(exc).splitlines()[0]}") from None
+        if data is None:  # as read_yaml_mapping: an empty file is a mistake, {} the defaults
+            raise ConfigError(f"IIN training config '{p}' is empty; write {{}} in it to use every "
+                              "field's default, or give a file with the keys to set")
         if not isinstance(data, dict):
             raise ConfigError(f"IIN training config '{p}' must be a mapping of fields")
         data.pop("data", None)

@@ -116,17 +116,11 @@ def training_scenario_of(model: str | Path | None) -> ScenarioConfig:
 
 def load_train_config(path: str | Path | None, **overrides: Any) -> TrainConfig:
     """Training config from YAML (or defaults) with ``None``-skipping overrides."""
+    from charsim.config import read_yaml_mapping
+
     data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"training config '{p}' does not exist")
-        try:
-            data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
-        except (yaml.YAMLError, UnicodeDecodeError):
-            raise ConfigError(f"training config '{p}' is not valid YAML") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"training config '{p}' must hold a mapping of keys")
+    if path is not None:  # the one YAML reader: an empty file is refused, {} means defaults
+        data = read_yaml_mapping(path, "training config")
     data.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return TrainConfig.model_validate(data)
@@ -226,28 +220,32 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
             raise ConfigError("train_policy needs a TrainConfig unless resume=True")
         if steps is not None:
             tcfg = tcfg.model_copy(update={"steps": int(steps)})
-        check_out_dir(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "train.yaml", yaml.safe_dump(tcfg.model_dump(mode="json"), sort_keys=False))
+        check_out_dir(out)  # fails before SUMO starts: a full disk or a read-only --out
     torch.set_num_threads(tcfg.threads)
     torch.manual_seed(seeding.torch_seed(tcfg.seed))
     env = SlotVecEnv(tcfg.scenario, slots=tcfg.slots, densities=tcfg.densities, seed=tcfg.seed)
     s = tcfg.sac
-    if resume:
-        model = SAC.load(out / "checkpoints" / "latest.zip", env=env, device="cpu",
-                         tensorboard_log=str(out / "tb"))
-        rb = out / "checkpoints" / "replay_buffer.pkl"
-        if rb.is_file():
-            model.load_replay_buffer(rb)
-    else:
-        model = SAC(
-            "MlpPolicy", env, learning_rate=s.learning_rate, buffer_size=s.buffer_size,
-            batch_size=s.batch_size, gamma=s.gamma, tau=s.tau, train_freq=1,
-            gradient_steps=s.gradient_steps, learning_starts=s.learning_starts,
-            ent_coef=s.ent_coef, replay_buffer_class=SlotReplayBuffer,
-            policy_kwargs={"net_arch": list(s.net_arch)}, tensorboard_log=str(out / "tb"),
-            seed=tcfg.seed, device="cpu", verbose=0,
-        )
+    try:  # an error or Ctrl-C while setting up stops SUMO and writes nothing
+        if resume:
+            model = SAC.load(out / "checkpoints" / "latest.zip", env=env, device="cpu",
+                             tensorboard_log=str(out / "tb"))
+            rb = out / "checkpoints" / "replay_buffer.pkl"
+            if rb.is_file():
+                model.load_replay_buffer(rb)
+        else:
+            model = SAC(
+                "MlpPolicy", env, learning_rate=s.learning_rate, buffer_size=s.buffer_size,
+                batch_size=s.batch_size, gamma=s.gamma, tau=s.tau, train_freq=1,
+                gradient_steps=s.gradient_steps, learning_starts=s.learning_starts,
+                ent_coef=s.ent_coef, replay_buffer_class=SlotReplayBuffer,
+                policy_kwargs={"net_arch": list(s.net_arch)}, tensorboard_log=str(out / "tb"),
+                seed=tcfg.seed, device="cpu", verbose=0,
+            )
+            out.mkdir(parents=True, exist_ok=True)
+            write_text(out / "train.yaml", yaml.safe_dump(tcfg.model_dump(mode="json"), sort_keys=False))
+    except BaseException:
+        env.close()
+        raise
     prog = _Progress(out, tcfg.checkpoint_every, report)
     t0 = time.time()
     start_steps = model.num_timesteps

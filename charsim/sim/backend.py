@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import logging
 import socket
+import subprocess
 import threading
 from types import ModuleType
 from typing import Any
 
-from charsim.errors import SimulationError
+from charsim.errors import SimulationError, SimulationLost
 from charsim.sumo_paths import sumo_binary, sumo_home
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,7 @@ class Connection:
             except Exception as exc:
                 raise SimulationError(f"SUMO (traci) failed to start: {_first_line(exc)}") from None
             self.api = traci.getConnection(self.label)
+            _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
             if num_clients > 1:
                 self.api.setOrder(1)
@@ -92,17 +94,26 @@ class Connection:
         self.api.load(args)
 
     def close(self) -> None:
+        """Stop SUMO. Never raises, and never leaves the ``sumo`` process of the traci
+        backend running: it gets the close command, then SIGTERM, then SIGKILL."""
         if self._closed:
             return
         self._closed = True
+        proc = getattr(self.api, "_process", None) if self.backend == "traci" else None
         try:
-            self.api.close()
+            if proc is not None:
+                self.api.close(wait=False)  # we wait below, with a timeout
+            else:
+                self.api.close()
         except Exception as exc:  # closing a dead connection must not mask the real error
             log.debug("closing SUMO: %s", exc)
-        if self.backend == "libsumo":
-            with _libsumo_lock:
-                if self in _libsumo_owner:
-                    _libsumo_owner.remove(self)
+        finally:
+            if proc is not None:
+                _stop_process(proc)
+            if self.backend == "libsumo":
+                with _libsumo_lock:
+                    if self in _libsumo_owner:
+                        _libsumo_owner.remove(self)
 
     @property
     def closed(self) -> bool:
@@ -132,6 +143,47 @@ def _raw_libsumo_vehicle() -> Any:
         fn = getattr(raw, f"vehicle_{name}", None)
         fns[name] = fn if fn is not None else getattr(libsumo.vehicle, name)
     return SimpleNamespace(**fns)
+
+
+def _guard_traci(api: Any, port: int | None) -> None:
+    """Turn a broken TraCI connection into :class:`SimulationLost` at its one choke point.
+
+    Every TraCI command goes through the connection's ``_sendExact``; when SUMO dies the
+    socket read comes back empty (traci raises ``FatalTraCIError``) or the send fails
+    (``BrokenPipeError``). Raised from here, the error is a :class:`CharsimError` for the
+    CLI's one-line message, and it is not one of the TraCI exceptions the world catches
+    to skip a vehicle that just left, so the run stops at the first broken call.
+    """
+    import traci.exceptions as te
+
+    send = api._sendExact
+
+    def guarded() -> Any:
+        try:
+            return send()
+        except te.FatalTraCIError as exc:
+            raise SimulationLost(f"lost the connection to SUMO (traci, port {port}): "
+                                 f"{_first_line(exc)} SUMO has stopped or crashed") from None
+        except OSError as exc:
+            raise SimulationLost(f"lost the connection to SUMO (traci, port {port}): "
+                                 f"{exc.strerror or exc}; SUMO has stopped or crashed") from None
+
+    api._sendExact = guarded
+
+
+def _stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """Wait for ``proc`` to exit after its close command; terminate, then kill it if not."""
+    try:
+        proc.wait(timeout=grace_s)
+        return
+    except subprocess.TimeoutExpired:
+        log.warning("SUMO (pid %d) did not exit after close; terminating it", proc.pid)
+    proc.terminate()
+    try:
+        proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _first_line(exc: BaseException) -> str:
