@@ -107,4 +107,8 @@ _mount()
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    except KeyboardInterrupt:  # a signal between start-up and the first command's handlers
+        interrupted()
+        sys.exit(130)

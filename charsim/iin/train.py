@@ -480,7 +480,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     except KeyboardInterrupt:
         interrupted = True
         stopped = "interrupted"
-        log.warning("interrupted in epoch %d; keeping the best epoch so far", len(history))
+        log.info("interrupted in epoch %d; keeping the best epoch so far", len(history))  # the CLI says it
     if best_state is None:  # interrupted before the first epoch ended: save what there is
         save_iin(net if ema_net is None else ema_net, out, extra={"epoch": None})
     else:

@@ -259,7 +259,7 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
                     progress_bar=False)
     except KeyboardInterrupt:
         interrupted = True
-        log.warning("interrupted at %d transitions; saving a checkpoint", model.num_timesteps)
+        log.info("interrupted at %d transitions; saving a checkpoint", model.num_timesteps)  # the CLI says it
     finally:
         save_checkpoint(model, out)
         env.close()

@@ -12,6 +12,7 @@ import logging
 import socket
 import subprocess
 import threading
+import time
 from types import ModuleType
 from typing import Any
 
@@ -67,18 +68,12 @@ class Connection:
 
             self.tc: ModuleType = tc
         elif backend == "traci":
-            import traci
-
             self.port = port or _free_port()
             _label_counter[0] += 1
             self.label = f"charsim-{_label_counter[0]}"
             if num_clients > 1:
                 cmd = [*cmd, "--num-clients", str(num_clients)]
-            try:
-                traci.start(cmd, port=self.port, label=self.label)
-            except Exception as exc:
-                raise SimulationError(f"SUMO (traci) failed to start: {_first_line(exc)}") from None
-            self.api = traci.getConnection(self.label)
+            self.api = _start_traci(cmd, self.port, self.label)
             _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
             if num_clients > 1:
@@ -145,6 +140,49 @@ def _raw_libsumo_vehicle() -> Any:
     return SimpleNamespace(**fns)
 
 
+#: How long SUMO may take to open its TraCI port [s].
+_TRACI_CONNECT_S = 60.0
+
+
+def _start_traci(cmd: list[str], port: int, label: str) -> Any:
+    """Start ``sumo --remote-port PORT`` and connect to it; the connection (a traci
+    ``Connection`` registered under ``label``).
+
+    Done here rather than with ``traci.start``: that one loses the ``sumo`` process when the
+    connection attempt is interrupted (Ctrl-C, SIGTERM while SUMO loads), and prints
+    "Retrying in 1 seconds" on stdout while it waits a whole second between attempts.
+
+    Raises:
+        SimulationError: SUMO could not be run, exited early or never opened the port
+            (SUMO is stopped before the error is raised).
+    """
+    from traci.connection import Connection as TraCIConnection
+
+    try:
+        proc = subprocess.Popen([*cmd, "--remote-port", str(port)])
+    except OSError as exc:
+        raise SimulationError(f"SUMO (traci) failed to start: {exc.strerror or exc}") from None
+    try:
+        deadline = time.monotonic() + _TRACI_CONNECT_S
+        while True:
+            try:
+                api = TraCIConnection("localhost", port, proc, None, True, label)
+                break
+            except OSError:
+                if proc.poll() is not None:
+                    raise SimulationError(f"SUMO (traci) failed to start: it exited with code "
+                                          f"{proc.returncode} before opening port {port}") from None
+                if time.monotonic() > deadline:
+                    raise SimulationError(f"SUMO (traci) failed to start: port {port} not open "
+                                          f"after {_TRACI_CONNECT_S:g} s") from None
+                time.sleep(0.05)
+        api.getVersion()
+        return api
+    except BaseException:  # an error or an interrupt: SUMO must not outlive it
+        _stop_process(proc, grace_s=0.0)
+        raise
+
+
 def _guard_traci(api: Any, port: int | None) -> None:
     """Turn a broken TraCI connection into :class:`SimulationLost` at its one choke point.
 
@@ -177,7 +215,8 @@ def _stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
         proc.wait(timeout=grace_s)
         return
     except subprocess.TimeoutExpired:
-        log.warning("SUMO (pid %d) did not exit after close; terminating it", proc.pid)
+        if grace_s > 0:
+            log.warning("SUMO (pid %d) did not exit after close; terminating it", proc.pid)
     proc.terminate()
     try:
         proc.wait(timeout=5.0)

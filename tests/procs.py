@@ -1,0 +1,123 @@
+"""Helpers for tests that run ``charsim`` as a real process and send it signals.
+
+A child started from a background job of a non-interactive shell (``make test &``, CI
+runners) inherits SIG_IGN for SIGINT; Python then never raises KeyboardInterrupt and a
+test that sends SIGINT waits for nothing. :func:`spawn` gives every child the default
+dispositions, so a test measures the program, not the shell it was started from.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from charsim import spaces
+
+
+def default_signals() -> None:
+    """``preexec_fn``: SIGINT and SIGTERM back to their defaults in the child."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def ignore_sigint() -> None:
+    """``preexec_fn``: what a background job of a non-interactive shell hands down."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def spawn(args: Sequence[str], preexec: Callable[[], None] = default_signals,
+          cwd: Path | None = None) -> subprocess.Popen[bytes]:
+    """``python -m charsim ARGS`` with unbuffered output and default signal dispositions."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
+    return subprocess.Popen([sys.executable, "-m", "charsim", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env, cwd=cwd, preexec_fn=preexec)
+
+
+def finish(proc: subprocess.Popen[bytes], timeout: float = 90.0) -> tuple[int, str, str]:
+    """Wait for ``proc``; (exit code, stdout, stderr). Kills it (and fails) on timeout."""
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"process did not exit within {timeout} s:\n"
+                             f"{out.decode()[-1500:]}\n{err.decode()[-1500:]}") from None
+    return proc.returncode, out.decode(), err.decode()
+
+
+def children(pid: int) -> list[int]:
+    """Live (non-zombie) child processes of ``pid``, from /proc."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    """Is ``pid`` a running (non-zombie) process?"""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+
+
+def wait_for(pred: Callable[[], object], timeout: float, what: str,
+             proc: subprocess.Popen[bytes] | None = None) -> object:
+    """Poll ``pred`` until it is truthy; fail naming ``what`` (and ``proc``'s output)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        if proc is not None and proc.poll() is not None:
+            code, out, err = finish(proc)
+            raise AssertionError(f"process ended (exit {code}) before {what}:\n{out[-1500:]}\n{err[-1500:]}")
+        time.sleep(0.1)
+    if proc is not None:
+        proc.kill()
+        proc.communicate()
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def pairs_frame(n_traj: int = 30, length: int = 40, seed: int = 0) -> pd.DataFrame:
+    """A small dataset with the ``charsim data generate`` pair/character columns in which
+    obs_0 carries c_mu_1 (enough for an IIN to learn something in seconds)."""
+    rng = np.random.default_rng(seed)
+    rows = n_traj * length
+    mu = rng.uniform(0.0, 1.0, size=(n_traj, 3))
+    sg = rng.uniform(0.02, 0.2, size=(n_traj, 3))
+    d: dict[str, np.ndarray] = {
+        "traj_id": np.repeat(np.arange(n_traj, dtype=np.int64), length),
+        "step": np.tile(np.arange(length, dtype=np.int64), n_traj),
+        "vehicle_id": np.repeat(np.asarray([f"veh{t}" for t in range(n_traj)]), length),
+    }
+    for j in range(3):
+        d[f"c_mu_{j + 1}"] = np.repeat(mu[:, j], length)
+    for j in range(3):
+        d[f"c_sigma_{j + 1}"] = np.repeat(sg[:, j], length)
+    obs = rng.normal(size=(rows, spaces.OBS_DIM)).astype(np.float32)
+    obs[:, 0] = d["c_mu_1"]
+    for j in range(spaces.OBS_DIM):
+        d[f"obs_{j}"] = obs[:, j]
+    act = rng.normal(size=(rows, spaces.ACTION_DIM)).astype(np.float32)
+    for j in range(spaces.ACTION_DIM):
+        d[f"act_{j}"] = act[:, j]
+    return pd.DataFrame(d)

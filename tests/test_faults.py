@@ -1,0 +1,190 @@
+"""Fault injection with real processes and real signals.
+
+Every case starts ``python -m charsim ...`` as a child with default signal dispositions
+(:func:`tests.procs.spawn`), hits it with SIGINT, SIGTERM or a dead SUMO at start or
+mid-run, and checks what a user sees and what is left: the exit code (130 SIGINT, 143
+SIGTERM, 2 for a failure), one line on stderr, no process left behind (SUMO included),
+and on disk either the complete output, a resumable checkpoint, or nothing at all (no
+staging litter). Budgets are tiny: the whole file runs in about a minute on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.procs import alive, children, finish, ignore_sigint, pairs_frame, spawn, wait_for
+
+EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _hidden(d: Path) -> list[str]:
+    """Staging litter: hidden entries left anywhere under ``d``."""
+    return sorted(str(p.relative_to(d)) for p in d.rglob(".*"))
+
+
+def _libsumo_loaded(pid: int) -> bool:
+    try:
+        return "libsumo" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------------- run
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_run_interrupted_mid_run_says_so_and_writes_nothing(tmp_path: Path, sig: int) -> None:
+    out = tmp_path / "run"
+    proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"])
+    wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
+    time.sleep(1.5)  # mid-run
+    proc.send_signal(sig)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == EXIT[sig], (stdout, err)
+    line = _one_line(err)
+    name = signal.Signals(sig).name
+    assert re.fullmatch(rf"interrupted \({name}\): stopped at step \d+ of 1000000; SUMO stopped; "
+                        rf"nothing was written to '{re.escape(str(out))}' .*", line), line
+    assert not out.exists() and _hidden(tmp_path) == []
+
+
+def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Path) -> None:
+    """The cause of the flaky Ctrl-C test: a background job of a non-interactive shell hands
+    SIG_IGN for SIGINT down to its children, and Python then never raises KeyboardInterrupt.
+    Every command installs its own handler, so Ctrl-C (kill -INT) still stops it."""
+    out = tmp_path / "run"
+    proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"], preexec=ignore_sigint)
+    wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == 130, (stdout, err)
+    assert _one_line(err).startswith("interrupted (SIGINT): stopped at step")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("when", ["start", "mid-run"])
+def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
+    out = tmp_path / "run"
+    proc = spawn(["run", "-c", "traci", "--steps", "1000000", "--out", str(out), "--quiet"])
+    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    assert isinstance(sumo, list) and len(sumo) == 1
+    if when == "mid-run":
+        time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == 143, (stdout, err)
+    assert _one_line(err).startswith("interrupted (SIGTERM): stopped at step")
+    assert not alive(sumo[0]), "sumo left running"
+    assert not out.exists() and _hidden(tmp_path) == []
+
+
+def test_sumo_killed_mid_run_is_one_error_line_exit_2(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = spawn(["run", "-c", "traci", "--steps", "1000000", "--out", str(out), "--quiet"])
+    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    assert isinstance(sumo, list)
+    time.sleep(2.0)
+    signal_pid = sumo[0]
+    os.kill(signal_pid, signal.SIGKILL)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == 2, (stdout, err)
+    line = _one_line(err)
+    assert line.startswith("error: lost the connection to SUMO (traci, port "), line
+    assert "SUMO has stopped or crashed" in line
+    assert children(proc.pid) == [] and not alive(signal_pid)
+    assert not out.exists() and _hidden(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------- train iin
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_train_iin_interrupted_keeps_a_loadable_model(tmp_path: Path, sig: int) -> None:
+    data = tmp_path / "d.parquet"
+    pairs_frame(n_traj=40, length=60).to_parquet(data)
+    out = tmp_path / "iin"
+    proc = spawn(["train", "iin", "--data", str(data), "--out", str(out), "--epochs", "100000",
+                  "--length", "20", "--hidden", "8"])
+    wait_for(lambda: (out / "train.yaml").is_file(), 90, "training to start", proc)
+    time.sleep(1.0)
+    proc.send_signal(sig)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == EXIT[sig], (stdout, err)
+    assert "interrupted after" in stdout and "best epoch kept in" in stdout, stdout
+    assert "Traceback" not in err and err.strip() == "", err
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["interrupted"] is True and summary["stopped"] == "interrupted"
+    from charsim.iin.model import load_iin
+
+    net = load_iin(out)
+    assert net.spec.hidden == 8
+    assert _hidden(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------- train policy
+
+def test_train_policy_sigterm_saves_a_checkpoint_exit_143(tmp_path: Path) -> None:
+    from tests.test_policy import tiny
+
+    cfgfile = tmp_path / "train.yaml"
+    cfgfile.write_text(yaml.safe_dump(tiny(steps=100_000).model_dump(mode="json")))
+    out = tmp_path / "run"
+    proc = spawn(["train", "policy", "--config", str(cfgfile), "--out", str(out)])
+    wait_for(lambda: (out / "checkpoints" / "latest.zip").is_file(), 150, "the first checkpoint", proc)
+    proc.send_signal(signal.SIGTERM)
+    code, stdout, err = finish(proc, timeout=120)
+    assert code == 143, (stdout, err)
+    assert "checkpoint saved" in stdout and f"--resume {out}" in stdout, stdout
+    assert "Traceback" not in err
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["steps"] < 100_000
+    assert not (out / "policy.zip").exists()
+    assert [p.name for p in (out / "checkpoints").glob(".*")] == []  # no half-written checkpoint
+
+
+def test_train_policy_interrupted_while_setting_up_writes_nothing(tmp_path: Path) -> None:
+    """SIGTERM before SAC has started: SUMO stopped, no run directory left to block a rerun."""
+    from tests.test_policy import tiny
+
+    cfgfile = tmp_path / "train.yaml"
+    cfgfile.write_text(yaml.safe_dump(tiny(steps=100_000).model_dump(mode="json")))
+    out = tmp_path / "run"
+    proc = spawn(["train", "policy", "--config", str(cfgfile), "--out", str(out)])
+    wait_for(lambda: _libsumo_loaded(proc.pid), 90, "SUMO to start", proc)
+    proc.send_signal(signal.SIGTERM)
+    code, stdout, err = finish(proc, timeout=60)
+    if code == 143 and "checkpoint saved" in stdout:  # a very fast machine got to SAC already
+        pytest.skip("training had started before the signal arrived")
+    assert code == 143, (stdout, err)
+    assert _one_line(err).startswith("interrupted (SIGTERM): nothing was written")
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------- data generate
+
+def test_data_generate_sigterm_leaves_no_dataset_and_no_staging(tmp_path: Path) -> None:
+    out = tmp_path / "d.parquet"
+    proc = spawn(["data", "generate", "--episodes", "1000", "--seed", "1", "--out", str(out),
+                  "--episode-s", "60", "--quiet"])
+    wait_for(lambda: _libsumo_loaded(proc.pid) or children(proc.pid), 60, "the simulation", proc)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    code, stdout, err = finish(proc, timeout=60)
+    assert code == 143, (stdout, err)
+    assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
+    assert list(tmp_path.iterdir()) == []
+    assert children(proc.pid) == []
