@@ -25,6 +25,7 @@ from charsim.policy.train import TrainConfig, default_training_scenario, train_p
 from charsim.policy.vecenv import SlotReplayBuffer, SlotVecEnv
 from charsim.session import Session
 from tests.conftest import make_cfg
+from tests.procs import default_signals
 
 TINY_SAC = {"learning_starts": 64, "buffer_size": 4000, "batch_size": 32, "net_arch": [32, 32],
             "gradient_steps": 1}
@@ -174,8 +175,12 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
     cfgfile.write_text(yaml.safe_dump(tc.model_dump(mode="json")))
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # default dispositions: under 'make test &' (a background job of a non-interactive
+    # shell) the child would inherit SIG_IGN for SIGINT (charsim installs its own handler
+    # too, see tests/test_faults.py, but the test must not depend on how it was started)
     proc = subprocess.Popen([sys.executable, "-m", "charsim", "train", "policy", "--config", str(cfgfile),
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                            preexec_fn=default_signals)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "checkpoints" / "latest.zip").is_file():
         time.sleep(0.5)
