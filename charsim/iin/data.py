@@ -178,6 +178,11 @@ def read_pairs(path: str | Path, n_char: int = 3) -> TrajectorySet:
         what = missing or ["obs_*" if not obs_c else "act_*"]
         raise ConfigError(f"dataset '{p}' lacks column(s) {', '.join(what)}; "
                           "expected the schema of 'charsim data generate'")
+    for prefix, have in (("obs_", obs_c), ("act_", act_c)):  # obs_0..obs_{k-1}, no gap
+        gap = [f"{prefix}{i}" for i in range(int(have[-1][len(prefix):]) + 1) if f"{prefix}{i}" not in have]
+        if gap:
+            raise ConfigError(f"dataset '{p}' lacks column(s) {', '.join(gap)}; "
+                              "expected the schema of 'charsim data generate'")
     cols = need + obs_c + act_c + (["vehicle_id"] if "vehicle_id" in schema_cols else [])
     for c in cols:
         if schema_cols.count(c) > 1:
