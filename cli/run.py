@@ -6,13 +6,14 @@ from datetime import datetime
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from charsim import schema
-from charsim.cli.common import Interrupted, console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, interrupted
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -106,10 +107,11 @@ def register(app: typer.Typer) -> None:
             live_view = session.hooks.get("inference") is not None
             try:
                 _loop(session, quiet, live_view)
-            except KeyboardInterrupt:
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
                 kept = session.save(complete=False)
-                raise Interrupted(f"stopped at step {session.index}/{session.total_steps}; "
-                                  f"what was recorded is in {kept} (summary.json: complete false)") from None
+                raise interrupted(f"stopped at step {session.index} of {session.total_steps}; SUMO "
+                                  f"stopped; what was recorded is in '{kept}' (summary.json: "
+                                  "complete false)") from None
             session.save()
         _print_summary(session.summary(), out_dir)
         if session.hooks.get("inference") is not None:
@@ -142,7 +144,7 @@ def _loop(session, quiet: bool, live_view: bool) -> None:  # noqa: ANN001
 
 
 def _print_summary(s: dict, out_dir: Path) -> None:
-    t = Table(title=f"charsim run — {s['scenario']} (seed {s['seed']}, {s['controller']})")
+    t = Table(title=f"charsim run — {escape(str(s['scenario']))} (seed {s['seed']}, {s['controller']})")
     t.add_column("")
     t.add_column("all", justify="right")
     t.add_column("controlled", justify="right")
@@ -154,7 +156,7 @@ def _print_summary(s: dict, out_dir: Path) -> None:
     t.add_row("mean speed [m/s]", "", f"{ms:.2f}" if ms is not None else "-")
     console.print(t)
     console.print(f"simulated {s['sim_time_s']:.1f} s in {s['wall_time_s']:.1f} s wall; "
-                  f"results in [bold]{out_dir}[/]")
+                  f"results in [bold]{escape(str(out_dir))}[/]")
 
 
 LIVE_ROWS = 12

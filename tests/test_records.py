@@ -141,7 +141,8 @@ def test_cli_run_interrupted_keeps_what_it_recorded(tmp_path: Path, sig: int, co
     _, err = p.communicate(timeout=60)
     assert p.returncode == code, err
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("interrupted: stopped at step"), err
+    name = "SIGINT" if sig == signal.SIGINT else "SIGTERM"
+    assert len(lines) == 1 and lines[0].startswith(f"interrupted ({name}): stopped at step"), err
     assert str(partial) in lines[0]
     summary = json.loads((partial / "summary.json").read_text())
     assert summary["complete"] is False and summary["steps"] >= 500

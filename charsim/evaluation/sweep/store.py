@@ -70,7 +70,7 @@ def check_out(out: Path, record: dict[str, Any], overwrite: bool) -> bool:
     """
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output path '{out}' exists and is not a directory")
-    io._check_parent(out, create=False)
+    io._check_parent(out, create=False, probe=True)
     if not out.exists() or not any(out.iterdir()):
         return False
     spec_file = out / SPEC_FILE
