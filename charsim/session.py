@@ -237,6 +237,21 @@ class Session:
             t.stream_to(staging, int(chunk_steps))
         return staging
 
+    def abandon(self) -> Path | None:
+        """A streamed run that failed or was stopped before :meth:`save`: keep its
+        ``.partial`` directory if records reached disk (each part readable, the marker file
+        says the run is incomplete) and return it; otherwise remove it and return ``None``."""
+        if self._stream is None:
+            return None
+        staging = self._stream[0]
+        self._stream = None
+        if staging.exists() and _has_parts(staging):
+            (staging / INCOMPLETE).write_text("this run failed before it was saved: its records "
+                                              "up to the last chunk are in *.parts/\n")
+            return staging
+        shutil.rmtree(staging, ignore_errors=True)
+        return None
+
     @property
     def run_dir(self) -> Path | None:
         """Where :meth:`record_to` is writing (the ``.partial`` directory), if anywhere."""
@@ -389,6 +404,10 @@ class Session:
         for t in self._tables.values():
             t.moved(target)
         return target
+
+
+def _has_parts(staging: Path) -> bool:
+    return any(staging.glob("*.parts/part-*.parquet"))
 
 
 def _clear_stale_partial(staging: Path) -> None:

@@ -101,18 +101,28 @@ def register(app: typer.Typer) -> None:
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         session = build_session(cfg)
-        with session:
-            # records stream into OUT.partial/ as the run goes; moved to OUT when complete
-            session.record_to(out_dir, overwrite=overwrite)
-            live_view = session.hooks.get("inference") is not None
-            try:
+        # records stream into OUT.partial/ as the run goes; moved to OUT when complete
+        session.record_to(out_dir, overwrite=overwrite)
+        live_view = session.hooks.get("inference") is not None
+        try:
+            with session:  # SUMO is stopped on every way out
                 _loop(session, quiet, live_view)
-            except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
-                kept = session.save(complete=False)
-                raise interrupted(f"stopped at step {session.index} of {session.total_steps}; SUMO "
-                                  f"stopped; what was recorded is in '{kept}' (summary.json: "
-                                  "complete false)") from None
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
+            where = f"stopped at step {session.index} of {session.total_steps}; SUMO stopped"
+            if session.index == 0:
+                session.abandon()
+                raise interrupted(f"{where}; nothing was written to '{out_dir}'") from None
+            kept = session.save(complete=False)
+            raise interrupted(f"{where}; what was recorded is in '{kept}' (summary.json: "
+                              "complete false)") from None
+        except BaseException:
+            session.abandon()  # an error: keep the streamed parts, if any, marked incomplete
+            raise
+        try:
             session.save()
+        except BaseException:
+            session.abandon()
+            raise
         _print_summary(session.summary(), out_dir)
         if session.hooks.get("inference") is not None:
             _print_accuracy(session, quiet)

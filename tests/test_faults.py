@@ -47,7 +47,7 @@ def _libsumo_loaded(pid: int) -> bool:
 # ---------------------------------------------------------------------------- run
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_run_interrupted_mid_run_says_so_and_writes_nothing(tmp_path: Path, sig: int) -> None:
+def test_run_interrupted_mid_run_says_so_and_keeps_what_it_recorded(tmp_path: Path, sig: int) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"])
     wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
@@ -57,9 +57,15 @@ def test_run_interrupted_mid_run_says_so_and_writes_nothing(tmp_path: Path, sig:
     assert code == EXIT[sig], (stdout, err)
     line = _one_line(err)
     name = signal.Signals(sig).name
-    assert re.fullmatch(rf"interrupted \({name}\): stopped at step \d+ of 1000000; SUMO stopped; "
-                        rf"nothing was written to '{re.escape(str(out))}' .*", line), line
+    partial = tmp_path / "run.partial"
+    m = re.fullmatch(rf"interrupted \({name}\): stopped at step (\d+) of 1000000; SUMO stopped; "
+                     rf"what was recorded is in '{re.escape(str(partial))}' \(summary.json: complete "
+                     r"false\)", line)
+    assert m, line
     assert not out.exists() and _hidden(tmp_path) == []
+    summary = json.loads((partial / "summary.json").read_text())
+    assert summary["complete"] is False and summary["steps"] == int(m.group(1))
+    assert (partial / "steps.parquet").is_file() and (partial / "INCOMPLETE").is_file()
 
 
 def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Path) -> None:
@@ -73,8 +79,10 @@ def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Pat
     proc.send_signal(signal.SIGINT)
     code, stdout, err = finish(proc, timeout=60)
     assert code == 130, (stdout, err)
-    assert _one_line(err).startswith("interrupted (SIGINT): stopped at step")
-    assert not out.exists()
+    line = _one_line(err)
+    assert line.startswith("interrupted (SIGINT): stopped at step"), line
+    kept = (tmp_path / "run.partial" / "summary.json").is_file()
+    assert not out.exists() and kept == ("what was recorded is in" in line), line  # step 0: nothing
 
 
 @pytest.mark.parametrize("when", ["start", "mid-run"])

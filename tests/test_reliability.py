@@ -229,7 +229,7 @@ def test_disk_full_while_saving_a_run_leaves_nothing(tmp_path: Path,
     mnt = small_fs("64k")  # the probe fits, the ~200 kB run does not
     line = one_error(invoke("run", "--steps", "300", "--out", str(mnt / "run"), "--quiet"))
     assert "No space left on device" in line, line
-    assert list(mnt.iterdir()) == []  # staging removed, no half run
+    assert list(mnt.iterdir()) == []  # nothing streamed yet: staging removed, no half run
 
 
 def test_disk_full_while_writing_a_dataset_leaves_nothing(tmp_path: Path,
@@ -344,7 +344,8 @@ def test_train_policy_input_error_prints_no_progress_bar(tmp_path: Path) -> None
 
 
 def test_sweep_lock_is_removed_when_the_sweep_ends(tmp_path: Path) -> None:
-    from charsim.evaluation.densities import _LOCK, _locked
+    from charsim.evaluation.sweep.store import LOCK_FILE as _LOCK
+    from charsim.evaluation.sweep.store import locked as _locked
 
     with _locked(tmp_path):
         assert (tmp_path / _LOCK).is_file()
