@@ -283,7 +283,7 @@ def densities(
     on_interrupt(f"finished cells are kept in '{out_dir / 'cells'}'; rerun the same command "
                  "to resume")
     progress = Progress(TextColumn("[bold]eval densities[/]"), BarColumn(),
-                        TextColumn("{task.completed}/{task.total} cells"), TextColumn("{task.fields[info]}"),
+                        TextColumn("{task.completed}/{task.total} cells"), TextColumn("{task.fields[info]}", markup=False),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet)
     task = None
 
@@ -301,8 +301,6 @@ def densities(
         if task is not None:
             progress.stop()
     r = res.results
-    from rich.markup import escape
-
     t = Table(title=f"density sweep — {len(r)} cells", caption=escape(
         "density [veh/h per entry]; acc / prior: accuracy of the IIN / of the prior guess; "
         "speed [m/s]; thru: throughput [veh/h]; coll/tp: collisions/teleports"), show_edge=False)
@@ -314,7 +312,7 @@ def densities(
         return "-" if v != v else f"{v:.{d}f}"  # NaN: no vehicle scored
 
     for row in r.itertuples(index=False):
-        t.add_row(f"{row.density:g}", f"{row.noise:g}", str(row.seed), row.net, f(row.accuracy_mean),
+        t.add_row(f"{row.density:g}", f"{row.noise:g}", str(row.seed), escape(str(row.net)), f(row.accuracy_mean),
                   f(row.prior_accuracy_mean), f(row.mean_speed_mps, 2), f(row.throughput_veh_h, 0),
                   f"{row.collisions}/{row.teleports}")
     console.print(t)

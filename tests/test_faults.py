@@ -176,15 +176,18 @@ def test_train_policy_interrupted_while_setting_up_writes_nothing(tmp_path: Path
 
 # ---------------------------------------------------------------------------- data generate
 
-def test_data_generate_sigterm_leaves_no_dataset_and_no_staging(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_data_generate_sigterm_leaves_no_dataset_no_staging_no_worker(tmp_path: Path,
+                                                                     workers: int) -> None:
     out = tmp_path / "d.parquet"
     proc = spawn(["data", "generate", "--episodes", "1000", "--seed", "1", "--out", str(out),
-                  "--episode-s", "60", "--quiet"])
+                  "--episode-s", "60", "--workers", str(workers), "--quiet"])
     wait_for(lambda: _libsumo_loaded(proc.pid) or children(proc.pid), 60, "the simulation", proc)
-    time.sleep(2.0)
+    time.sleep(3.0)
+    seen = children(proc.pid)  # the pool's workers (and its resource tracker), if any
     proc.send_signal(signal.SIGTERM)
-    code, stdout, err = finish(proc, timeout=60)
+    code, stdout, err = finish(proc, timeout=90)
     assert code == 143, (stdout, err)
     assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
     assert list(tmp_path.iterdir()) == []
-    assert children(proc.pid) == []
+    wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")

@@ -37,17 +37,22 @@ PAIR_LIMIT = 1.0e4
 def checked_pairs(x: np.ndarray, where: str) -> np.ndarray:
     """``x`` (..., D) if every value is finite, with values beyond :data:`PAIR_LIMIT` clipped.
 
-    One reduction in the common case (all finite and in range): cheap enough for the
-    online IIN's per-step update.
+    The common case (all finite and in range) costs one dot product, cheap enough for
+    the online IIN's per-step update: a sum of squares <= PAIR_LIMIT**2 bounds every
+    element, and is NaN or inf as soon as one element is.
 
     Raises:
         ValueError: a NaN or infinite value; the message names its row and column.
     """
     a = np.asarray(x)
+    if a.dtype.kind != "f":  # integer squares would wrap around silently
+        a = a.astype(np.float64)
     if a.size == 0:
         return a
+    if float(np.vdot(a, a)) <= PAIR_LIMIT * PAIR_LIMIT:  # False for NaN as well
+        return a
     m = float(np.max(np.abs(a)))
-    if m <= PAIR_LIMIT:  # False for NaN as well
+    if m <= PAIR_LIMIT:  # many moderate values: the sum was large, no element is
         return a
     if not math.isfinite(m):
         bad = np.argwhere(~np.isfinite(a))[0]
