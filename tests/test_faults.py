@@ -191,3 +191,36 @@ def test_data_generate_sigterm_leaves_no_dataset_no_staging_no_worker(tmp_path: 
     assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
     assert list(tmp_path.iterdir()) == []
     wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")
+
+
+# ---------------------------------------------------------------------------- eval densities
+
+def test_eval_densities_sigint_keeps_finished_cells_and_the_rerun_resumes(tmp_path: Path) -> None:
+    import torch
+    from typer.testing import CliRunner
+
+    from charsim.cli.app import app
+    from charsim.iin.model import IINNet, IINSpec, save_iin
+
+    torch.manual_seed(0)
+    iin = tmp_path / "iin"
+    save_iin(IINNet(IINSpec(hidden=16)), iin)
+    out = tmp_path / "sweep"
+    args = ["eval", "densities", "--densities", "300,600,900", "--seeds", "2", "--steps", "150",
+            "--iin", str(iin), "--out", str(out), "-q"]
+    proc = spawn(args)
+    wait_for(lambda: list((out / "cells").glob("*.json")), 150, "the first finished cell", proc)
+    seen = children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    code, stdout, err = finish(proc, timeout=90)
+    assert code == 130, (stdout, err)
+    assert _one_line(err) == (f"interrupted (SIGINT): finished cells are kept in '{out / 'cells'}'; "
+                              "rerun the same command to resume")
+    kept = sorted(p.stem for p in (out / "cells").glob("*.json"))
+    assert 1 <= len(kept) < 3
+    assert _hidden(out) == []  # no lock, no temp file of a half-written cell
+    wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert f"skipped {len(kept)} already finished" in res.output
+    assert len(list((out / "cells").glob("*.json"))) == 3 and _hidden(out) == []
