@@ -12,7 +12,7 @@ from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from charsim.cli.common import console, errors_to_exit, interrupted
+from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -99,6 +99,7 @@ def register(app: typer.Typer) -> None:
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
+        on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
         session = Session(cfg)
         try:
             with session:  # SUMO is stopped on every way out

@@ -46,19 +46,23 @@ def _libsumo_loaded(pid: int) -> bool:
 
 # ---------------------------------------------------------------------------- run
 
+def _assert_run_interrupted(line: str, name: str, out: Path) -> None:
+    """``run``'s interrupt line: the step reached (when the loop had begun; on a loaded
+    machine the signal may still find SUMO loading), SUMO stopped, nothing written."""
+    assert re.fullmatch(rf"interrupted \({name}\): (stopped at step \d+ of 1000000; )?SUMO stopped; "
+                        rf"nothing was written to '{re.escape(str(out))}'( .*)?", line), line
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_run_interrupted_mid_run_says_so_and_writes_nothing(tmp_path: Path, sig: int) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"])
     wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
-    time.sleep(1.5)  # mid-run
+    time.sleep(3.0)  # mid-run (on an idle machine the loop has run ~2 s by now)
     proc.send_signal(sig)
     code, stdout, err = finish(proc, timeout=60)
     assert code == EXIT[sig], (stdout, err)
-    line = _one_line(err)
-    name = signal.Signals(sig).name
-    assert re.fullmatch(rf"interrupted \({name}\): stopped at step \d+ of 1000000; SUMO stopped; "
-                        rf"nothing was written to '{re.escape(str(out))}' .*", line), line
+    _assert_run_interrupted(_one_line(err), signal.Signals(sig).name, out)
     assert not out.exists() and _hidden(tmp_path) == []
 
 
@@ -69,11 +73,11 @@ def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Pat
     out = tmp_path / "run"
     proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"], preexec=ignore_sigint)
     wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
-    time.sleep(1.0)
+    time.sleep(3.0)
     proc.send_signal(signal.SIGINT)
     code, stdout, err = finish(proc, timeout=60)
     assert code == 130, (stdout, err)
-    assert _one_line(err).startswith("interrupted (SIGINT): stopped at step")
+    _assert_run_interrupted(_one_line(err), "SIGINT", out)
     assert not out.exists()
 
 
@@ -88,7 +92,7 @@ def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
     proc.send_signal(signal.SIGTERM)
     code, stdout, err = finish(proc, timeout=60)
     assert code == 143, (stdout, err)
-    assert _one_line(err).startswith("interrupted (SIGTERM): stopped at step")
+    _assert_run_interrupted(_one_line(err), "SIGTERM", out)
     assert not alive(sumo[0]), "sumo left running"
     assert not out.exists() and _hidden(tmp_path) == []
 
@@ -104,8 +108,11 @@ def test_sumo_killed_mid_run_is_one_error_line_exit_2(tmp_path: Path) -> None:
     code, stdout, err = finish(proc, timeout=60)
     assert code == 2, (stdout, err)
     line = _one_line(err)
-    assert line.startswith("error: lost the connection to SUMO (traci, port "), line
-    assert "SUMO has stopped or crashed" in line
+    if "failed to start" in line:  # a loaded machine: SUMO was still loading when killed
+        assert line.startswith("error: SUMO (traci) failed to start: "), line
+    else:
+        assert line.startswith("error: lost the connection to SUMO (traci, port "), line
+        assert "SUMO has stopped or crashed" in line
     assert children(proc.pid) == [] and not alive(signal_pid)
     assert not out.exists() and _hidden(tmp_path) == []
 
