@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from charsim import schema
-from charsim.cli.common import console, errors_to_exit, interrupted
+from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -100,11 +100,12 @@ def register(app: typer.Typer) -> None:
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
+        on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
         session = build_session(cfg)
-        # records stream into OUT.partial/ as the run goes; moved to OUT when complete
-        session.record_to(out_dir, overwrite=overwrite)
         live_view = session.hooks.get("inference") is not None
         try:
+            # records stream into OUT.partial/ as the run goes; moved to OUT when complete
+            session.record_to(out_dir, overwrite=overwrite)
             with session:  # SUMO is stopped on every way out
                 _loop(session, quiet, live_view)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)

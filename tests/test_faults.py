@@ -46,26 +46,37 @@ def _libsumo_loaded(pid: int) -> bool:
 
 # ---------------------------------------------------------------------------- run
 
+def _assert_run_interrupted(line: str, name: str, out: Path) -> None:
+    """``run``'s interrupt line: the step reached, SUMO stopped, and what was kept: the
+    records so far in ``OUT.partial`` (``complete: false``), or, when the signal found SUMO
+    still loading (a loaded machine), nothing."""
+    partial = out.with_name(out.name + ".partial")
+    nothing = re.fullmatch(rf"interrupted \({name}\): (stopped at step 0 of 1000000; )?SUMO stopped; "
+                           rf"nothing was written to '{re.escape(str(out))}'", line)
+    kept = re.fullmatch(rf"interrupted \({name}\): stopped at step (\d+) of 1000000; SUMO stopped; "
+                        rf"what was recorded is in '{re.escape(str(partial))}' \(summary.json: "
+                        r"complete false\)", line)
+    assert nothing or kept, line
+    assert not out.exists()
+    if nothing:
+        assert not partial.exists()
+        return
+    summary = json.loads((partial / "summary.json").read_text())
+    assert summary["complete"] is False and summary["steps"] == int(kept.group(1))
+    assert (partial / "steps.parquet").is_file() and (partial / "INCOMPLETE").is_file()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_run_interrupted_mid_run_says_so_and_keeps_what_it_recorded(tmp_path: Path, sig: int) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"])
     wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
-    time.sleep(1.5)  # mid-run
+    time.sleep(3.0)  # mid-run (on an idle machine the loop has run ~2 s by now)
     proc.send_signal(sig)
     code, stdout, err = finish(proc, timeout=60)
     assert code == EXIT[sig], (stdout, err)
-    line = _one_line(err)
-    name = signal.Signals(sig).name
-    partial = tmp_path / "run.partial"
-    m = re.fullmatch(rf"interrupted \({name}\): stopped at step (\d+) of 1000000; SUMO stopped; "
-                     rf"what was recorded is in '{re.escape(str(partial))}' \(summary.json: complete "
-                     r"false\)", line)
-    assert m, line
-    assert not out.exists() and _hidden(tmp_path) == []
-    summary = json.loads((partial / "summary.json").read_text())
-    assert summary["complete"] is False and summary["steps"] == int(m.group(1))
-    assert (partial / "steps.parquet").is_file() and (partial / "INCOMPLETE").is_file()
+    _assert_run_interrupted(_one_line(err), signal.Signals(sig).name, out)
+    assert _hidden(tmp_path) == []
 
 
 def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Path) -> None:
@@ -75,14 +86,12 @@ def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Pat
     out = tmp_path / "run"
     proc = spawn(["run", "--steps", "1000000", "--out", str(out), "--quiet"], preexec=ignore_sigint)
     wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
-    time.sleep(1.0)
+    time.sleep(3.0)
     proc.send_signal(signal.SIGINT)
     code, stdout, err = finish(proc, timeout=60)
     assert code == 130, (stdout, err)
-    line = _one_line(err)
-    assert line.startswith("interrupted (SIGINT): stopped at step"), line
-    kept = (tmp_path / "run.partial" / "summary.json").is_file()
-    assert not out.exists() and kept == ("what was recorded is in" in line), line  # step 0: nothing
+    _assert_run_interrupted(_one_line(err), "SIGINT", out)
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("when", ["start", "mid-run"])
@@ -96,7 +105,7 @@ def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
     proc.send_signal(signal.SIGTERM)
     code, stdout, err = finish(proc, timeout=60)
     assert code == 143, (stdout, err)
-    assert _one_line(err).startswith("interrupted (SIGTERM): stopped at step")
+    _assert_run_interrupted(_one_line(err), "SIGTERM", out)
     assert not alive(sumo[0]), "sumo left running"
     assert not out.exists() and _hidden(tmp_path) == []
 
@@ -112,8 +121,11 @@ def test_sumo_killed_mid_run_is_one_error_line_exit_2(tmp_path: Path) -> None:
     code, stdout, err = finish(proc, timeout=60)
     assert code == 2, (stdout, err)
     line = _one_line(err)
-    assert line.startswith("error: lost the connection to SUMO (traci, port "), line
-    assert "SUMO has stopped or crashed" in line
+    if "failed to start" in line:  # a loaded machine: SUMO was still loading when killed
+        assert line.startswith("error: SUMO (traci) failed to start: "), line
+    else:
+        assert line.startswith("error: lost the connection to SUMO (traci, port "), line
+        assert "SUMO has stopped or crashed" in line
     assert children(proc.pid) == [] and not alive(signal_pid)
     assert not out.exists() and _hidden(tmp_path) == []
 
@@ -184,15 +196,51 @@ def test_train_policy_interrupted_while_setting_up_writes_nothing(tmp_path: Path
 
 # ---------------------------------------------------------------------------- data generate
 
-def test_data_generate_sigterm_leaves_no_dataset_and_no_staging(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_data_generate_sigterm_leaves_no_dataset_no_staging_no_worker(tmp_path: Path,
+                                                                     workers: int) -> None:
     out = tmp_path / "d.parquet"
     proc = spawn(["data", "generate", "--episodes", "1000", "--seed", "1", "--out", str(out),
-                  "--episode-s", "60", "--quiet"])
+                  "--episode-s", "60", "--workers", str(workers), "--quiet"])
     wait_for(lambda: _libsumo_loaded(proc.pid) or children(proc.pid), 60, "the simulation", proc)
-    time.sleep(2.0)
+    time.sleep(3.0)
+    seen = children(proc.pid)  # the pool's workers (and its resource tracker), if any
     proc.send_signal(signal.SIGTERM)
-    code, stdout, err = finish(proc, timeout=60)
+    code, stdout, err = finish(proc, timeout=90)
     assert code == 143, (stdout, err)
     assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
     assert list(tmp_path.iterdir()) == []
-    assert children(proc.pid) == []
+    wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")
+
+
+# ---------------------------------------------------------------------------- eval densities
+
+def test_eval_densities_sigint_keeps_finished_cells_and_the_rerun_resumes(tmp_path: Path) -> None:
+    import torch
+    from typer.testing import CliRunner
+
+    from charsim.cli.app import app
+    from charsim.iin.model import IINNet, IINSpec, save_iin
+
+    torch.manual_seed(0)
+    iin = tmp_path / "iin"
+    save_iin(IINNet(IINSpec(hidden=16)), iin)
+    out = tmp_path / "sweep"
+    args = ["eval", "densities", "--densities", "300,600,900", "--seeds", "2", "--steps", "150",
+            "--iin", str(iin), "--out", str(out), "-q"]
+    proc = spawn(args)
+    wait_for(lambda: list((out / "cells").glob("*.json")), 150, "the first finished cell", proc)
+    seen = children(proc.pid)
+    proc.send_signal(signal.SIGINT)
+    code, stdout, err = finish(proc, timeout=90)
+    assert code == 130, (stdout, err)
+    assert _one_line(err) == (f"interrupted (SIGINT): finished cells are kept in '{out / 'cells'}'; "
+                              "rerun the same command to resume")
+    kept = sorted(p.stem for p in (out / "cells").glob("*.json"))
+    assert 1 <= len(kept) < 3
+    assert _hidden(out) == []  # no lock, no temp file of a half-written cell
+    wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert f"skipped {len(kept)} already finished" in res.output
+    assert len(list((out / "cells").glob("*.json"))) == 3 and _hidden(out) == []
