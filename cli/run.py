@@ -109,8 +109,9 @@ def register(app: typer.Typer) -> None:
             with session:  # SUMO is stopped on every way out
                 _loop(session, quiet, live_view)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
-            where = f"stopped at step {session.index} of {session.total_steps}; SUMO stopped"
-            if session.index == 0:
+            done = session.world.step_count  # what summary.json will say
+            where = f"stopped at step {done} of {session.total_steps}; SUMO stopped"
+            if done == 0:
                 session.abandon()
                 raise interrupted(f"{where}; nothing was written to '{out_dir}'") from None
             kept = session.save(complete=False)
