@@ -34,7 +34,7 @@ def _root(
 
 
 def _mount() -> None:
-    from charsim.cli import data, evaluate, infer, net, run, train
+    from charsim.cli import data, evaluate, infer, net, run, serve, train
 
     app.add_typer(net.app, name="net", help="Build and check SUMO networks.")
     app.add_typer(train.app, name="train", help="Train models: the universal policy and the IIN.")
@@ -42,6 +42,7 @@ def _mount() -> None:
     app.add_typer(evaluate.app, name="eval", help="Evaluate: the policy and IIN bars, the paper reproduction, density sweeps.")
     run.register(app)
     infer.register(app)
+    serve.register(app)
 
 
 _mount()

@@ -96,6 +96,29 @@ class _Agent:
     outcome: Outcome = "running"
 
 
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """Every vehicle in the network at one moment (see :meth:`World.snapshot`).
+
+    Per-vehicle lists are aligned with ``ids``: ``kind`` (controlled | background |
+    external), ``x``, ``y`` [m], ``angle`` [deg, SUMO's: 0 = north, clockwise], ``speed``
+    [m/s], ``lane`` and ``edge`` ids. ``events``: (vehicle id, ``arrived`` | ``collision`` |
+    ``teleport``) of the last SUMO step.
+    """
+
+    step: int
+    time: float  # [s]
+    ids: list[str]
+    kind: list[str]
+    x: list[float]
+    y: list[float]
+    angle: list[float]
+    speed: list[float]
+    lane: list[str]
+    edge: list[str]
+    events: list[tuple[str, str]]
+
+
 class World:
     """One SUMO simulation of a scenario.
 
@@ -706,6 +729,45 @@ class World:
             self.api.vehicle.setParameter(vid, key, value)
         except self._sumo_errors:
             log.debug("vehicle %s left before parameter %s was set", vid, key)
+
+    def snapshot(self) -> WorldSnapshot:
+        """Every vehicle in the network now and what ended in the last SUMO step.
+
+        Read-only (it changes nothing in the simulation): for live views and the service.
+        ``kind`` is ``controlled`` (a charsim RL vehicle), ``background`` (inserted by the
+        world's demand) or ``external`` (added by another TraCI client).
+        """
+        api = self.api
+        veh = api.vehicle
+        ids = list(veh.getIDList())
+        kinds: list[str] = []
+        x: list[float] = []
+        y: list[float] = []
+        angle: list[float] = []
+        speed: list[float] = []
+        lane: list[str] = []
+        edge: list[str] = []
+        agents, records = self.agents, self.records
+        for vid in ids:
+            kinds.append("controlled" if vid in agents else "background" if vid in records
+                         else "external")
+            px, py = veh.getPosition(vid)
+            x.append(px)
+            y.append(py)
+            angle.append(veh.getAngle(vid))
+            speed.append(veh.getSpeed(vid))
+            lane.append(veh.getLaneID(vid))
+            edge.append(veh.getRoadID(vid))
+        events: list[tuple[str, str]] = []
+        if self.step_count:
+            sim = api.simulation
+            for col in sim.getCollisions():
+                events.append((col.collider, "collision"))
+                events.append((col.victim, "collision"))
+            events.extend((vid, "teleport") for vid in sim.getStartingTeleportIDList())
+            events.extend((vid, "arrived") for vid in sim.getArrivedIDList())
+        return WorldSnapshot(self.step_count, self.time, ids, kinds, x, y, angle, speed, lane,
+                             edge, events)
 
     def vehicle_count(self) -> int:
         """Vehicles now in the network."""

@@ -1,0 +1,478 @@
+"""The FastAPI app of ``charsim serve``: sessions, streams, inference and the web view.
+
+    app = create_app(ServiceSettings(token="s3cret", max_sessions=4))
+    uvicorn.run(app, host="127.0.0.1", port=8000)
+
+Everything under ``/v1`` is JSON (pydantic models in :mod:`charsim.service.models`,
+OpenAPI at ``/openapi.json``, docs at ``/docs``). Errors are ``{"error", "field"}`` with a
+4xx code; bad input never gives a 5xx. This module never imports libsumo: sessions run in
+workers (:mod:`charsim.service.worker`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from charsim import __version__, spaces
+from charsim.service import models as m
+from charsim.service.manager import SessionManager, ServiceError, default_max_sessions
+
+log = logging.getLogger(__name__)
+
+MAX_BODY = 1 << 20  # [bytes] request bodies over 1 MiB -> 413
+MAX_WS_MESSAGE = 1 << 20  # [bytes]
+# Fields a remote client may not set: they name files on the server.
+SERVER_PATHS = ("net", "vtypes", "control.model")
+SHIPPED_IINS = ("lstm", "ff")
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Settings of one server.
+
+    Attributes:
+        token: the bearer token every request needs (``None``: no auth, loopback only).
+        max_sessions: sessions at once (each holds a worker and a CPU).
+        runs_dir: parent of the sessions' run directories.
+        backend: ``process`` or ``ray``; ``address``: the Ray cluster for ``ray``.
+    """
+
+    token: str | None = None
+    max_sessions: int = default_max_sessions()
+    runs_dir: str = "runs/service"
+    backend: str = "process"
+    address: str | None = None
+
+
+# ---------------------------------------------------------------------- scenario resolution
+def _field_of(loc: tuple[Any, ...] | list[Any]) -> str:
+    return ".".join(str(p) for p in loc)
+
+
+def resolve_scenario(body: m.SessionCreate) -> dict[str, Any]:
+    """The validated scenario (plain dict) of a create request.
+
+    Raises:
+        ServiceError: 422 naming the field (``scenario.<path>`` or ``overrides.<key>``).
+    """
+    from charsim.config import ScenarioConfig, example_scenarios, read_yaml_mapping
+
+    if isinstance(body.scenario, str):
+        shipped = example_scenarios()
+        if body.scenario not in shipped:
+            raise ServiceError(422, f"scenario {body.scenario!r} is not a shipped scenario; "
+                                    f"shipped: {', '.join(sorted(shipped))} (or give one inline)",
+                               field="scenario")
+        data = read_yaml_mapping(shipped[body.scenario], what="scenario")
+        where = "scenario"
+    else:
+        data = dict(body.scenario)
+        where = "scenario"
+    try:
+        base = ScenarioConfig.model_validate(data)
+    except ValidationError as exc:
+        raise _config_error(exc, where) from None
+    for key in SERVER_PATHS:
+        node: Any = data
+        for part in key.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            raise ServiceError(422, f"{where}.{key}: the service runs shipped networks and models "
+                                    "only; files on the server cannot be chosen", field=f"{where}.{key}")
+    merged = base.model_dump(mode="json")
+    for key, value in body.overrides.items():
+        parts = key.split(".")
+        if key in SERVER_PATHS:
+            raise ServiceError(422, f"overrides.{key}: the service runs shipped networks and "
+                                    "models only; files on the server cannot be chosen",
+                               field=f"overrides.{key}")
+        node = merged
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part) if isinstance(node, dict) else None
+            if not isinstance(child, dict):
+                raise ServiceError(422, f"overrides.{key}: unknown config section "
+                                        f"{'.'.join(parts[:depth + 1])!r}", field=f"overrides.{key}")
+            node = child
+        if parts[-1] not in node:
+            raise ServiceError(422, f"overrides.{key}: unknown field {parts[-1]!r}",
+                               field=f"overrides.{key}")
+        node[parts[-1]] = value
+    model = merged.get("inference", {}).get("model")
+    if model is not None:
+        if model not in SHIPPED_IINS:
+            raise ServiceError(422, f"inference.model={model!r}: the service runs the shipped IINs "
+                                    f"only; valid: {', '.join(SHIPPED_IINS)}", field="inference.model")
+        from charsim.iin.model import shipped_iin_path
+
+        merged["inference"]["model"] = str(shipped_iin_path(model))
+    if merged.get("sim", {}).get("gui"):
+        raise ServiceError(422, "sim.gui=true: the service runs headless", field="sim.gui")
+    try:
+        cfg = ScenarioConfig.model_validate(merged)
+    except ValidationError as exc:
+        raise _config_error(exc, "overrides" if body.overrides else where) from None
+    return cfg.model_dump(mode="json")
+
+
+def _config_error(exc: ValidationError, where: str) -> ServiceError:
+    err = exc.errors()[0]
+    loc = _field_of(err["loc"])
+    field = f"{where}.{loc}" if loc else where
+    if err["type"] == "extra_forbidden":
+        return ServiceError(422, f"{field}: unknown field", field=field)
+    msg = err["msg"].removeprefix("Value error, ")
+    value = err.get("input")
+    shown = "" if isinstance(value, dict) else f"={value!r}"
+    return ServiceError(422, f"{field}{shown}: {msg}", field=field)
+
+
+# ---------------------------------------------------------------------- ASGI middleware
+def _json_bytes(status: int, error: str, field: str | None = None) -> bytes:
+    return json.dumps({"error": error, "field": field}).encode()
+
+
+class LimitsAndAuth:
+    """Pure ASGI middleware: bearer-token auth (HTTP and WebSocket) and the body limit.
+
+    The token is compared in constant time (:func:`hmac.compare_digest`). HTML pages and
+    WebSockets also take it as ``?token=`` (a browser cannot set headers on those); the
+    schema, the docs page and static assets carry no data and need none.
+    """
+
+    PUBLIC = ("/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/favicon.ico")
+
+    def __init__(self, app: ASGIApp, token: str | None, max_body: int = MAX_BODY) -> None:
+        self.app = app
+        self.token = token.encode() if token else None
+        self.max_body = max_body
+
+    def _authorised(self, scope: Scope, allow_query: bool) -> bool:
+        if self.token is None:
+            return True
+        got: bytes | None = None
+        for k, v in scope.get("headers", []):
+            if k == b"authorization" and v[:7].lower() == b"bearer ":
+                got = v[7:].strip()
+        if got is None and allow_query:
+            from urllib.parse import parse_qs
+
+            q = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+            if q.get("token"):
+                got = q["token"][0].encode()
+        return got is not None and hmac.compare_digest(got, self.token)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        kind = scope["type"]
+        if kind == "websocket":
+            if not self._authorised(scope, allow_query=True):
+                await receive()  # websocket.connect
+                if "websocket.http.response" in scope.get("extensions", {}):
+                    await send({"type": "websocket.http.response.start", "status": 401,
+                                "headers": [(b"content-type", b"application/json")]})
+                    await send({"type": "websocket.http.response.body",
+                                "body": _json_bytes(401, "missing or wrong token")})
+                else:
+                    await send({"type": "websocket.close", "code": 1008})
+                return
+            await self.app(scope, receive, send)
+            return
+        if kind != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope["path"]
+        page = scope["method"] == "GET" and not path.startswith("/v1/")
+        if path not in self.PUBLIC and not path.startswith("/static/") \
+                and not self._authorised(scope, allow_query=page):
+            await _respond(send, 401, "missing or wrong token: send 'Authorization: Bearer <token>'",
+                           headers=[(b"www-authenticate", b"Bearer")])
+            return
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    too_big = int(v) > self.max_body
+                except ValueError:
+                    too_big = False
+                if too_big:
+                    await _respond(send, 413, f"request body over {self.max_body} bytes")
+                    return
+        # Read the body up to the limit (chunked uploads have no length), then replay it.
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            body = msg.get("body", b"")
+            size += len(body)
+            if size > self.max_body:
+                await _respond(send, 413, f"request body over {self.max_body} bytes")
+                return
+            chunks.append(body)
+            more = msg.get("more_body", False)
+        data = b"".join(chunks)
+        sent = False
+
+        async def replay() -> Message:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": data, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+async def _respond(send: Send, status: int, error: str, field: str | None = None,
+                   headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    body = _json_bytes(status, error, field)
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()), *(headers or [])]})
+    await send({"type": "http.response.body", "body": body})
+
+
+# ---------------------------------------------------------------------- the app
+ERRORS = {c: {"model": m.ErrorOut} for c in (401, 404, 409, 413, 422, 503)}
+
+
+def create_app(settings: ServiceSettings | None = None) -> FastAPI:
+    """Build the service app (its sessions start with the app's lifespan)."""
+    settings = settings or ServiceSettings()
+    manager = SessionManager(settings.max_sessions, settings.runs_dir, settings.backend,
+                             settings.address)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await manager.startup()
+        try:
+            yield
+        finally:
+            await manager.shutdown()
+
+    app = FastAPI(title="charsim", version=__version__, lifespan=lifespan,
+                  description="SUMO co-simulation sessions streaming every vehicle's live "
+                  "character estimate; inference as a service.", responses=ERRORS)
+    app.state.manager = manager
+    app.state.settings = settings
+
+    # ------------------------------------------------------------------ errors
+    @app.exception_handler(ServiceError)
+    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse({"error": str(exc), "field": exc.field}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        err = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
+        loc = [p for p in err.get("loc", ()) if p != "body"]
+        field = _field_of(loc) or None
+        if err.get("type") == "json_invalid":
+            return JSONResponse({"error": "request body is not valid JSON", "field": None},
+                                status_code=422)
+        if err.get("type") == "extra_forbidden":
+            msg = f"{field}: unknown field"
+        else:
+            msg = f"{field}: {err.get('msg')}" if field else str(err.get("msg"))
+        return JSONResponse({"error": msg, "field": field}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = "no such resource"
+        return JSONResponse({"error": detail, "field": None}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(ValueError)
+    async def _value_error(_: Request, exc: ValueError) -> JSONResponse:
+        text = str(exc)
+        field = text.split(":", 1)[0] if ":" in text and " " not in text.split(":", 1)[0] else None
+        return JSONResponse({"error": text, "field": field}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def _internal(_: Request, exc: Exception) -> JSONResponse:  # pragma: no cover
+        log.exception("internal error")
+        return JSONResponse({"error": f"internal error: {type(exc).__name__}", "field": None},
+                            status_code=500)
+
+    # ------------------------------------------------------------------ health and sessions
+    @app.get("/v1/health", response_model=m.HealthOut, tags=["service"])
+    async def health() -> dict[str, Any]:
+        """Liveness: version and sessions holding a slot."""
+        return {"status": "ok", "version": __version__, "sessions": manager.active,
+                "max_sessions": manager.max_sessions}
+
+    @app.post("/v1/sessions", status_code=201, response_model=m.SessionOut, tags=["sessions"])
+    async def create_session(body: m.SessionCreate) -> dict[str, Any]:
+        """Start a session (state ``starting`` until its worker has SUMO running)."""
+        cfg = resolve_scenario(body)
+        h = await manager.create(cfg, body.mode, body.realtime_factor)
+        return h.describe()
+
+    @app.get("/v1/sessions", response_model=list[m.SessionOut], tags=["sessions"])
+    async def list_sessions() -> list[dict[str, Any]]:
+        return [h.describe() for h in manager.sessions.values()]
+
+    @app.get("/v1/sessions/{sid}", response_model=m.SessionOut, tags=["sessions"])
+    async def get_session(sid: str) -> dict[str, Any]:
+        return manager.get(sid).describe()
+
+    @app.post("/v1/sessions/{sid}/step", response_model=m.StepOut, tags=["sessions"])
+    async def step_session(sid: str, body: m.StepRequest | None = None) -> Any:
+        """Lockstep: run ``steps`` simulation steps; answers with the last frame."""
+        h = manager.get(sid)
+        out = await h.request("step", (body or m.StepRequest()).steps)
+        out["frame"]["dropped"] = 0
+        return out
+
+    @app.post("/v1/sessions/{sid}/run", response_model=m.SessionOut, tags=["sessions"])
+    async def run_session(sid: str) -> dict[str, Any]:
+        """Realtime: advance on its own at ``realtime_factor`` x wall clock."""
+        h = manager.get(sid)
+        h._set_status(await h.request("run"))
+        return h.describe()
+
+    @app.post("/v1/sessions/{sid}/pause", response_model=m.SessionOut, tags=["sessions"])
+    async def pause_session(sid: str) -> dict[str, Any]:
+        h = manager.get(sid)
+        h._set_status(await h.request("pause"))
+        return h.describe()
+
+    @app.get("/v1/sessions/{sid}/vehicles", response_model=m.VehiclesOut, tags=["sessions"])
+    async def session_vehicles(sid: str) -> Any:
+        """Every vehicle in the network now, with true and inferred characters."""
+        return await manager.get(sid).request("vehicles")
+
+    @app.get("/v1/sessions/{sid}/network", response_model=m.NetworkOut, tags=["sessions"])
+    async def session_network(sid: str) -> Any:
+        """The lanes of the session's network (shapes from its .net.xml) [m]."""
+        return await manager.get(sid).request("network")
+
+    @app.delete("/v1/sessions/{sid}", response_model=m.SessionOut, tags=["sessions"])
+    async def delete_session(sid: str) -> dict[str, Any]:
+        """Stop the session, finalise its run directory, free its slot."""
+        return (await manager.delete(sid)).describe()
+
+    @app.websocket("/v1/sessions/{sid}/stream")
+    async def stream(ws: WebSocket, sid: str, every: int = Query(1, ge=1, le=100_000)) -> None:
+        """One JSON frame per step (or every ``every``-th); a final ``{"end": true}``."""
+        h = manager.sessions.get(sid)
+        await ws.accept()
+        if h is None:
+            await ws.send_json({"end": True, "state": "closed", "error": f"no session {sid!r}"})
+            await ws.close(code=1008)
+            return
+        sub = h.subscribe(every)
+        gone = asyncio.ensure_future(_until_disconnect(ws))
+        try:
+            while True:
+                get = asyncio.ensure_future(sub.queue.get())
+                done, _ = await asyncio.wait({get, gone}, return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    break
+                item = get.result()
+                if not isinstance(item, str):
+                    await ws.send_text(h.end_frame())
+                    await ws.close()
+                    break
+                await ws.send_text(h.encode(sub, item))
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            pass
+        finally:
+            gone.cancel()
+            h.unsubscribe(sub)
+
+    # ------------------------------------------------------------------ inference
+    @app.post("/v1/infer", response_model=m.InferOut, tags=["inference"])
+    def infer(body: m.InferRequest) -> dict[str, Any]:
+        """Character estimates of whole trajectories (what ``charsim infer`` computes)."""
+        from charsim.service.inference import infer_trajectories
+
+        est = infer_trajectories(body.model, [t.model_dump() for t in body.trajectories],
+                                 every_step=body.every_step)
+        return {"model": body.model, "obs_names": list(spaces.OBS_NAMES),
+                "action_names": list(spaces.ACTION_NAMES), "estimates": est}
+
+    @app.websocket("/v1/infer/stream")
+    async def infer_stream(ws: WebSocket, model: str = Query("lstm")) -> None:
+        """Push ``{"step", "rows": [{"id", "o", "a"}]}``; each answer has those ids' estimates."""
+        from charsim.service.inference import StreamInference
+
+        await ws.accept()
+        if model not in SHIPPED_IINS:
+            await ws.send_json({"error": f"model {model!r}; valid: {', '.join(SHIPPED_IINS)}",
+                                "field": "model"})
+            await ws.close(code=1008)
+            return
+        state = await asyncio.get_running_loop().run_in_executor(None, StreamInference, model)
+        try:
+            while True:
+                text = await ws.receive_text()
+                if len(text) > MAX_WS_MESSAGE:
+                    await ws.send_json({"error": f"message over {MAX_WS_MESSAGE} bytes",
+                                        "field": None})
+                    continue
+                try:
+                    msg = m.InferStreamIn.model_validate_json(text)
+                    est = state.update(msg.step, [r.model_dump() for r in msg.rows], msg.done)
+                except ValidationError as exc:
+                    err = exc.errors()[0]
+                    field = _field_of(err["loc"]) or None
+                    await ws.send_json({"error": f"{field}: {err['msg']}" if field else err["msg"],
+                                        "field": field})
+                    continue
+                except ValueError as exc:
+                    await ws.send_json({"error": str(exc), "field": str(exc).split(":", 1)[0]})
+                    continue
+                await ws.send_text(json.dumps({"step": msg.step, "estimates": est},
+                                              separators=(",", ":")))
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+
+    # ------------------------------------------------------------------ web view
+    static = files("charsim.service") / "static"
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def index() -> HTMLResponse:
+        return HTMLResponse((static / "index.html").read_text(encoding="utf-8"))
+
+    @app.get("/sessions/{sid}/view", response_class=HTMLResponse, include_in_schema=False)
+    async def view(sid: str) -> HTMLResponse:
+        manager.get(sid)
+        return HTMLResponse((static / "view.html").read_text(encoding="utf-8"))
+
+    @app.get("/static/{name}", include_in_schema=False)
+    async def asset(name: str) -> Response:
+        types = {".js": "text/javascript", ".css": "text/css"}
+        suffix = Path(name).suffix
+        if "/" in name or suffix not in types or not (static / name).is_file():
+            raise ServiceError(404, f"no asset {name!r}")
+        return Response((static / name).read_text(encoding="utf-8"), media_type=types[suffix])
+
+    app.add_middleware(LimitsAndAuth, token=settings.token)
+    return app
+
+
+async def _until_disconnect(ws: WebSocket) -> None:
+    """Return once the client closes (frames it sends on a stream are ignored)."""
+    while True:
+        msg = await ws.receive()
+        if msg["type"] == "websocket.disconnect":
+            return

@@ -1,0 +1,414 @@
+"""Sessions of the service: their workers, states, requests and stream subscribers.
+
+Runs in the API process (asyncio). Each session's worker is a spawned process (or a Ray
+actor, :mod:`charsim.service.ray_backend`); a reader thread per worker receives its
+messages and hands them to the event loop, a writer thread sends it commands (so the
+loop never blocks on a pipe). Frames fan out to bounded per-subscriber queues: in
+realtime mode a full queue drops its oldest frame and counts it for that subscriber
+alone; in lockstep mode the fan-out waits for room, so every frame reaches every
+subscriber (and a slow subscriber slows the stepping, never loses frames).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import logging
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from charsim.errors import CharsimError
+
+log = logging.getLogger(__name__)
+
+SUBSCRIBER_QUEUE = 32  # [frames] per subscriber
+REQUEST_TIMEOUT = 600.0  # [s] a command the worker does not answer fails after this
+CLOSE_TIMEOUT = 60.0  # [s] a worker finalising its run directory gets this long at shutdown
+_END = object()
+TERMINAL = ("finished", "failed", "closed")
+
+
+class ServiceError(CharsimError):
+    """A request the service refuses: HTTP status, message, offending field."""
+
+    def __init__(self, status: int, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.field = field
+
+
+@dataclass(eq=False)
+class Subscriber:
+    """One stream client: its bounded queue of encoded frames and its dropped count."""
+
+    every: int
+    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SUBSCRIBER_QUEUE))
+    dropped: int = 0
+    closed: bool = False
+
+
+def _signal_name(code: int | None) -> str:
+    if code is None:
+        return "is gone"
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+class ProcessWorker:
+    """A session worker in a spawned process, talking over a duplex pipe."""
+
+    def __init__(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> None:
+        from charsim.service.worker import process_main  # light: no Session imported here
+
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=process_main, name="charsim-session",
+                                args=(child, cfg, mode, factor, run_dir, os.getpid()), daemon=True)
+        self.proc.start()
+        child.close()  # only the worker holds its end: its death reads as EOF here
+        self._out: queue.SimpleQueue = queue.SimpleQueue()
+        self._writer = threading.Thread(target=self._write, daemon=True)
+        self._writer.start()
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid
+
+    def send(self, cmd: tuple) -> None:
+        self._out.put(cmd)
+
+    def _write(self) -> None:
+        while True:
+            cmd = self._out.get()
+            if cmd is None:
+                return
+            try:
+                self.conn.send(cmd)
+            except OSError:
+                return
+
+    def recv(self) -> tuple:
+        """Next message; raises EOFError once the worker is gone."""
+        return self.conn.recv()
+
+    def exit_reason(self) -> str:
+        self.proc.join(timeout=5.0)
+        return f"the session's worker (pid {self.proc.pid}) {_signal_name(self.proc.exitcode)}"
+
+    def stop(self, timeout: float) -> None:
+        """Wait for the worker to end; terminate, then kill it if it does not."""
+        self._out.put(None)
+        self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(5.0)
+        self.conn.close()
+
+
+class SessionHandle:
+    """The API side of one session."""
+
+    def __init__(self, manager: SessionManager, sid: str, cfg: dict[str, Any], mode: str,
+                 factor: float, run_dir: Path) -> None:
+        self.manager = manager
+        self.loop = manager.loop
+        self.id = sid
+        self.cfg = cfg
+        self.mode = mode
+        self.factor = factor
+        self.run_dir = run_dir
+        self.state = "starting"
+        self.error: str | None = None
+        self.created = time.time()
+        self.total_steps = int(cfg.get("sim", {}).get("steps", 0))
+        self.status: dict[str, Any] = {"step": 0, "time": 0.0, "counts": {}, "lag_s": None,
+                                       "steps_per_s": None}
+        self.subs: list[Subscriber] = []
+        self._pending: dict[int, asyncio.Future] = {}
+        self._req = itertools.count(1)
+        self.ended = asyncio.Event()
+        self.worker: Any = None
+        self._reader: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ worker side
+    def attach(self, worker: Any) -> None:
+        self.worker = worker
+        self._reader = threading.Thread(target=self._read, name=f"session-{self.id}", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        """Reader thread: worker messages -> the event loop, in order."""
+        call = self.loop.call_soon_threadsafe
+        while True:
+            try:
+                msg = self.worker.recv()
+            except (EOFError, OSError):
+                break
+            except Exception as exc:  # noqa: BLE001 - e.g. Ray's errors when the actor dies
+                log.debug("session %s: reader: %s", self.id, exc)
+                break
+            if msg[0] == "frame":
+                body = json.dumps(msg[1], separators=(",", ":"))
+                if self.mode == "lockstep":
+                    fut = asyncio.run_coroutine_threadsafe(self._fanout_wait(body, msg[1]["step"]),
+                                                           self.loop)
+                    try:
+                        fut.result()
+                    except Exception:  # noqa: BLE001 - loop closing at shutdown
+                        break
+                else:
+                    call(self._fanout_drop, body, msg[1]["step"])
+            else:
+                call(self._on_message, msg)
+        reason = self.worker.exit_reason()
+        try:
+            call(self._on_gone, reason)
+        except RuntimeError:  # loop already closed
+            pass
+
+    def _on_message(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "reply":
+            fut = self._pending.pop(msg[1], None)
+            if fut is not None and not fut.done():
+                if msg[2]:
+                    fut.set_result(msg[3])
+                else:
+                    fut.set_exception(ServiceError(409, str(msg[3])))
+        elif kind == "status":
+            self._set_status(msg[1])
+        elif kind == "ready":
+            self.total_steps = int(msg[1]["total_steps"])
+            if self.state == "starting":
+                self.state = "ready" if self.mode == "lockstep" else "paused"
+        elif kind == "finished":
+            self._set_status(msg[1])
+            self._end("finished")
+        elif kind == "closed":
+            self._end("closed")
+        elif kind == "failed":
+            self.error = str(msg[1])
+            self._end("failed")
+
+    def _set_status(self, st: dict[str, Any]) -> None:
+        self.status.update(st)
+        if self.state in ("running", "paused") or (self.state == "ready" and self.mode == "realtime"):
+            self.state = "running" if st.get("running") else "paused"
+
+    def _on_gone(self, reason: str) -> None:
+        if self.state not in TERMINAL:
+            self.error = reason
+            self._end("failed")
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.set_exception(ServiceError(409, f"session {self.id} {self.state}: "
+                                                    f"{self.error or 'its worker ended'}"))
+        self._pending.clear()
+        self.manager.release(self)
+
+    def _end(self, state: str) -> None:
+        if self.state in TERMINAL and not (self.state == "finished" and state == "closed"):
+            return
+        self.state = state
+        self.status["running"] = False
+        if state == "failed":
+            log.warning("session %s failed: %s", self.id, self.error)
+        for sub in list(self.subs):
+            self._push_end(sub)
+        self.ended.set()
+
+    # ------------------------------------------------------------------ fan-out
+    async def _fanout_wait(self, body: str, step: int) -> None:
+        for sub in list(self.subs):
+            if not sub.closed and step % sub.every == 0:
+                await sub.queue.put(body)
+
+    def _fanout_drop(self, body: str, step: int) -> None:
+        for sub in self.subs:
+            if sub.closed or step % sub.every:
+                continue
+            q = sub.queue
+            if q.full():
+                q.get_nowait()
+                sub.dropped += 1
+            q.put_nowait(body)
+
+    def _push_end(self, sub: Subscriber) -> None:
+        q = sub.queue
+        while q.full():
+            q.get_nowait()
+        q.put_nowait(_END)
+
+    def subscribe(self, every: int) -> Subscriber:
+        sub = Subscriber(every=max(1, int(every)))
+        if self.state in TERMINAL:
+            sub.queue.put_nowait(_END)
+            return sub
+        self.subs.append(sub)
+        self._tell_subscribers()
+        return sub
+
+    def unsubscribe(self, sub: Subscriber) -> None:
+        sub.closed = True
+        while not sub.queue.empty():  # releases a lockstep fan-out waiting for room
+            sub.queue.get_nowait()
+        if sub in self.subs:
+            self.subs.remove(sub)
+            self._tell_subscribers()
+
+    def _tell_subscribers(self) -> None:
+        if self.worker is not None and self.state not in TERMINAL:
+            self.worker.send(("subscribers", len(self.subs)))
+
+    @staticmethod
+    def encode(sub: Subscriber, body: str) -> str:
+        """A frame for ``sub``: the shared body with its own ``dropped`` count."""
+        return f'{body[:-1]},"dropped":{sub.dropped}}}'
+
+    def end_frame(self) -> str:
+        return json.dumps({"end": True, "state": self.state, "error": self.error})
+
+    # ------------------------------------------------------------------ requests
+    async def request(self, op: str, *args: Any, timeout: float = REQUEST_TIMEOUT) -> Any:
+        if self.state in ("failed", "closed"):
+            raise ServiceError(409, f"session {self.id} is {self.state}"
+                               + (f": {self.error}" if self.error else ""))
+        req = next(self._req)
+        fut = self.loop.create_future()
+        self._pending[req] = fut
+        self.worker.send((op, req, *args))
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        except asyncio.TimeoutError:
+            self._pending.pop(req, None)
+            raise ServiceError(504, f"session {self.id} did not answer {op!r} within "
+                                    f"{timeout:.0f} s") from None
+
+    def describe(self) -> dict[str, Any]:
+        st = self.status
+        return {
+            "id": self.id, "state": self.state, "mode": self.mode,
+            "realtime_factor": self.factor, "scenario": str(self.cfg.get("name", "")),
+            "seed": int(self.cfg.get("sim", {}).get("seed", 0)),
+            "step": int(st.get("step", 0)), "total_steps": self.total_steps,
+            "time": float(st.get("time", 0.0)), "counts": st.get("counts") or {},
+            "lag_s": st.get("lag_s") if self.mode == "realtime" else None,
+            "steps_per_s": st.get("steps_per_s"), "subscribers": len(self.subs),
+            "run_dir": str(self.run_dir), "error": self.error, "created": self.created,
+        }
+
+
+class SessionManager:
+    """Every session of one server, at most ``max_sessions`` holding a slot at once.
+
+    Args:
+        max_sessions: slots (a session holds one until it is deleted, fails or closes).
+        runs_dir: parent of the sessions' run directories (``<runs_dir>/<id>``).
+        backend: ``process`` (spawned workers) or ``ray`` (one Ray actor per session).
+        address: the Ray cluster's address for ``ray`` (``None``: a local instance).
+    """
+
+    def __init__(self, max_sessions: int, runs_dir: str | Path, backend: str = "process",
+                 address: str | None = None) -> None:
+        if max_sessions < 1:
+            raise ValueError(f"max_sessions={max_sessions}; need >= 1")
+        if backend not in ("process", "ray"):
+            raise ValueError(f"backend {backend!r}; valid: process, ray")
+        self.max_sessions = int(max_sessions)
+        self.runs_dir = Path(runs_dir)
+        self.backend = backend
+        self.address = address
+        self.sessions: dict[str, SessionHandle] = {}
+        self._slots: set[str] = set()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._ray: Any = None
+
+    async def startup(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        if self.backend == "ray":
+            from charsim.service.ray_backend import RayBackend
+
+            self._ray = await self.loop.run_in_executor(None, RayBackend, self.address)
+
+    @property
+    def active(self) -> int:
+        return len(self._slots)
+
+    async def create(self, cfg: dict[str, Any], mode: str, factor: float) -> SessionHandle:
+        if len(self._slots) >= self.max_sessions:
+            raise ServiceError(503, f"all {self.max_sessions} session slots are in use "
+                                    f"({len(self._slots)} sessions running); delete one first")
+        sid = uuid.uuid4().hex[:12]
+        run_dir = self.runs_dir / sid
+        h = SessionHandle(self, sid, cfg, mode, factor, run_dir)
+        self.sessions[sid] = h
+        self._slots.add(sid)
+        try:
+            if self._ray is not None:
+                worker = await self.loop.run_in_executor(
+                    None, self._ray.start, cfg, mode, factor, str(run_dir))
+            else:
+                worker = await self.loop.run_in_executor(
+                    None, ProcessWorker, cfg, mode, factor, str(run_dir))
+        except Exception as exc:
+            self._slots.discard(sid)
+            h.error = f"the worker did not start: {exc}"
+            h.state = "failed"
+            raise ServiceError(503, h.error) from None
+        h.attach(worker)
+        return h
+
+    def get(self, sid: str) -> SessionHandle:
+        h = self.sessions.get(sid)
+        if h is None:
+            raise ServiceError(404, f"no session {sid!r}", field="id")
+        return h
+
+    def release(self, h: SessionHandle) -> None:
+        self._slots.discard(h.id)
+
+    async def delete(self, sid: str) -> SessionHandle:
+        """Stop a session, finalise its run directory and free its slot."""
+        h = self.get(sid)
+        if h.state in ("closed", "failed"):
+            self.release(h)
+            return h
+        try:
+            await h.request("close", timeout=CLOSE_TIMEOUT)
+        except ServiceError as exc:
+            log.warning("session %s: close: %s", sid, exc)
+        await self.loop.run_in_executor(None, h.worker.stop, 10.0)
+        h._end("closed")
+        self.release(h)
+        return h
+
+    async def shutdown(self) -> None:
+        """Close every session (finalising its run directory) and stop every worker."""
+        live = [h for h in self.sessions.values() if h.state not in ("closed", "failed")]
+        await asyncio.gather(*(self.delete(h.id) for h in live), return_exceptions=True)
+        for h in self.sessions.values():
+            if h.worker is not None:
+                await self.loop.run_in_executor(None, h.worker.stop, 5.0)
+        if self._ray is not None:
+            self._ray.shutdown()
+
+
+def default_max_sessions() -> int:
+    return os.cpu_count() or 1

@@ -1,0 +1,125 @@
+// Live view of one session: lanes from /network, vehicles from the stream, coloured by the
+// inferred character component chosen; controlled vehicles outlined; a vehicle table.
+"use strict";
+const SID = location.pathname.split("/")[2];
+const params = new URLSearchParams(location.search);
+const canvas = document.getElementById("canvas");
+const ctx = canvas.getContext("2d");
+let net = null, frame = null, truth = {}, view = null;
+
+function setMsg(t) { document.getElementById("msg").textContent = t || ""; }
+
+function fit(bbox) {
+  const [x0, y0, x1, y1] = bbox, pad = 10;
+  const s = Math.min((canvas.width - 2 * pad) / Math.max(x1 - x0, 1), (canvas.height - 2 * pad) / Math.max(y1 - y0, 1));
+  return {s, tx: (x) => pad + (x - x0) * s, ty: (y) => canvas.height - pad - (y - y0) * s};
+}
+
+function draw() {
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  if (!net) return;
+  ctx.lineCap = "round";
+  for (const lane of net.lanes) {
+    ctx.strokeStyle = lane.internal ? "#d5d5d5" : "#bdbdbd";
+    ctx.lineWidth = Math.max(1, lane.width * view.s);
+    ctx.beginPath();
+    lane.shape.forEach(([x, y], i) => (i ? ctx.lineTo(view.tx(x), view.ty(y)) : ctx.moveTo(view.tx(x), view.ty(y))));
+    ctx.stroke();
+  }
+  if (!frame) return;
+  const j = Number(document.getElementById("component").value);
+  const L = Math.max(4, 4.5 * view.s), W = Math.max(2, 1.9 * view.s);
+  for (const v of frame.vehicles) {
+    ctx.save();
+    ctx.translate(view.tx(v.x), view.ty(v.y));
+    ctx.rotate((v.angle * Math.PI) / 180);  // SUMO: 0 = north, clockwise
+    ctx.fillStyle = v.kind === "controlled" ? colour(v.c_mu_hat ? v.c_mu_hat[j] : null) : "#78909c";
+    ctx.fillRect(-W / 2, -L / 2, W, L);
+    if (v.kind === "controlled") { ctx.lineWidth = 1.5; ctx.strokeStyle = "#000"; ctx.strokeRect(-W / 2, -L / 2, W, L); }
+    ctx.restore();
+    if (v.kind === "controlled" && truth[v.id]) {
+      ctx.fillStyle = colour(truth[v.id][j]);
+      ctx.beginPath();
+      ctx.arc(view.tx(v.x) + L * 0.8, view.ty(v.y) - L * 0.8, Math.max(2, W * 0.6), 0, 2 * Math.PI);
+      ctx.fill();
+    }
+  }
+}
+
+function table() {
+  const body = document.querySelector("#vehicles tbody");
+  body.innerHTML = "";
+  const rows = frame.vehicles.slice().sort((a, b) => (b.steps_seen - a.steps_seen) || a.id.localeCompare(b.id));
+  const f = (a) => (a ? a.map((x) => x.toFixed(2)).join(" ") : "–");
+  for (const v of rows.slice(0, 60)) {
+    const tr = document.createElement("tr");
+    tr.className = "vehicle-row";
+    for (const c of [v.id, v.kind, v.speed.toFixed(1), v.steps_seen, f(v.c_mu_hat), f(truth[v.id])]) {
+      const td = document.createElement("td"); td.textContent = c; tr.appendChild(td);
+    }
+    body.appendChild(tr);
+  }
+}
+
+function show(fr) {
+  frame = fr;
+  document.getElementById("stepno").textContent = fr.step;
+  document.getElementById("time").textContent = fr.time.toFixed(1);
+  document.getElementById("nveh").textContent = fr.vehicles.length;
+  document.getElementById("dropped").textContent = fr.dropped;
+}
+
+async function truths() {  // true characters of the controlled vehicles (not on the stream)
+  try {
+    const vs = await api("GET", "/v1/sessions/" + SID + "/vehicles");
+    for (const v of vs.vehicles) if (v.character) truth[v.id] = v.character.c_mu;
+    if (!frame || frame.step === 0) { show({...vs, vehicles: vs.vehicles.map((v) => ({...v, c_mu_hat: v.estimate ? v.estimate.c_mu : null, steps_seen: v.estimate ? v.estimate.steps : 0})), events: [], dropped: 0}); }
+  } catch (e) { /* finished or closed: keep the last picture */ }
+}
+
+function connect() {
+  const ws = new WebSocket(wsUrl("/v1/sessions/" + SID + "/stream"));
+  ws.onopen = () => { document.getElementById("state").textContent = "connected"; document.body.dataset.connected = "1"; };
+  ws.onmessage = (ev) => {
+    const fr = JSON.parse(ev.data);
+    if (fr.end) { document.getElementById("state").textContent = fr.state + (fr.error ? ": " + fr.error : ""); return; }
+    show(fr);
+  };
+  ws.onclose = () => { if (document.getElementById("state").textContent === "connected") document.getElementById("state").textContent = "disconnected"; };
+}
+
+async function waitReady() {
+  for (;;) {
+    const s = await api("GET", "/v1/sessions/" + SID);
+    document.getElementById("title").textContent = s.id + " (" + s.scenario + ", " + s.mode + ")";
+    if (s.state !== "starting") return s;
+    document.getElementById("state").textContent = "starting…";
+    await new Promise((r) => setTimeout(r, 300));
+  }
+}
+
+async function main() {
+  document.getElementById("home").href = withToken("/");
+  try {
+    const s = await waitReady();
+    net = await api("GET", "/v1/sessions/" + SID + "/network");
+    view = fit(net.bbox);
+    draw();
+    connect();
+    await truths();
+    if (params.get("autorun") && s.mode === "realtime") await api("POST", "/v1/sessions/" + SID + "/run");
+  } catch (e) { setMsg(e.message); }
+  for (const [id, op] of [["run", "run"], ["pause", "pause"]]) {
+    document.getElementById(id).onclick = () => api("POST", "/v1/sessions/" + SID + "/" + op).catch((e) => setMsg(e.message));
+  }
+  document.getElementById("step").onclick = () => api("POST", "/v1/sessions/" + SID + "/step", {steps: 10}).catch((e) => setMsg(e.message));
+  setInterval(truths, 1000);
+  let last = -1;
+  const loop = () => {
+    if (frame && frame.step !== last) { last = frame.step; draw(); table(); }
+    requestAnimationFrame(loop);
+  };
+  loop();
+  document.getElementById("component").onchange = () => { last = -1; };
+}
+main();

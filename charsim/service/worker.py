@@ -1,0 +1,347 @@
+"""The session worker: the one place where the service touches Session, World and the live IIN.
+
+Every session lives in a worker of its own (libsumo allows one simulation per process):
+a spawned process (:func:`process_main`) or a Ray actor (:mod:`charsim.service.ray_backend`),
+both around a :class:`SessionWorker`. The API process never imports this module's
+dependencies (``charsim.session`` and below are imported inside the functions), so it never
+loads libsumo.
+
+Protocol (plain tuples, pickled over a pipe):
+
+- commands in: ``("step", req, n)``, ``("run", req)``, ``("pause", req)``,
+  ``("vehicles", req)``, ``("network", req)``, ``("close", req)``, ``("subscribers", n)``;
+- messages out: ``("ready", info)``, ``("status", status)``, ``("frame", frame)``,
+  ``("reply", req, ok, payload)``, ``("finished", status)``, ``("closed", status)``,
+  ``("failed", reason)``.
+
+Frames are JSON-ready dicts (:class:`~charsim.service.models.Frame` without ``dropped``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+import xml.etree.ElementTree as ET
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+Emit = Callable[[tuple], None]
+STATUS_INTERVAL = 0.25  # [s] wall time between status messages while stepping
+INCOMPLETE = "INCOMPLETE"  # marker file of a run directory not yet finalised
+
+
+def _r(v: float, nd: int = 4) -> float:
+    return round(float(v), nd)
+
+
+class SessionWorker:
+    """Owns one :class:`~charsim.session.Session` and answers the service's commands.
+
+    Args:
+        cfg: the scenario as a plain dict (already validated by the API).
+        mode: ``lockstep`` or ``realtime``.
+        realtime_factor: simulated seconds per wall second in realtime mode (0 = flat out).
+        run_dir: the run directory (finalised with the files of ``charsim run``).
+        emit: sends one message up to the API.
+    """
+
+    def __init__(self, cfg: dict[str, Any], mode: str, realtime_factor: float, run_dir: str,
+                 emit: Emit) -> None:
+        self.cfg_dict = cfg
+        self.mode = mode
+        self.factor = float(realtime_factor)
+        self.run_dir = Path(run_dir)
+        self.emit = emit
+        self.session: Any = None
+        self.running = False
+        self.subscribers = 0
+        self.done = False  # finished and saved
+        self.lag: float | None = None
+        self._anchor_wall = 0.0
+        self._anchor_sim = 0.0
+        self._last_status = 0.0
+        self._rate: deque[tuple[float, int]] = deque(maxlen=64)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Build and start the session, mark the run directory incomplete, emit ``ready``."""
+        from charsim.config import build_config
+        from charsim.session import Session
+
+        cfg = build_config(self.cfg_dict, source="session")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.yaml").write_text(cfg.to_yaml())
+        (self.run_dir / INCOMPLETE).write_text(
+            "this session has not been finalised (still running, or its worker died)\n")
+        self.session = Session(cfg)
+        self.session.start()
+        self.emit(("ready", {"total_steps": int(cfg.sim.steps), "pid": os.getpid()}))
+        self.emit(("status", self.status()))
+
+    def finalise(self) -> None:
+        """Write the run directory (the same files as ``charsim run``); idempotent."""
+        if self.done or self.session is None:
+            return
+        self.session.world.finalize()
+        self.session.save(self.run_dir, overwrite=True)
+        self.done = True
+
+    def close(self) -> None:
+        if self.session is not None:
+            try:
+                self.finalise()
+            finally:
+                self.session.close()
+
+    # ------------------------------------------------------------------ reporting
+    def status(self) -> dict[str, Any]:
+        s = self.session
+        w = s.world
+        c = w.counts
+        now = time.perf_counter()
+        self._rate.append((now, w.step_count))
+        t0, k0 = self._rate[0]
+        rate = (w.step_count - k0) / (now - t0) if now - t0 > 0.2 else None
+        return {
+            "step": int(w.step_count), "time": _r(w.time),
+            "counts": {"vehicles": w.vehicle_count(), "controlled": len(w.observe()),
+                       "inserted": c.inserted, "inserted_controlled": c.inserted_controlled,
+                       "arrived": c.arrived, "collisions": c.collisions, "teleports": c.teleports},
+            "lag_s": None if self.lag is None else _r(self.lag, 3),
+            "steps_per_s": None if rate is None else _r(rate, 1),
+            "running": self.running,
+        }
+
+    def _estimate(self, vid: str) -> Any:
+        live = self.session.inference
+        return live.online.estimate(vid) if live is not None else None
+
+    def frame(self) -> dict[str, Any]:
+        """Every vehicle now with its live estimate, and the last step's events."""
+        snap = self.session.world.snapshot()
+        vehicles = []
+        for i, vid in enumerate(snap.ids):
+            kind = snap.kind[i]
+            est = self._estimate(vid) if kind == "controlled" else None
+            vehicles.append({
+                "id": vid, "kind": kind, "x": _r(snap.x[i], 2), "y": _r(snap.y[i], 2),
+                "angle": _r(snap.angle[i], 1), "speed": _r(snap.speed[i], 3), "lane": snap.lane[i],
+                "c_mu_hat": [_r(v) for v in est.mu] if est is not None else None,
+                "c_sigma_hat": [_r(v) for v in est.sigma] if est is not None else None,
+                "steps_seen": int(est.steps) if est is not None else 0,
+            })
+        events = [{"vehicle_id": v, "event": e} for v, e in snap.events]
+        return {"step": snap.step, "time": _r(snap.time), "vehicles": vehicles, "events": events}
+
+    def vehicles(self) -> dict[str, Any]:
+        w = self.session.world
+        snap = w.snapshot()
+        out = []
+        for i, vid in enumerate(snap.ids):
+            kind = snap.kind[i]
+            row: dict[str, Any] = {
+                "id": vid, "kind": kind, "x": snap.x[i], "y": snap.y[i], "angle": snap.angle[i],
+                "speed": snap.speed[i], "lane": snap.lane[i], "edge": snap.edge[i],
+                "character": None, "estimate": None,
+            }
+            rec = w.records.get(vid)
+            if kind == "controlled" and rec is not None and rec.character is not None:
+                row["character"] = {"c_mu": [float(v) for v in rec.character.mu],
+                                    "c_sigma": [float(v) for v in rec.character.sigma]}
+                est = self._estimate(vid)
+                if est is not None:
+                    row["estimate"] = {"c_mu": [float(v) for v in est.mu],
+                                       "c_sigma": [float(v) for v in est.sigma],
+                                       "steps": int(est.steps)}
+            out.append(row)
+        return {"step": snap.step, "time": _r(snap.time), "vehicles": out}
+
+    def network(self) -> dict[str, Any]:
+        return read_network(self.session.world.net_path)
+
+    # ------------------------------------------------------------------ stepping
+    def step_once(self, frame: bool) -> dict[str, Any] | None:
+        """One simulation step; emits its frame when subscribed; finalises at the end."""
+        self.session.step()
+        fr = self.frame() if frame or self.subscribers else None
+        if fr is not None and self.subscribers:
+            self.emit(("frame", fr))
+        now = time.perf_counter()
+        if now - self._last_status >= STATUS_INTERVAL:
+            self._last_status = now
+            self.emit(("status", self.status()))
+        if self.session.finished:
+            self.running = False
+            self.finalise()
+            self.emit(("finished", self.status()))
+        return fr
+
+    def step(self, n: int) -> dict[str, Any]:
+        if self.done:
+            raise ValueError("the session has finished; no steps are left to run")
+        if self.mode != "lockstep":
+            raise ValueError("step is for lockstep sessions; this one is realtime (use run/pause)")
+        fr: dict[str, Any] | None = None
+        for k in range(n):
+            fr = self.step_once(frame=k == n - 1 or self.session.finished)
+            if self.done:
+                break
+        if fr is None:  # it finished before the n-th step
+            fr = self.frame()
+        self.emit(("status", self.status()))
+        return {"step": fr["step"], "time": fr["time"], "frame": fr}
+
+    def set_running(self, on: bool) -> dict[str, Any]:
+        if self.mode != "realtime":
+            raise ValueError("run/pause are for realtime sessions; this one is lockstep (use step)")
+        if self.done:
+            raise ValueError("the session has finished")
+        if on and not self.running:
+            self._anchor_wall = time.perf_counter()
+            self._anchor_sim = self.session.world.time
+        self.running = on
+        if not on:
+            self.lag = None
+        st = self.status()
+        self.emit(("status", st))
+        return st
+
+    def wait_s(self) -> float:
+        """Wall seconds until the next realtime step is due (0 = now)."""
+        if self.factor <= 0:
+            return 0.0
+        w = self.session.world
+        due = self._anchor_wall + (w.time - self._anchor_sim) / self.factor
+        return max(0.0, due - time.perf_counter())
+
+    def realtime_step(self) -> None:
+        if self.factor > 0:
+            w = self.session.world
+            due = self._anchor_wall + (w.time - self._anchor_sim) / self.factor
+            self.lag = max(0.0, time.perf_counter() - due)
+        self.step_once(frame=False)
+
+    # ------------------------------------------------------------------ commands
+    def handle(self, cmd: tuple) -> bool:
+        """Answer one command; False once the worker should stop."""
+        op = cmd[0]
+        if op == "subscribers":
+            self.subscribers = int(cmd[1])
+            return True
+        req = cmd[1]
+        try:
+            if op == "step":
+                payload: Any = self.step(int(cmd[2]))
+            elif op == "run":
+                payload = self.set_running(True)
+            elif op == "pause":
+                payload = self.set_running(False)
+            elif op == "vehicles":
+                payload = self.vehicles()
+            elif op == "network":
+                payload = self.network()
+            elif op == "close":
+                self.running = False
+                self.close()
+                self.emit(("closed", {"step": int(self.session.world.step_count)}))
+                self.emit(("reply", req, True, None))
+                return False
+            else:
+                raise ValueError(f"unknown command {op!r}")
+        except ValueError as exc:  # a request the session cannot do now: the client's error
+            self.emit(("reply", req, False, str(exc)))
+            return True
+        self.emit(("reply", req, True, payload))
+        return True
+
+
+def read_network(net_path: str | Path) -> dict[str, Any]:
+    """Lane shapes of a SUMO ``.net.xml`` (plain XML: no SUMO call needed) [m]."""
+    lanes = []
+    xs: list[float] = []
+    ys: list[float] = []
+    for _, el in ET.iterparse(str(net_path), events=("end",)):
+        if el.tag != "edge":
+            continue
+        internal = el.get("function") == "internal"
+        for ln in el.findall("lane"):
+            pts = [[float(a) for a in p.split(",")[:2]] for p in ln.get("shape", "").split()]
+            if len(pts) < 2:
+                continue
+            xs += [p[0] for p in pts]
+            ys += [p[1] for p in pts]
+            lanes.append({"id": ln.get("id", ""), "shape": pts,
+                          "width": float(ln.get("width", 3.2)), "internal": internal})
+        el.clear()
+    bbox = [min(xs), min(ys), max(xs), max(ys)] if xs else [0.0, 0.0, 1.0, 1.0]
+    return {"bbox": bbox, "lanes": lanes}
+
+
+# ---------------------------------------------------------------------- process backend
+def _watch_parent(parent: int, grace: float = 10.0) -> None:
+    """Exit the worker if the API process is gone (a SIGKILLed server leaves no orphans)."""
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != parent:
+            time.sleep(grace)  # the main loop sees the closed pipe and finalises first
+            os._exit(3)
+
+
+def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: float,
+                 run_dir: str, parent: int) -> None:
+    """Entry point of a spawned session worker: serve commands from ``conn`` until closed."""
+    # Ctrl-C in a terminal reaches the whole process group: the server closes its sessions
+    # in order, so the worker must not die first. SIGTERM (the server's last resort) stays.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+    lock = threading.Lock()
+
+    def emit(msg: tuple) -> None:
+        with lock:
+            conn.send(msg)
+
+    worker = SessionWorker(cfg, mode, realtime_factor, run_dir, emit)
+    try:
+        worker.start()
+    except Exception as exc:  # anything that stops the session starting is its failure reason
+        log.debug("session start failed", exc_info=True)
+        _send_quietly(conn, ("failed", _reason(exc)))
+        if worker.session is not None:
+            worker.session.close()
+        return
+    try:
+        alive = True
+        while alive:
+            if worker.running:
+                if conn.poll(worker.wait_s()):
+                    alive = worker.handle(conn.recv())
+                elif worker.running:
+                    worker.realtime_step()
+            else:
+                alive = worker.handle(conn.recv())
+    except (EOFError, BrokenPipeError, ConnectionResetError):  # the API process is gone
+        worker.close()
+    except Exception as exc:  # a simulation error: the session fails with its reason
+        log.debug("session failed", exc_info=True)
+        _send_quietly(conn, ("failed", _reason(exc)))
+        if worker.session is not None:
+            worker.session.close()
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _send_quietly(conn: Any, msg: tuple) -> None:
+    try:
+        conn.send(msg)
+    except OSError:
+        pass

@@ -1,0 +1,95 @@
+"""``charsim serve``: the co-simulation service (HTTP + WebSocket sessions, live web view)."""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+from pathlib import Path
+
+import typer
+
+from charsim.cli.common import console, errors_to_exit
+
+LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
+
+
+def is_loopback(host: str) -> bool:
+    """True if ``host`` only ever means this machine (127.0.0.0/8, ::1, localhost)."""
+    if host.lower() in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("serve")
+    @errors_to_exit
+    def serve(
+        host: str = typer.Option("127.0.0.1", "--host", help="Address to bind; a non-loopback one needs a token."),
+        port: int = typer.Option(8000, "--port", help="TCP port (0 = a free one)."),
+        max_sessions: int | None = typer.Option(None, "--max-sessions", help="Sessions at once [default: the CPU count]."),
+        token: str | None = typer.Option(None, "--token", envvar="CHARSIM_TOKEN", show_envvar=True,
+                                         help="Bearer token every request must carry [default: env CHARSIM_TOKEN]."),
+        runs_dir: Path = typer.Option(Path("runs/service"), "--runs-dir", help="Parent of the sessions' run directories."),
+        backend: str = typer.Option("process", "--backend", help="process (a spawned worker per session) or ray (a Ray actor per session)."),
+        address: str | None = typer.Option(None, "--address", help="Ray cluster address for --backend ray [default: a local instance]."),
+        log_level: str = typer.Option("warning", "--log-level", help="uvicorn log level (debug, info, warning, error)."),
+    ) -> None:
+        """Serve scenario sessions over HTTP + WebSocket, with a live web view.
+
+        Each session runs in its own worker process (or Ray actor); every vehicle's live
+        character estimate streams on WS /v1/sessions/{id}/stream. Ctrl-C closes every
+        session and finalises its run directory.
+        """
+        from charsim.errors import ConfigError
+
+        if not 0 <= port <= 65535:
+            raise ConfigError(f"--port {port}; need 0..65535")
+        if max_sessions is not None and max_sessions < 1:
+            raise ConfigError(f"--max-sessions {max_sessions}; need >= 1")
+        if backend not in ("process", "ray"):
+            raise ConfigError(f"--backend {backend!r}; valid: process, ray")
+        if address is not None and backend != "ray":
+            raise ConfigError("--address is for --backend ray")
+        if token is not None and not token.strip():
+            token = None
+        if not is_loopback(host) and token is None:
+            raise ConfigError(f"--host {host} is reachable from other machines: give a token "
+                              "(--token or env CHARSIM_TOKEN), or bind 127.0.0.1")
+        if backend == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                raise ConfigError("--backend ray needs Ray: pip install 'charsim\\[ray]'") from None
+        import uvicorn
+
+        from charsim.service.app import ServiceSettings, create_app
+        from charsim.service.manager import default_max_sessions
+
+        settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
+                                   runs_dir=str(runs_dir), backend=backend, address=address)
+        app_ = create_app(settings)
+        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host.strip("[]"), port))
+        except OSError as exc:
+            sock.close()
+            raise ConfigError(f"cannot bind {host}:{port}: {exc.strerror}") from None
+        bound = sock.getsockname()[1]
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        base = f"http://{'[' + shown + ']' if ':' in shown else shown}:{bound}"
+        q = "?token=<token>" if token else ""
+        console.print(f"charsim service on [bold]{base}[/] ({settings.max_sessions} session slots, "
+                      f"backend {backend}, runs in {runs_dir})", highlight=False)
+        console.print(f"  web view: {base}/{q}", highlight=False)
+        console.print(f"  API docs: {base}/docs", highlight=False)
+        console.print("  Ctrl-C stops the service and finalises every session", highlight=False)
+        config = uvicorn.Config(app_, log_level=log_level, ws="websockets",
+                                timeout_graceful_shutdown=5, lifespan="on")
+        server = uvicorn.Server(config)
+        server.run(sockets=[sock])
+
+    _ = serve
