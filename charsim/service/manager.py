@@ -144,11 +144,13 @@ class SessionHandle:
         self._req = itertools.count(1)
         self.ended = asyncio.Event()
         self.worker: Any = None
+        self.worker_pid: int | None = None
         self._reader: threading.Thread | None = None
 
     # ------------------------------------------------------------------ worker side
     def attach(self, worker: Any) -> None:
         self.worker = worker
+        self.worker_pid = getattr(worker, "pid", None)
         self._reader = threading.Thread(target=self._read, name=f"session-{self.id}", daemon=True)
         self._reader.start()
 
@@ -194,6 +196,7 @@ class SessionHandle:
         elif kind == "status":
             self._set_status(msg[1])
         elif kind == "ready":
+            self.worker_pid = msg[1].get("pid")
             self.total_steps = int(msg[1]["total_steps"])
             if self.state == "starting":
                 self.state = "ready" if self.mode == "lockstep" else "paused"
@@ -310,7 +313,8 @@ class SessionHandle:
             "time": float(st.get("time", 0.0)), "counts": st.get("counts") or {},
             "lag_s": st.get("lag_s") if self.mode == "realtime" else None,
             "steps_per_s": st.get("steps_per_s"), "subscribers": len(self.subs),
-            "run_dir": str(self.run_dir), "error": self.error, "created": self.created,
+            "run_dir": str(self.run_dir), "worker_pid": self.worker_pid, "error": self.error,
+            "created": self.created,
         }
 
 

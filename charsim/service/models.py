@@ -85,6 +85,8 @@ class SessionOut(_Out):
     steps_per_s: float | None = Field(None, description="[steps/s] recent simulation rate")
     subscribers: int = 0
     run_dir: str
+    worker_pid: int | None = Field(None, description="process id of the session's worker "
+                                   "(on its own host with the ray backend)")
     error: str | None = None
     created: float = Field(description="[s] Unix time the session was created")
 

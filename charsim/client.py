@@ -1,0 +1,246 @@
+"""Python client of the charsim service (``charsim serve``).
+
+    from charsim.client import Client
+
+    with Client("http://127.0.0.1:8000") as c:
+        c.create("default", overrides={"sim.steps": 600, "sim.seed": 1})
+        c.step(100)                                 # lockstep: 100 simulation steps
+        for v in c.vehicles():
+            if v["estimate"]:
+                print(v["id"], v["character"]["c_mu"], v["estimate"]["c_mu"])
+        for frame in c.stream(limit=50):            # the next 50 frames
+            ...
+    # leaving the block deletes the sessions this client created
+
+HTTP goes through httpx, the stream through the ``websockets`` sync client. Errors from
+the service raise :class:`ServiceError` with its status, message and field.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from typing import Any
+from urllib.parse import quote, urlsplit, urlunsplit
+
+import httpx
+
+from charsim.errors import CharsimError
+
+
+class ServiceError(CharsimError):
+    """The service answered with an error (``status``, ``field`` as it named them)."""
+
+    def __init__(self, status: int, message: str, field: str | None = None) -> None:
+        super().__init__(f"{status}: {message}")
+        self.status = status
+        self.message = message
+        self.field = field
+
+
+class Client:
+    """A connection to one charsim service.
+
+    Args:
+        url: the service's base URL, e.g. ``http://127.0.0.1:8000``.
+        token: its bearer token, if it has one.
+        timeout: per-request timeout [s] (a long lockstep ``step`` may need more).
+
+    Session methods act on the session last created (or ``session=`` an id).
+    """
+
+    def __init__(self, url: str, token: str | None = None, timeout: float = 600.0) -> None:
+        self.url = url.rstrip("/")
+        self.token = token
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+        self.session: str | None = None
+        self._created: list[str] = []
+
+    # ------------------------------------------------------------------ plumbing
+    def _call(self, method: str, path: str, body: Any = None) -> Any:
+        r = self._http.request(method, path, json=body)
+        if r.status_code >= 400:
+            try:
+                err = r.json()
+                raise ServiceError(r.status_code, str(err.get("error")), err.get("field"))
+            except (ValueError, AttributeError):
+                raise ServiceError(r.status_code, r.text) from None
+        return r.json()
+
+    def _sid(self, session: str | None) -> str:
+        sid = session or self.session
+        if sid is None:
+            raise ValueError("no session: call create() first or pass session=")
+        return sid
+
+    def health(self) -> dict[str, Any]:
+        return self._call("GET", "/v1/health")
+
+    # ------------------------------------------------------------------ sessions
+    def create(self, scenario: str | dict[str, Any] = "default",
+               overrides: dict[str, Any] | None = None, mode: str = "lockstep",
+               realtime_factor: float = 1.0, wait: bool = True, timeout: float = 300.0) -> dict[str, Any]:
+        """Start a session and make it the current one; with ``wait`` until it is ready.
+
+        Raises:
+            ServiceError: 422 for a bad scenario field, 503 when every slot is in use; a
+                session that fails while starting raises with its reason.
+        """
+        s = self._call("POST", "/v1/sessions", {"scenario": scenario, "overrides": overrides or {},
+                                                "mode": mode, "realtime_factor": realtime_factor})
+        self.session = s["id"]
+        self._created.append(s["id"])
+        if wait:
+            s = self.wait(lambda st: st["state"] != "starting", timeout=timeout)
+            if s["state"] == "failed":
+                raise ServiceError(409, f"session {s['id']} failed: {s['error']}")
+        return s
+
+    def state(self, session: str | None = None) -> dict[str, Any]:
+        return self._call("GET", f"/v1/sessions/{self._sid(session)}")
+
+    def sessions(self) -> list[dict[str, Any]]:
+        return self._call("GET", "/v1/sessions")
+
+    def wait(self, until: Any, session: str | None = None, timeout: float = 300.0,
+             poll: float = 0.1) -> dict[str, Any]:
+        """Poll the session's state until ``until(state)`` holds (or ``timeout`` [s])."""
+        end = time.monotonic() + timeout
+        while True:
+            s = self.state(session)
+            if until(s) or s["state"] in ("failed", "closed"):
+                return s
+            if time.monotonic() > end:
+                raise TimeoutError(f"session {s['id']} still {s['state']} after {timeout} s")
+            time.sleep(poll)
+
+    def step(self, n: int = 1, session: str | None = None) -> dict[str, Any]:
+        """Lockstep: run ``n`` steps; returns ``{"step", "time", "frame"}``."""
+        return self._call("POST", f"/v1/sessions/{self._sid(session)}/step", {"steps": int(n)})
+
+    def run(self, session: str | None = None) -> dict[str, Any]:
+        """Realtime: let the session advance on its own."""
+        return self._call("POST", f"/v1/sessions/{self._sid(session)}/run")
+
+    def pause(self, session: str | None = None) -> dict[str, Any]:
+        return self._call("POST", f"/v1/sessions/{self._sid(session)}/pause")
+
+    def vehicles(self, session: str | None = None) -> list[dict[str, Any]]:
+        """Every vehicle in the network now (true and inferred characters)."""
+        return self._call("GET", f"/v1/sessions/{self._sid(session)}/vehicles")["vehicles"]
+
+    def network(self, session: str | None = None) -> dict[str, Any]:
+        return self._call("GET", f"/v1/sessions/{self._sid(session)}/network")
+
+    def delete(self, session: str | None = None) -> dict[str, Any]:
+        """Stop a session and finalise its run directory."""
+        sid = self._sid(session)
+        out = self._call("DELETE", f"/v1/sessions/{sid}")
+        if sid in self._created:
+            self._created.remove(sid)
+        if self.session == sid:
+            self.session = None
+        return out
+
+    def _ws_url(self, path: str, **query: Any) -> str:
+        parts = urlsplit(self.url)
+        scheme = "wss" if parts.scheme == "https" else "ws"
+        q = "&".join(f"{k}={quote(str(v))}" for k, v in query.items() if v is not None)
+        return urlunsplit((scheme, parts.netloc, parts.path + path, q, ""))
+
+    def _ws_headers(self) -> dict[str, str] | None:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else None
+
+    def stream(self, every: int = 1, limit: int | None = None, session: str | None = None,
+               max_queue: int | None = 16, include_end: bool = False) -> Iterator[dict[str, Any]]:
+        """Frames of the session as they come (until it ends, or ``limit`` frames).
+
+        ``max_queue``: frames buffered client-side before the socket stops reading (a slow
+        reader of a realtime session then loses frames, counted in ``dropped``).
+        """
+        from websockets.sync.client import connect
+
+        url = self._ws_url(f"/v1/sessions/{self._sid(session)}/stream", every=every)
+        n = 0
+        with connect(url, additional_headers=self._ws_headers(), max_size=None,
+                     max_queue=max_queue, open_timeout=30) as ws:
+            for text in ws:
+                fr = json.loads(text)
+                if fr.get("end"):
+                    if include_end:
+                        yield fr
+                    return
+                yield fr
+                n += 1
+                if limit is not None and n >= limit:
+                    return
+
+    # ------------------------------------------------------------------ inference
+    def infer(self, trajectories: list[dict[str, Any]] | dict[str, Any], model: str = "lstm",
+              every_step: bool = False) -> list[dict[str, Any]]:
+        """Estimates of whole trajectories: ``[{"id", "pairs": [[o..., a...], ...]}]`` (or
+        ``{id: pairs}``); pairs in the layout of :mod:`charsim.spaces`."""
+        if isinstance(trajectories, dict):
+            trajectories = [{"id": str(k), "pairs": _rows(v)} for k, v in trajectories.items()]
+        else:
+            trajectories = [{**t, "pairs": _rows(t["pairs"])} for t in trajectories]
+        body = {"trajectories": trajectories, "model": model, "every_step": every_step}
+        return self._call("POST", "/v1/infer", body)["estimates"]
+
+    def infer_stream(self, model: str = "lstm") -> InferStream:
+        """An online inference connection: ``s.push(step, rows)`` -> estimates of those ids."""
+        return InferStream(self._ws_url("/v1/infer/stream", model=model), self._ws_headers())
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self, delete: bool = True) -> None:
+        """Delete the sessions this client created (unless ``delete=False``: they keep
+        running on the server) and close the connection."""
+        for sid in list(self._created) if delete else []:
+            try:
+                self.delete(sid)
+            except (ServiceError, httpx.HTTPError):
+                pass
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class InferStream:
+    """One ``WS /v1/infer/stream`` connection (one online IIN state per vehicle id)."""
+
+    def __init__(self, url: str, headers: dict[str, str] | None) -> None:
+        from websockets.sync.client import connect
+
+        self._ws = connect(url, additional_headers=headers, max_size=None, open_timeout=30)
+
+    def push(self, step: int, rows: list[dict[str, Any]], done: list[str] | None = None) -> list[dict[str, Any]]:
+        """Send one step's ``[{"id", "o": [...], "a": [...]}]``; returns their estimates."""
+        self._ws.send(json.dumps({"step": int(step), "rows": [
+            {**r, "o": _floats(r["o"]), "a": _floats(r["a"])} for r in rows], "done": done or []}))
+        msg = json.loads(self._ws.recv())
+        if "error" in msg:
+            raise ServiceError(422, msg["error"], msg.get("field"))
+        return msg["estimates"]
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> InferStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _floats(v: Any) -> list[float]:
+    return [float(x) for x in (v.tolist() if hasattr(v, "tolist") else v)]
+
+
+def _rows(v: Any) -> list[list[float]]:
+    return v.tolist() if hasattr(v, "tolist") else [list(map(float, r)) for r in v]

@@ -1,0 +1,481 @@
+"""The co-simulation service against a real ``charsim serve`` process on a free loopback port.
+
+One server (3 session slots) serves most tests; tests that stop or kill a server start
+their own. Every server is started in its own process group and killed with it at teardown,
+so no worker or SUMO outlives a test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pandas as pd
+import pytest
+
+from charsim import spaces
+from charsim.client import Client, ServiceError
+
+STEPS = 240  # [steps] of the sessions below (24 s of simulated time)
+BUSY = {"sim.steps": STEPS, "demand.density": 900, "demand.controlled_share": 0.6}  # vehicles (and estimates) early
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, proc: subprocess.Popen, url: str, runs: Path, log: Path,
+                 token: str | None) -> None:
+        self.proc, self.url, self.runs, self.log, self.token = proc, url, runs, log, token
+
+    def client(self, token: str | None = ...) -> Client:  # type: ignore[assignment]
+        return Client(self.url, token=self.token if token is ... else token, timeout=120)
+
+
+def _env(token: str | None) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "CHARSIM_TOKEN"}
+    if token is not None:
+        env["CHARSIM_TOKEN"] = token
+    return env
+
+
+def _descendants(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-e", "-o", "pid=,ppid="], capture_output=True, text=True).stdout
+    kids: dict[int, list[int]] = {}
+    for line in out.splitlines():
+        p, pp = map(int, line.split())
+        kids.setdefault(pp, []).append(p)
+    found, todo = [], [pid]
+    while todo:
+        for k in kids.get(todo.pop(), []):
+            found.append(k)
+            todo.append(k)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead for our purposes
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@contextmanager
+def serve(tmp: Path, *args: str, token: str | None = None) -> Iterator[Server]:
+    """``charsim serve`` on a free port; always killed (with its process group) at exit."""
+    port = _free_port()
+    runs = tmp / "runs"
+    log = tmp / "server.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "charsim", "serve", "--port", str(port),
+                                 "--runs-dir", str(runs), *args], stdout=fh, stderr=subprocess.STDOUT,
+                                env=_env(token), start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 90
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"charsim serve exited with {proc.returncode}:\n{log.read_text()}")
+            try:
+                h = {"Authorization": f"Bearer {token}"} if token else {}
+                if httpx.get(url + "/v1/health", headers=h, timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > end:
+                pytest.fail(f"charsim serve did not answer within 90 s:\n{log.read_text()}")
+            time.sleep(0.2)
+        yield Server(proc, url, runs, log, token)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                pass
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with serve(tmp_path_factory.mktemp("service"), "--max-sessions", "3") as s:
+        yield s
+
+
+def _collect(client: Client, out: list[dict], n: int, ready: threading.Event, **kw: object) -> threading.Thread:
+    def run() -> None:
+        it = client.stream(**kw)
+        ready.set()
+        for fr in it:
+            out.append(fr)
+            if len(out) >= n:
+                break
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+# ---------------------------------------------------------------------- the life of a session
+def test_session_lifecycle_step_vehicles_stream_delete(server: Server) -> None:
+    with server.client() as c:
+        s = c.create("default", overrides={**BUSY, "sim.seed": 5})
+        assert s["state"] == "ready" and s["mode"] == "lockstep" and s["total_steps"] == STEPS
+        out = c.step(100)
+        assert out["step"] == 100 and out["time"] == pytest.approx(10.0)
+        assert out["frame"]["step"] == 100 and out["frame"]["dropped"] == 0
+        st = c.state()
+        assert st["step"] == 100 and st["counts"]["inserted"] > 0
+
+        vehicles = c.vehicles()
+        assert len(vehicles) == st["counts"]["vehicles"] > 0
+        kinds = {v["kind"] for v in vehicles}
+        assert kinds <= {"controlled", "background", "external"} and "controlled" in kinds
+        for v in vehicles:
+            if v["kind"] == "controlled":
+                assert len(v["character"]["c_mu"]) == 3
+                assert all(0.0 <= x <= 1.0 for x in v["character"]["c_mu"])
+            else:
+                assert v["character"] is None and v["estimate"] is None
+            assert v["lane"].startswith(v["edge"]) and v["speed"] >= 0
+        est = [v["estimate"] for v in vehicles if v["estimate"]]
+        assert est and all(1 <= e["steps"] <= 100 for e in est)
+
+        frames: list[dict] = []
+        ready = threading.Event()
+        t = _collect(c, frames, 10_000, ready)  # until the end frame
+        ready.wait(30)
+        time.sleep(1.0)  # the subscription is registered before the steps below
+        c.step(STEPS - 100)
+        t.join(60)
+        assert not t.is_alive()
+        assert len(frames) == STEPS - 100  # lockstep: every frame, in order
+        assert [f["step"] for f in frames] == list(range(101, STEPS + 1))
+        with_est = [f for f in frames if any(v["c_mu_hat"] for v in f["vehicles"])]
+        assert len(with_est) >= 100
+        v = next(v for f in with_est for v in f["vehicles"] if v["c_mu_hat"])
+        assert len(v["c_mu_hat"]) == 3 and v["steps_seen"] >= 1 and v["kind"] == "controlled"
+        assert all(f["dropped"] == 0 for f in frames)
+        assert c.state()["state"] == "finished"
+        with pytest.raises(ServiceError) as err:
+            c.step(1)
+        assert err.value.status == 409 and "finished" in err.value.message
+
+        run_dir = Path(c.state()["run_dir"])
+        gone = c.delete()
+        assert gone["state"] == "closed"
+    names = {p.name for p in run_dir.iterdir()}
+    assert {"config.yaml", "steps.parquet", "vehicles.parquet", "estimates.parquet",
+            "summary.json"} <= names and "INCOMPLETE" not in names
+    assert json.loads((run_dir / "summary.json").read_text())["steps"] == STEPS
+
+
+def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
+    with server.client() as c:
+        ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k})["id"]
+               for k in range(3)]
+        assert c.health()["sessions"] == 3
+        with pytest.raises(ServiceError) as full:
+            c.create("default", wait=False)
+        assert full.value.status == 503 and "3" in full.value.message
+        victim = c.state(ids[0])
+        os.kill(victim["worker_pid"], signal.SIGKILL)
+        s = c.wait(lambda st: st["state"] == "failed", session=ids[0], timeout=30)
+        assert s["state"] == "failed" and "SIGKILL" in s["error"]
+        assert c.health()["sessions"] == 2  # its slot is free
+        assert (Path(s["run_dir"]) / "INCOMPLETE").exists()  # marked, not finalised
+        for sid in ids[1:]:
+            assert c.step(120, session=sid)["step"] == 120
+            assert c.state(sid)["state"] == "finished"
+        with pytest.raises(ServiceError) as err:
+            c.step(1, session=ids[0])
+        assert err.value.status == 409
+        for sid in ids:
+            c.delete(sid)
+        assert c.health()["sessions"] == 0
+
+
+def test_slow_subscriber_in_realtime_drops_frames_not_steps(server: Server) -> None:
+    with server.client() as c:
+        sid = c.create("default", overrides={"sim.steps": 100_000, "demand.density": 900},
+                       mode="realtime", realtime_factor=0)["id"]
+        assert c.state()["state"] == "paused"
+        c.run()
+        time.sleep(3.0)
+        a = c.state()
+        time.sleep(3.0)
+        b = c.state()
+        alone = (b["step"] - a["step"]) / 3.0
+        # a subscriber that takes 4 frames a second, with a 4 KiB receive buffer
+        sock = socket.create_connection(("127.0.0.1", int(server.url.rsplit(":", 1)[1])))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        from websockets.sync.client import connect
+
+        ws = connect(c._ws_url(f"/v1/sessions/{sid}/stream"), sock=sock, max_queue=1,
+                     max_size=None)
+        try:
+            dropped = 0
+            t0 = time.monotonic()
+            a = c.state()
+            while time.monotonic() - t0 < 40 and dropped == 0:
+                fr = json.loads(ws.recv(timeout=10))
+                dropped = fr["dropped"]
+                time.sleep(0.25)
+            b = c.state()
+            with_sub = (b["step"] - a["step"]) / (time.monotonic() - t0)
+        finally:
+            ws.close()
+        assert dropped > 0
+        # the simulation did not wait for the subscriber (shared CPUs: generous bound)
+        assert with_sub > 0.5 * alone, (alone, with_sub)
+        c.pause()
+        p = c.state()["step"]
+        time.sleep(0.5)
+        assert c.state()["step"] == p and c.state()["state"] == "paused"
+        with pytest.raises(ServiceError) as err:
+            c.step(1)
+        assert err.value.status == 409 and "realtime" in err.value.message
+
+
+# ---------------------------------------------------------------------- bad input
+def test_errors_are_json_4xx(server: Server) -> None:
+    u = server.url
+    r = httpx.get(u + "/v1/sessions/nope")
+    assert r.status_code == 404 and r.json() == {"error": "no session 'nope'", "field": "id"}
+    assert httpx.get(u + "/v1/nothing").status_code == 404
+    r = httpx.post(u + "/v1/sessions", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "JSON" in r.json()["error"]
+    r = httpx.post(u + "/v1/sessions", json={"scenario": "default", "colour": 1})
+    assert r.status_code == 422 and r.json()["field"] == "colour"
+    r = httpx.post(u + "/v1/sessions", json={"overrides": {"demand.density": -1}})
+    assert r.status_code == 422 and r.json()["field"] == "overrides.demand.density"
+    assert "-1" in r.json()["error"]
+    r = httpx.post(u + "/v1/sessions", json={"scenario": {"sim": {"stepz": 3}}})
+    assert r.status_code == 422 and r.json()["field"] == "scenario.sim.stepz"
+    r = httpx.post(u + "/v1/sessions", json={"scenario": "nowhere"})
+    assert r.status_code == 422 and "default" in r.json()["error"]
+    r = httpx.post(u + "/v1/sessions", json={"overrides": {"net": "/etc/passwd"}})
+    assert r.status_code == 422 and r.json()["field"] == "overrides.net"
+    r = httpx.post(u + "/v1/sessions/x/step", json={"steps": 0})
+    assert r.status_code == 422 and r.json()["field"] == "steps"
+    big = json.dumps({"trajectories": [{"id": "a", "pairs": [[0.0] * 22] * 12000}]}).encode()
+    assert len(big) > 1 << 20
+    r = httpx.post(u + "/v1/infer", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "bytes" in r.json()["error"]
+    # chunked: no Content-Length, counted as it arrives
+    r = httpx.post(u + "/v1/infer", content=iter([big[:600_000], big[600_000:]]),
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    r = httpx.post(u + "/v1/infer", json={"trajectories": [{"id": "a", "pairs": [[0.0] * 21]}]})
+    assert r.status_code == 422 and r.json()["field"] == "trajectories.0.pairs.0"
+    assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
+
+
+def test_no_libsumo_in_the_api_process(server: Server) -> None:
+    # the module server has run sessions by now; its own address space never mapped libsumo
+    maps = Path(f"/proc/{server.proc.pid}/maps").read_text()
+    assert "_libsumo" not in maps and "libsumo" not in maps
+    code = ("import sys\nfrom charsim.service.app import create_app\nimport charsim.client\n"
+            "import charsim.service.worker, charsim.service.inference\ncreate_app()\n"
+            "print(sorted(m for m in ('libsumo', 'traci', 'charsim.session') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+# ---------------------------------------------------------------------- inference
+def _dataset(path: Path, lengths: list[int], seed: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    rows = sum(lengths)
+    d: dict[str, object] = {
+        "traj_id": np.repeat(np.arange(len(lengths)), lengths),
+        "step": np.concatenate([np.arange(7 * k, 7 * k + n) for k, n in enumerate(lengths)]),
+        "vehicle_id": np.repeat([f"rl_{k}" for k in range(len(lengths))], lengths),
+    }
+    for j in range(1, 4):
+        d[f"c_mu_{j}"] = np.repeat(rng.uniform(0, 1, len(lengths)), lengths)
+        d[f"c_sigma_{j}"] = np.repeat(rng.uniform(0, 0.2, len(lengths)), lengths)
+    obs = rng.uniform(spaces.OBS_LOW, spaces.OBS_HIGH, size=(rows, spaces.OBS_DIM))
+    act = rng.uniform(-1, 1, size=(rows, spaces.ACTION_DIM))
+    for j in range(spaces.OBS_DIM):
+        d[f"obs_{j}"] = obs[:, j].astype(np.float32)
+    for j in range(spaces.ACTION_DIM):
+        d[f"act_{j}"] = act[:, j].astype(np.float32)
+    df = pd.DataFrame(d)
+    df.to_parquet(path, index=False)
+    return df
+
+
+def test_infer_equals_charsim_infer(server: Server, tmp_path: Path) -> None:
+    df = _dataset(tmp_path / "data.parquet", [30, 55, 12])
+    subprocess.run([sys.executable, "-m", "charsim", "infer", "--data", str(tmp_path / "data.parquet"),
+                    "--out", str(tmp_path / "est.parquet")], check=True, capture_output=True)
+    ref = pd.read_parquet(tmp_path / "est.parquet")
+    obs_c = [f"obs_{j}" for j in range(spaces.OBS_DIM)]
+    act_c = [f"act_{j}" for j in range(spaces.ACTION_DIM)]
+    trajs = [{"id": str(tid), "pairs": g[obs_c + act_c].to_numpy().tolist(),
+              "steps": g["step"].tolist()} for tid, g in df.groupby("traj_id")]
+    with server.client() as c:
+        got = c.infer(trajs, every_step=True)
+    hat = [f"c_mu_hat_{j}" for j in range(1, 4)] + [f"c_sigma_hat_{j}" for j in range(1, 4)]
+    for e in got:
+        mine = np.asarray(e["per_step"])
+        theirs = ref[ref.traj_id == int(e["id"])].sort_values("step")[hat].to_numpy()
+        assert mine.shape == theirs.shape
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(e["c_mu_hat"] + e["c_sigma_hat"], theirs[-1], atol=1e-9)
+        assert e["steps"] == len(theirs)
+
+
+def test_infer_stream_keeps_one_state_per_id(server: Server, tmp_path: Path) -> None:
+    df = _dataset(tmp_path / "d.parquet", [40, 40])
+    obs_c = [f"obs_{j}" for j in range(spaces.OBS_DIM)]
+    act_c = [f"act_{j}" for j in range(spaces.ACTION_DIM)]
+    with server.client() as c:
+        batch = c.infer([{"id": str(t), "pairs": g[obs_c + act_c].to_numpy().tolist(),
+                          "steps": list(range(40))} for t, g in df.groupby("traj_id")],
+                        every_step=True)
+        a = df[df.traj_id == 0][obs_c + act_c].to_numpy()
+        b = df[df.traj_id == 1][obs_c + act_c].to_numpy()
+        with c.infer_stream() as s:
+            for k in range(40):
+                rows = [{"id": "0", "o": a[k, :20], "a": a[k, 20:]}]
+                if k >= 10:  # vehicle 1 joins later: its own fresh state
+                    rows.append({"id": "1", "o": b[k - 10, :20], "a": b[k - 10, 20:]})
+                est = s.push(k, rows)
+                assert [e["id"] for e in est] == [r["id"] for r in rows]
+            assert est[0]["steps"] == 40 and est[1]["steps"] == 30
+            with pytest.raises(ServiceError):
+                s.push(40, [{"id": "0", "o": [0.0] * 3, "a": [0.0, 0.0]}])
+    np.testing.assert_allclose(est[0]["c_mu_hat"] + est[0]["c_sigma_hat"],
+                               batch[0]["per_step"][39], atol=1e-5)
+    # vehicle 1's stream started at step 10, so its decision schedule differs from the batch
+    # call's (steps 0..29); the per-step estimates stay close
+    assert np.allclose(est[1]["c_mu_hat"], batch[1]["per_step"][29][:3], atol=0.2)
+
+
+# ---------------------------------------------------------------------- the same as charsim run
+def test_service_session_equals_charsim_run(server: Server, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "charsim", "run", "--steps", "200", "--seed", "3",
+                            "--out", str(out), "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with server.client() as c:
+            c.create("default", overrides={"sim.steps": 200, "sim.seed": 3})
+            c.step(150)
+            c.step(50)
+            run_dir = Path(c.state()["run_dir"])
+            assert c.state()["state"] == "finished"
+        assert run.wait(300) == 0, run.stderr.read().decode() if run.stderr else ""
+    finally:
+        if run.poll() is None:
+            run.kill()
+    for name in ("steps.parquet", "vehicles.parquet", "estimates.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(run_dir / name), pd.read_parquet(out / name))
+    assert (run_dir / "config.yaml").read_text() == (out / "config.yaml").read_text()
+    assert len(pd.read_parquet(out / "estimates.parquet")) > 0
+
+
+# ---------------------------------------------------------------------- auth and binding
+def test_non_loopback_bind_without_token_is_refused() -> None:
+    res = subprocess.run([sys.executable, "-m", "charsim", "serve", "--host", "0.0.0.0",
+                          "--port", str(_free_port())], capture_output=True, text=True,
+                         env=_env(None), timeout=60)
+    assert res.returncode == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and "token" in lines[0]
+
+
+def test_token_is_required_everywhere(tmp_path: Path) -> None:
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with serve(tmp_path, "--max-sessions", "1", token="s3cret") as srv:
+        u = srv.url
+        assert httpx.get(u + "/v1/health").status_code == 401
+        assert httpx.get(u + "/v1/health", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        r = httpx.get(u + "/v1/health", headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 200 and r.json()["max_sessions"] == 1
+        assert httpx.get(u + "/v1/sessions").json()["error"].startswith("missing or wrong token")
+        assert httpx.get(u + "/v1/sessions?token=s3cret").status_code == 401  # API: header only
+        assert httpx.get(u + "/?token=s3cret").status_code == 200  # pages take ?token=
+        assert httpx.get(u + "/").status_code == 401
+        assert httpx.get(u + "/openapi.json").status_code == 200  # the schema holds no data
+        ws_url = u.replace("http", "ws") + "/v1/sessions/none/stream"
+        with pytest.raises(InvalidStatus) as err:
+            connect(ws_url, open_timeout=10)
+        assert err.value.response.status_code in (401, 403)
+        with connect(ws_url + "?token=s3cret", open_timeout=10) as ws:
+            assert json.loads(ws.recv(timeout=10))["end"] is True
+        with connect(ws_url, additional_headers={"Authorization": "Bearer s3cret"}) as ws:
+            assert json.loads(ws.recv(timeout=10))["end"] is True
+        with Client(u, token="s3cret") as c:
+            assert c.health()["status"] == "ok"
+        with Client(u) as c, pytest.raises(ServiceError) as e:
+            c.health()
+        assert e.value.status == 401
+
+
+# ---------------------------------------------------------------------- nothing left behind
+def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None:
+    with serve(tmp_path, "--max-sessions", "2") as srv:
+        c = srv.client()
+        a = c.create("default", overrides={"sim.steps": 500, "sim.seed": 1})["id"]
+        c.step(30)
+        b = c.create("default", overrides={"sim.steps": 100_000}, mode="realtime",
+                     realtime_factor=0)["id"]
+        c.run()
+        time.sleep(1.0)
+        c.close(delete=False)  # leave them to the server's shutdown
+        kids = _descendants(srv.proc.pid)
+        assert len(kids) >= 2
+        srv.proc.send_signal(signal.SIGTERM)
+        # a clean shutdown: exit 0, or uvicorn re-raising the signal it handled
+        assert srv.proc.wait(90) in (0, -signal.SIGTERM), srv.log.read_text()
+        end = time.monotonic() + 10
+        while any(_alive(k) for k in kids) and time.monotonic() < end:
+            time.sleep(0.2)
+        assert not [k for k in kids if _alive(k)]
+        for sid, steps in ((a, 30), (b, None)):
+            d = srv.runs / sid
+            assert not (d / "INCOMPLETE").exists(), sid
+            summary = json.loads((d / "summary.json").read_text())
+            assert summary["steps"] > 0 and (steps is None or summary["steps"] == steps)
+            assert len(pd.read_parquet(d / "steps.parquet")) > 0
+
+
+def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
+    with serve(tmp_path, "--max-sessions", "1") as srv:
+        c = srv.client()
+        c.create("default", overrides={"sim.steps": 100_000}, mode="realtime", realtime_factor=0)
+        c.run()
+        c.close(delete=False)
+        kids = _descendants(srv.proc.pid)
+        assert kids
+        srv.proc.kill()
+        srv.proc.wait(10)
+        end = time.monotonic() + 30
+        while any(_alive(k) for k in kids) and time.monotonic() < end:
+            time.sleep(0.2)
+        assert not [k for k in kids if _alive(k)]
