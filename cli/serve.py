@@ -11,6 +11,7 @@ import typer
 from charsim.cli.common import console, errors_to_exit
 
 LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
+SEND_BUFFER = 1 << 18  # [bytes] kernel send buffer of every connection
 
 
 def is_loopback(host: str) -> bool:
@@ -73,6 +74,10 @@ def register(app: typer.Typer) -> None:
         app_ = create_app(settings)
         sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # A fixed send buffer (accepted connections inherit it) instead of Linux's autotuning
+        # to megabytes: a stalled stream subscriber then fills its bounded queue within
+        # about a hundred frames and the service drops (and counts) the stale ones.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         try:
             sock.bind((host.strip("[]"), port))
         except OSError as exc:
@@ -87,8 +92,13 @@ def register(app: typer.Typer) -> None:
         console.print(f"  web view: {base}/{q}", highlight=False)
         console.print(f"  API docs: {base}/docs", highlight=False)
         console.print("  Ctrl-C stops the service and finalises every session", highlight=False)
+        # No permessage-deflate: successive frames compress to almost nothing against each
+        # other, so a stalled subscriber would hide megabytes of stale frames in the kernel's
+        # socket buffer instead of having them dropped (and counted) by the service; and
+        # compressing every frame for every subscriber costs the server CPU.
         config = uvicorn.Config(app_, log_level=log_level, ws="websockets",
-                                timeout_graceful_shutdown=5, lifespan="on")
+                                ws_per_message_deflate=False, timeout_graceful_shutdown=5,
+                                lifespan="on")
         server = uvicorn.Server(config)
         server.run(sockets=[sock])
 

@@ -218,37 +218,43 @@ def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
 
 
 def test_slow_subscriber_in_realtime_drops_frames_not_steps(server: Server) -> None:
+    from websockets.sync.client import connect
+
     with server.client() as c:
         sid = c.create("default", overrides={"sim.steps": 100_000, "demand.density": 900},
                        mode="realtime", realtime_factor=0)["id"]
         assert c.state()["state"] == "paused"
         c.run()
-        time.sleep(3.0)
+        time.sleep(2.0)
         a = c.state()
         time.sleep(3.0)
         b = c.state()
         alone = (b["step"] - a["step"]) / 3.0
-        # a subscriber that takes 4 frames a second, with a 4 KiB receive buffer
+        # a subscriber that stops reading for a while (4 KiB receive buffer, one frame queued)
         sock = socket.create_connection(("127.0.0.1", int(server.url.rsplit(":", 1)[1])))
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        from websockets.sync.client import connect
-
-        ws = connect(c._ws_url(f"/v1/sessions/{sid}/stream"), sock=sock, max_queue=1,
-                     max_size=None)
-        try:
-            dropped = 0
-            t0 = time.monotonic()
+        with connect(c._ws_url(f"/v1/sessions/{sid}/stream"), sock=sock, max_queue=1,
+                     max_size=None, ping_interval=None) as ws:
+            first = json.loads(ws.recv(timeout=10))
             a = c.state()
-            while time.monotonic() - t0 < 40 and dropped == 0:
-                fr = json.loads(ws.recv(timeout=10))
-                dropped = fr["dropped"]
-                time.sleep(0.25)
+            time.sleep(3.0)
             b = c.state()
-            with_sub = (b["step"] - a["step"]) / (time.monotonic() - t0)
-        finally:
-            ws.close()
-        assert dropped > 0
-        # the simulation did not wait for the subscriber (shared CPUs: generous bound)
+            with_sub = (b["step"] - a["step"]) / 3.0
+            time.sleep(5.0)  # stalled for 8 s in all (the server's keepalive allows 20 s)
+            frames = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 30:
+                fr = json.loads(ws.recv(timeout=10))
+                frames.append(fr)
+                if fr["dropped"]:
+                    break
+        steps = [f["step"] for f in frames]
+        assert frames[-1]["dropped"] > 0
+        assert steps == sorted(steps) and len(set(steps)) == len(steps)
+        # frames were lost for this subscriber: it saw fewer than the steps that ran
+        assert frames[-1]["step"] - first["step"] > len(frames)
+        assert frames[-1]["step"] - first["step"] - len(frames) >= frames[-1]["dropped"] - 1
+        # the simulation did not wait for the subscriber (shared CPUs: a generous bound)
         assert with_sub > 0.5 * alone, (alone, with_sub)
         c.pause()
         p = c.state()["step"]
