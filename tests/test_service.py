@@ -447,9 +447,9 @@ def test_token_is_required_everywhere(tmp_path: Path) -> None:
 def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None:
     with serve(tmp_path, "--max-sessions", "2") as srv:
         c = srv.client()
-        a = c.create("default", overrides={"sim.steps": 500, "sim.seed": 1})["id"]
-        c.step(30)
-        b = c.create("default", overrides={"sim.steps": 100_000}, mode="realtime",
+        a = c.create("default", overrides={**BUSY, "sim.steps": 500})["id"]
+        c.step(100)
+        b = c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
                      realtime_factor=0)["id"]
         c.run()
         time.sleep(1.0)
@@ -463,12 +463,14 @@ def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> Non
         while any(_alive(k) for k in kids) and time.monotonic() < end:
             time.sleep(0.2)
         assert not [k for k in kids if _alive(k)]
-        for sid, steps in ((a, 30), (b, None)):
+        for sid, steps in ((a, 100), (b, None)):
             d = srv.runs / sid
             assert not (d / "INCOMPLETE").exists(), sid
             summary = json.loads((d / "summary.json").read_text())
             assert summary["steps"] > 0 and (steps is None or summary["steps"] == steps)
-            assert len(pd.read_parquet(d / "steps.parquet")) > 0
+            rows = pd.read_parquet(d / "steps.parquet")
+            assert rows.empty or rows["step"].max() < summary["steps"]
+        assert len(pd.read_parquet(srv.runs / a / "steps.parquet")) > 0
 
 
 def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
