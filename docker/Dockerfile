@@ -3,6 +3,8 @@
 # charsim image: the Typer CLI `charsim` with headless SUMO 1.28 (PyPI wheels) and CPU torch.
 #
 #   docker build -f docker/Dockerfile -t charsim .          # from the repository root
+#   docker run --rm -p 8000:8000 -e CHARSIM_TOKEN=s3cret -v "$PWD/runs:/app/runs" charsim
+#                                                           # the service on :8000
 #   docker run --rm -v "$PWD/runs:/app/runs" charsim run --out /app/runs/demo
 #
 # Two stages: `builder` fills a virtual environment in /opt/venv, `runtime` copies it onto a
@@ -34,10 +36,13 @@ RUN pip install "torch==${TORCH_VERSION}" --index-url https://download.pytorch.o
 # The remaining dependencies, read from pyproject.toml alone, so this layer survives source
 # edits. torch==X in that list is already met by X+cpu; the check catches a pin that drifted
 # from TORCH_VERSION (pip would then have pulled the CUDA build from PyPI).
+# CHARSIM_EXTRAS: optional-dependency groups of pyproject.toml to add, comma-separated
+# (`ray` for `charsim serve --backend ray` and the compose file's Ray head).
+ARG CHARSIM_EXTRAS=""
 WORKDIR /src
 COPY pyproject.toml ./
 RUN set -eux; \
-    python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+    CHARSIM_EXTRAS="${CHARSIM_EXTRAS}" python -c "import os, tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; extras = [e for e in os.environ['CHARSIM_EXTRAS'].split(',') if e]; print('\n'.join(p['dependencies'] + [r for e in extras for r in p['optional-dependencies'][e]]))" \
         > /tmp/requirements.txt; \
     pip install -r /tmp/requirements.txt; \
     python -c "import torch; assert torch.version.cuda is None, 'CUDA torch installed: ' + torch.__version__"; \
@@ -114,14 +119,21 @@ USER charsim
 # Declared after the chown, so a fresh anonymous/named volume starts out owned by charsim.
 VOLUME ["/app/runs"]
 
-# 8000: the HTTP service (added by a later issue; nothing listens on it yet).
+# 8000: the HTTP service (`charsim serve`).
 EXPOSE 8000
 # 8813: TraCI, for co-simulation clients outside the container connecting to SUMO inside it.
 # Only used with `sim.backend: traci` and `sim.traci_port: 8813` (otherwise a free port is
 # picked and nothing can reach it from outside); needs `docker run -p 8813:8813`.
 EXPOSE 8813
 
+# The service's health, with the token from the environment when one is set (the slim image
+# has no curl; Python's urllib does the request).
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request as u; t = os.environ.get('CHARSIM_TOKEN'); r = u.Request('http://127.0.0.1:8000/v1/health', headers={'Authorization': 'Bearer ' + t} if t else {}); u.urlopen(r, timeout=4)"]
+
 ENTRYPOINT ["charsim"]
-# Default: one demo run (replacing the previous one only once complete). The later service
-# issue replaces this with the service command.
-CMD ["run", "--out", "/app/runs/demo", "--overwrite"]
+# Default: the co-simulation service on every interface of the container. It refuses to
+# start without a token: pass one with `-e CHARSIM_TOKEN=...`. Sessions' run directories
+# go to the /app/runs volume. `docker run ... charsim run --out /app/runs/demo` still runs
+# one scenario as before.
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000", "--runs-dir", "/app/runs/service"]

@@ -1,5 +1,5 @@
 # docker compose -f docker/compose.yaml build
-# docker compose -f docker/compose.yaml run --rm charsim            # the image's CMD: demo run
+# CHARSIM_TOKEN=s3cret docker compose -f docker/compose.yaml up      # service on :8000 + Ray head
 # docker compose -f docker/compose.yaml run --rm charsim run --steps 600 --out /app/runs/long
 #
 # Relative paths here resolve against this file's folder (docker/), hence the `..`.
@@ -15,10 +15,35 @@ services:
         #   CHARSIM_UID=$(id -u) CHARSIM_GID=$(id -g) docker compose -f docker/compose.yaml build
         CHARSIM_UID: ${CHARSIM_UID:-1000}
         CHARSIM_GID: ${CHARSIM_GID:-1000}
+        CHARSIM_EXTRAS: ray
     image: charsim:latest
+    # The service, its sessions as Ray actors on the cluster of the `ray-head` service.
+    command: ["serve", "--host", "0.0.0.0", "--port", "8000", "--runs-dir", "/app/runs/service",
+              "--backend", "ray", "--address", "ray-head:6379"]
+    environment:
+      # required: the service refuses a non-loopback bind without a token
+      CHARSIM_TOKEN: ${CHARSIM_TOKEN:?set CHARSIM_TOKEN to the service's bearer token}
+    ports:
+      - "8000:8000"
+      # - "8813:8813"  # external TraCI clients (sim.traci_port: 8813)
     volumes:
       - ../runs:/app/runs
-    # For the HTTP service (later issue) and external TraCI clients (sim.traci_port: 8813):
-    # ports:
-    #   - "8000:8000"
-    #   - "8813:8813"
+    depends_on:
+      ray-head:
+        condition: service_healthy
+
+  # A Ray head node running charsim's own image (same Python, Ray and charsim as the
+  # service, as Ray requires); add workers with `ray start --address ray-head:6379`.
+  # Ray is an optional extra: the build above adds it (build arg CHARSIM_EXTRAS: ray).
+  ray-head:
+    image: charsim:latest
+    entrypoint: ["ray"]
+    command: ["start", "--head", "--port", "6379", "--dashboard-host", "0.0.0.0", "--block"]
+    shm_size: "2gb"
+    volumes:
+      - ../runs:/app/runs
+    healthcheck:
+      test: ["CMD", "ray", "status", "--address", "127.0.0.1:6379"]
+      interval: 10s
+      timeout: 10s
+      retries: 12

@@ -299,6 +299,17 @@ def test_errors_are_json_4xx(server: Server) -> None:
     assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
 
 
+def test_the_images_healthcheck_command_works(server: Server) -> None:
+    text = (Path(__file__).resolve().parents[1] / "docker" / "Dockerfile").read_text()
+    cmd = json.loads(text.split("HEALTHCHECK", 1)[1].split("CMD", 1)[1].split("\n\n")[0]
+                     .replace("\\\n", " "))
+    port = server.url.rsplit(":", 1)[1]
+    cmd = [sys.executable if c == "python" else c.replace(":8000/", f":{port}/") for c in cmd]
+    assert subprocess.run(cmd, env=_env(None), timeout=30).returncode == 0
+    dead = [c.replace(f":{port}/", f":{_free_port()}/") for c in cmd]
+    assert subprocess.run(dead, env=_env(None), capture_output=True, timeout=30).returncode != 0
+
+
 def test_no_libsumo_in_the_api_process(server: Server) -> None:
     # the module server has run sessions by now; its own address space never mapped libsumo
     maps = Path(f"/proc/{server.proc.pid}/maps").read_text()
@@ -487,3 +498,57 @@ def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
         while any(_alive(k) for k in kids) and time.monotonic() < end:
             time.sleep(0.2)
         assert not [k for k in kids if _alive(k)]
+
+
+# ---------------------------------------------------------------------- the web view
+CHROMIUM = next((p for p in ("/usr/bin/chromium", "/usr/bin/chromium-browser") if Path(p).exists()), None)
+CHROMEDRIVER = next((p for p in ("/usr/bin/chromedriver",) if Path(p).exists()), None)
+
+
+@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
+                    reason="needs Debian's chromium and chromium-driver (apt-get install chromium "
+                    "chromium-driver; .ci/run installs them)")
+def test_web_view_in_headless_chromium(server: Server, tmp_path: Path) -> None:
+    selenium = pytest.importorskip("selenium", reason="needs selenium (the test extras)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    assert selenium
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+              "--window-size=1280,900"):
+        opts.add_argument(a)
+    with server.client() as c:
+        sid = c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
+                       realtime_factor=5)["id"]
+        driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+        try:
+            driver.get(f"{server.url}/")
+            WebDriverWait(driver, 10).until(
+                lambda d: sid in d.find_element(By.CSS_SELECTOR, "#sessions tbody").text)
+            driver.get(f"{server.url}/sessions/{sid}/view?autorun=1")
+            t0 = time.monotonic()
+
+            def shows_vehicles(d: object) -> bool:
+                rows = driver.find_elements(By.CSS_SELECTOR, "#vehicles tbody tr")
+                return (driver.execute_script("return document.body.dataset.connected") == "1"
+                        and int(driver.find_element(By.ID, "stepno").text) > 0 and len(rows) >= 1)
+
+            WebDriverWait(driver, 10).until(shows_vehicles)
+            assert time.monotonic() - t0 < 10
+            assert c.state()["state"] == "running"  # the page's autorun started it
+            shot = tmp_path / "view.png"
+            driver.save_screenshot(str(shot))
+            assert shot.stat().st_size > 10_000
+            # vehicles are drawn: the canvas has pixels other than lanes and background
+            colours = driver.execute_script(
+                "const c = document.getElementById('canvas').getContext('2d');"
+                "const d = c.getImageData(0, 0, 640, 640).data; const s = new Set();"
+                "for (let i = 0; i < d.length; i += 4 * 7) s.add(d[i] + ',' + d[i+1] + ',' + d[i+2]);"
+                "return s.size;")
+            assert colours > 5
+        finally:
+            driver.quit()
