@@ -552,3 +552,40 @@ def test_web_view_in_headless_chromium(server: Server, tmp_path: Path) -> None:
             assert colours > 5
         finally:
             driver.quit()
+
+
+# ---------------------------------------------------------------------- Ray backend
+def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="needs Ray (the test extras)")
+    with serve(tmp_path, "--backend", "ray", "--max-sessions", "2") as srv:
+        c = srv.client()
+        a = c.create("default", overrides={**BUSY, "sim.steps": 120})
+        assert a["worker_pid"] not in (None, srv.proc.pid)
+        assert c.step(60)["step"] == 60
+        assert any(v["kind"] == "controlled" for v in c.vehicles())
+        frames: list[dict] = []
+        ready = threading.Event()
+        t = _collect(c, frames, 10_000, ready)
+        ready.wait(30)
+        time.sleep(1.0)
+        c.step(60)
+        t.join(60)
+        assert [f["step"] for f in frames] == list(range(61, 121))
+        assert c.state()["state"] == "finished"
+        b = c.create("default", overrides={"sim.steps": 500})
+        c.step(10)
+        os.kill(b["worker_pid"], signal.SIGKILL)  # the actor's process
+        s = c.wait(lambda st: st["state"] == "failed", timeout=60)
+        assert s["state"] == "failed" and "Ray actor" in s["error"]
+        assert c.health()["sessions"] == 1
+        c.close(delete=False)
+        kids = _descendants(srv.proc.pid)
+        srv.proc.send_signal(signal.SIGTERM)
+        assert srv.proc.wait(90) in (0, -signal.SIGTERM), srv.log.read_text()
+        d = srv.runs / a["id"]
+        assert not (d / "INCOMPLETE").exists()
+        assert json.loads((d / "summary.json").read_text())["steps"] == 120
+        end = time.monotonic() + 30
+        while any(_alive(k) for k in kids) and time.monotonic() < end:
+            time.sleep(0.3)
+        assert not [k for k in kids if _alive(k)]

@@ -349,7 +349,8 @@ class SessionManager:
         if self.backend == "ray":
             from charsim.service.ray_backend import RayBackend
 
-            self._ray = await self.loop.run_in_executor(None, RayBackend, self.address)
+            # in the main thread: ray.init installs its signal handlers there
+            self._ray = RayBackend(self.address)
 
     @property
     def active(self) -> int:

@@ -1,0 +1,178 @@
+"""``charsim serve --backend ray``: each session a Ray actor, spread over a Ray cluster.
+
+The actor wraps the same :class:`~charsim.service.worker.SessionWorker` as a process
+worker (one actor = one Ray worker process = one libsumo simulation). Commands go in with
+a sequence number (a threaded actor may run calls out of order; the actor restores it), and
+messages come back in batches from a blocking ``poll``. The API side object,
+:class:`RayWorker`, has the interface of :class:`~charsim.service.manager.ProcessWorker`.
+Ray ends the actors when the API process (their owner) dies.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+POLL_S = 0.5  # [s] longest a poll waits for a message
+
+
+class _SessionActor:
+    """Lives in a Ray worker process: a SessionWorker and its command loop."""
+
+    def __init__(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> None:
+        from charsim.service.worker import SessionWorker
+
+        self.inbox: dict[int, tuple] = {}
+        self.next = 0
+        self.cv = threading.Condition()
+        self.out: queue.SimpleQueue = queue.SimpleQueue()
+        self.worker = SessionWorker(cfg, mode, factor, run_dir, self.out.put)
+        self.alive = True
+        threading.Thread(target=self._loop, daemon=True).start()
+
+    def send(self, seq: int, cmd: tuple) -> None:
+        with self.cv:
+            self.inbox[seq] = cmd
+            self.cv.notify_all()
+
+    def _take(self, timeout: float | None) -> tuple | None:
+        with self.cv:
+            if self.next not in self.inbox:
+                self.cv.wait(timeout)
+            cmd = self.inbox.pop(self.next, None)
+            if cmd is not None:
+                self.next += 1
+            return cmd
+
+    def _loop(self) -> None:
+        from charsim.service.worker import _reason
+
+        w = self.worker
+        try:
+            w.start()
+        except Exception as exc:  # noqa: BLE001 - the session's failure reason
+            self.out.put(("failed", _reason(exc)))
+            self.alive = False
+            if w.session is not None:
+                w.session.close()
+            return
+        try:
+            running = True
+            while running:
+                if w.running:
+                    cmd = self._take(w.wait_s())
+                    if cmd is not None:
+                        running = w.handle(cmd)
+                    elif w.running:
+                        w.realtime_step()
+                else:
+                    cmd = self._take(None)
+                    if cmd is not None:
+                        running = w.handle(cmd)
+        except Exception as exc:  # noqa: BLE001
+            self.out.put(("failed", _reason(exc)))
+            if w.session is not None:
+                w.session.close()
+        self.alive = False
+
+    def poll(self, timeout: float = POLL_S) -> tuple[list[tuple], bool]:
+        """Messages so far (waiting up to ``timeout`` [s] for the first); and whether the
+        session loop still runs."""
+        msgs: list[tuple] = []
+        try:
+            msgs.append(self.out.get(timeout=timeout))
+            while True:
+                msgs.append(self.out.get_nowait())
+        except queue.Empty:
+            pass
+        return msgs, self.alive or not self.out.empty()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class RayWorker:
+    """API-side handle of one session actor (the interface of ProcessWorker)."""
+
+    def __init__(self, actor: Any) -> None:
+        import ray
+
+        self._ray = ray
+        self.actor = actor
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._buf: deque[tuple] = deque()
+        self._done = False
+        self._error: str | None = None
+        self.pid: int | None = None
+
+    def send(self, cmd: tuple) -> None:
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+        self.actor.send.remote(seq, cmd)
+
+    def recv(self) -> tuple:
+        while not self._buf:
+            if self._done:
+                raise EOFError
+            try:
+                msgs, alive = self._ray.get(self.actor.poll.remote(POLL_S))
+            except Exception as exc:  # noqa: BLE001 - RayActorError and friends: it is gone
+                self._error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
+                raise EOFError from None
+            self._buf.extend(msgs)
+            if not alive:
+                self._done = True
+        return self._buf.popleft()
+
+    def exit_reason(self) -> str:
+        return f"the session's Ray actor ended ({self._error or 'its loop stopped'})"
+
+    def stop(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while not self._done and time.monotonic() < end:
+            time.sleep(0.05)
+        try:
+            self._ray.kill(self.actor)
+        except Exception as exc:  # noqa: BLE001 - already gone
+            log.debug("ray.kill: %s", exc)
+
+
+class RayBackend:
+    """Connects to Ray (``address``, or a local instance) and starts session actors."""
+
+    def __init__(self, address: str | None = None) -> None:
+        import ray
+
+        self.ray = ray
+        self._own = not ray.is_initialized()
+        if self._own:
+            kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                  "configure_logging": False}
+            if address is None:
+                kw["num_cpus"] = os.cpu_count() or 1
+            # ray.init replaces the SIGINT/SIGTERM handlers; the server's own (uvicorn's
+            # graceful shutdown, which closes every session) must stay in charge
+            saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+            ray.init(address=address, **kw)
+            if threading.current_thread() is threading.main_thread():
+                for sig, handler in saved.items():
+                    if handler is not None:
+                        signal.signal(sig, handler)
+        self._cls = ray.remote(num_cpus=1, max_concurrency=4)(_SessionActor)
+
+    def start(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> RayWorker:
+        return RayWorker(self._cls.remote(cfg, mode, factor, run_dir))
+
+    def shutdown(self) -> None:
+        if self._own:
+            self.ray.shutdown()
