@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test install clean nets bench models models-policy models-iin paper-noise
+.PHONY: demo test install clean nets bench bench-service serve models models-policy models-iin paper-noise
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -76,6 +76,14 @@ paper-noise: $(STAMP)
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_world.py
 	$(VPY) benchmarks/bench_iin.py
+
+# The co-simulation service on http://127.0.0.1:8000 (web view at /, API docs at /docs).
+serve: $(STAMP)
+	$(VENV)/bin/charsim serve
+
+# Service overhead vs the same Session in-process, stream latency, sessions per machine.
+bench-service: $(STAMP)
+	$(VPY) benchmarks/bench_service.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info runs .pytest_cache

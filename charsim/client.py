@@ -217,7 +217,8 @@ class InferStream:
     def __init__(self, url: str, headers: dict[str, str] | None) -> None:
         from websockets.sync.client import connect
 
-        self._ws = connect(url, additional_headers=headers, max_size=None, open_timeout=30)
+        self._conn = connect(url, additional_headers=headers, max_size=None, open_timeout=30)
+        self._ws = self._conn.__enter__()
 
     def push(self, step: int, rows: list[dict[str, Any]], done: list[str] | None = None) -> list[dict[str, Any]]:
         """Send one step's ``[{"id", "o": [...], "a": [...]}]``; returns their estimates."""
@@ -229,7 +230,7 @@ class InferStream:
         return msg["estimates"]
 
     def close(self) -> None:
-        self._ws.close()
+        self._conn.__exit__(None, None, None)
 
     def __enter__(self) -> InferStream:
         return self

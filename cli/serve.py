@@ -100,6 +100,10 @@ def register(app: typer.Typer) -> None:
                                 ws_per_message_deflate=False, timeout_graceful_shutdown=5,
                                 lifespan="on")
         server = uvicorn.Server(config)
-        server.run(sockets=[sock])
+        try:
+            server.run(sockets=[sock])
+        except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled, after shutdown
+            console.print("stopped: every session closed and its run directory finalised")
+            raise typer.Exit(code=130) from None
 
     _ = serve

@@ -194,8 +194,10 @@ def test_session_lifecycle_step_vehicles_stream_delete(server: Server) -> None:
 
 def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
     with server.client() as c:
-        ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k})["id"]
-               for k in range(3)]
+        ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k}, wait=False)["id"]
+               for k in range(3)]  # the three workers start at once
+        for sid in ids:
+            assert c.wait(lambda st: st["state"] != "starting", session=sid)["state"] == "ready"
         assert c.health()["sessions"] == 3
         with pytest.raises(ServiceError) as full:
             c.create("default", wait=False)
@@ -225,11 +227,11 @@ def test_slow_subscriber_in_realtime_drops_frames_not_steps(server: Server) -> N
                        mode="realtime", realtime_factor=0)["id"]
         assert c.state()["state"] == "paused"
         c.run()
-        time.sleep(2.0)
+        time.sleep(1.0)
         a = c.state()
-        time.sleep(3.0)
+        time.sleep(2.0)
         b = c.state()
-        alone = (b["step"] - a["step"]) / 3.0
+        alone = (b["step"] - a["step"]) / 2.0
         # a subscriber that stops reading for a while (4 KiB receive buffer, one frame queued)
         sock = socket.create_connection(("127.0.0.1", int(server.url.rsplit(":", 1)[1])))
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
@@ -237,10 +239,10 @@ def test_slow_subscriber_in_realtime_drops_frames_not_steps(server: Server) -> N
                      max_size=None, ping_interval=None) as ws:
             first = json.loads(ws.recv(timeout=10))
             a = c.state()
-            time.sleep(3.0)
+            time.sleep(2.0)
             b = c.state()
-            with_sub = (b["step"] - a["step"]) / 3.0
-            time.sleep(5.0)  # stalled for 8 s in all (the server's keepalive allows 20 s)
+            with_sub = (b["step"] - a["step"]) / 2.0
+            time.sleep(4.0)  # stalled for 6 s in all (the server's keepalive allows 20 s)
             frames = []
             t0 = time.monotonic()
             while time.monotonic() - t0 < 30:
@@ -458,11 +460,12 @@ def test_token_is_required_everywhere(tmp_path: Path) -> None:
 def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None:
     with serve(tmp_path, "--max-sessions", "2") as srv:
         c = srv.client()
+        b = c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
+                     realtime_factor=0, wait=False)["id"]
         a = c.create("default", overrides={**BUSY, "sim.steps": 500})["id"]
         c.step(100)
-        b = c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
-                     realtime_factor=0)["id"]
-        c.run()
+        c.wait(lambda st: st["state"] != "starting", session=b)
+        c.run(session=b)
         time.sleep(1.0)
         c.close(delete=False)  # leave them to the server's shutdown
         kids = _descendants(srv.proc.pid)

@@ -122,6 +122,7 @@ class Frame(_Out):
     time: float = Field(description="[s] simulation time")
     vehicles: list[FrameVehicle]
     events: list[FrameEvent]
+    wall_time: float = Field(description="[s] Unix time the worker built the frame (latency)")
     dropped: int = Field(0, description="frames this subscriber missed (realtime mode only)")
 
 

@@ -89,7 +89,6 @@ class SessionWorker:
         """Write the run directory (the same files as ``charsim run``); idempotent."""
         if self.done or self.session is None:
             return
-        self.session.world.finalize()
         self.session.save(self.run_dir, overwrite=True)
         self.done = True
 
@@ -138,7 +137,8 @@ class SessionWorker:
                 "steps_seen": int(est.steps) if est is not None else 0,
             })
         events = [{"vehicle_id": v, "event": e} for v, e in snap.events]
-        return {"step": snap.step, "time": _r(snap.time), "vehicles": vehicles, "events": events}
+        return {"step": snap.step, "time": _r(snap.time), "vehicles": vehicles, "events": events,
+                "wall_time": time.time()}
 
     def vehicles(self) -> dict[str, Any]:
         w = self.session.world

@@ -1,0 +1,236 @@
+"""Service overhead benchmark: a lockstep session through ``charsim serve`` vs the same Session
+in-process, stream latency, sessions per machine, and ``/v1/infer/stream`` throughput.
+
+Cases (same scenario and seed, each session warmed up the same number of steps first):
+
+- ``inproc``   : ``Session.step()`` in a process of its own (the baseline);
+- ``service1`` : ``POST /v1/sessions/{id}/step {"steps": 1}`` per step, a stream subscriber on;
+- ``service10``: ``{"steps": 10}`` per request, a stream subscriber on;
+- latency     : wall time from a frame's creation in the worker to its arrival at the
+                subscriber (p50/p99, loopback);
+- scaling     : k realtime sessions (factor 0) at once; steps/s per session, until it halves;
+- infer       : ``/v1/infer/stream`` updates per second at 100 vehicles vs ``OnlineIIN.update``
+                in-process.
+
+The goal (issue 21): steps/s overhead <= 1.3x at n = 10. Prints a table; ``--json FILE``.
+
+    python benchmarks/bench_service.py [--steps 300] [--warmup 200] [--max-sessions 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+OVERRIDES = {"demand.density": 600, "demand.controlled_share": 0.3, "sim.seed": 1}
+
+
+def _cfg(total: int) -> dict[str, Any]:
+    from charsim.config import example_scenarios, load_config, override
+
+    cfg = override(load_config(example_scenarios()["default"]), **OVERRIDES, **{"sim.steps": total})
+    return cfg.model_dump(mode="json")
+
+
+def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
+    from charsim.config import build_config
+    from charsim.session import Session
+
+    s = Session(build_config(_cfg(total)))
+    with s:
+        for _ in range(warmup):
+            s.step()
+        t = time.perf_counter()
+        n = 0
+        while not s.finished:
+            s.step()
+            n += 1
+        q.put(n / (time.perf_counter() - t))
+
+
+def bench_inproc(total: int, warmup: int) -> float:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_inproc, args=(total, warmup, q))
+    p.start()
+    rate = q.get(timeout=900)
+    p.join()
+    return rate
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(max_sessions: int, runs: Path) -> tuple[subprocess.Popen, str]:
+    import httpx
+
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if k != "CHARSIM_TOKEN"}
+    proc = subprocess.Popen([sys.executable, "-m", "charsim", "serve", "--port", str(port),
+                             "--max-sessions", str(max_sessions), "--runs-dir", str(runs)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                            start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(600):
+        try:
+            if httpx.get(url + "/v1/health", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("charsim serve did not start")
+
+
+def bench_service(url: str, total: int, warmup: int, n: int) -> tuple[float, list[float]]:
+    """Steps/s of a lockstep session stepped ``n`` at a time with a subscriber; latencies [s]."""
+    from charsim.client import Client
+
+    c = Client(url)
+    c.create("default", overrides={**OVERRIDES, "sim.steps": total})
+    c.step(warmup)
+    lat: list[float] = []
+    done = threading.Event()
+
+    def sub() -> None:
+        for fr in c.stream():
+            lat.append(time.time() - fr["wall_time"])
+        done.set()
+
+    threading.Thread(target=sub, daemon=True).start()
+    time.sleep(1.0)
+    left = total - warmup
+    t = time.perf_counter()
+    steps = 0
+    while steps < left:
+        k = min(n, left - steps)
+        c.step(k)
+        steps += k
+    rate = steps / (time.perf_counter() - t)
+    done.wait(60)
+    c.close()
+    return rate, lat
+
+
+def bench_scaling(url: str, max_k: int, seconds: float) -> list[dict[str, float]]:
+    from charsim.client import Client
+
+    out = []
+    for k in range(1, max_k + 1):
+        c = Client(url)
+        ids = [c.create("default", overrides={**OVERRIDES, "sim.steps": 1_000_000,
+                                              "sim.seed": j}, mode="realtime",
+                        realtime_factor=0)["id"] for j in range(k)]
+        for sid in ids:
+            c.run(session=sid)
+        time.sleep(2.0)
+        a = {sid: c.state(sid)["step"] for sid in ids}
+        t = time.perf_counter()
+        time.sleep(seconds)
+        b = {sid: c.state(sid)["step"] for sid in ids}
+        dt = time.perf_counter() - t
+        rates = [(b[s] - a[s]) / dt for s in ids]
+        c.close()
+        out.append({"sessions": k, "per_session": float(np.mean(rates)), "total": float(np.sum(rates))})
+        if out[-1]["per_session"] < 0.5 * out[0]["per_session"]:
+            break
+    return out
+
+
+def bench_infer(url: str, vehicles: int = 100, messages: int = 200) -> tuple[float, float]:
+    from charsim import spaces
+    from charsim.client import Client
+    from charsim.iin.model import load_iin, shipped_iin_path
+    from charsim.iin.online import OnlineIIN
+
+    rng = np.random.default_rng(0)
+    o = rng.uniform(spaces.OBS_LOW, spaces.OBS_HIGH, size=(messages, vehicles, spaces.OBS_DIM))
+    a = rng.uniform(-1, 1, size=(messages, vehicles, spaces.ACTION_DIM))
+    ids = [f"v{i}" for i in range(vehicles)]
+    net = load_iin(shipped_iin_path("lstm"))
+    online = OnlineIIN(net)
+    dec = np.ones(vehicles, dtype=bool) if net.spec.uses_decisions else None
+    t = time.perf_counter()
+    for m in range(messages):
+        online.update(ids, np.concatenate([o[m], a[m]], axis=1).astype(np.float32), dec)
+    local = messages / (time.perf_counter() - t)
+    with Client(url) as c, c.infer_stream() as s:
+        s.push(0, [{"id": v, "o": o[0, i], "a": a[0, i]} for i, v in enumerate(ids)])
+        t = time.perf_counter()
+        for m in range(1, messages):
+            s.push(m, [{"id": v, "o": o[m, i], "a": a[m, i]} for i, v in enumerate(ids)])
+        remote = (messages - 1) / (time.perf_counter() - t)
+    return local, remote
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=300, help="timed steps per case")
+    ap.add_argument("--warmup", type=int, default=200, help="steps before timing")
+    ap.add_argument("--max-sessions", type=int, default=4, help="most sessions in the scaling case")
+    ap.add_argument("--scaling-seconds", type=float, default=6.0)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    total = args.warmup + args.steps
+    import tempfile
+
+    res: dict[str, Any] = {"steps": args.steps, "warmup": args.warmup, "cpus": os.cpu_count()}
+    with tempfile.TemporaryDirectory() as tmp:
+        proc, url = start_server(args.max_sessions, Path(tmp) / "runs")
+        try:
+            base = bench_inproc(total, args.warmup)
+            r1, lat1 = bench_service(url, total, args.warmup, 1)
+            r10, lat10 = bench_service(url, total, args.warmup, 10)
+            base2 = bench_inproc(total, args.warmup)  # again: the machine's speed drifts
+            base = max(base, base2)
+            lat = np.asarray(lat1 + lat10) * 1000.0
+            res.update({
+                "inproc_steps_per_s": base, "service_n1_steps_per_s": r1,
+                "service_n10_steps_per_s": r10, "overhead_n1": base / r1,
+                "overhead_n10": base / r10, "goal_overhead_n10": 1.3,
+                "latency_ms_p50": float(np.percentile(lat, 50)),
+                "latency_ms_p99": float(np.percentile(lat, 99)), "frames": int(len(lat)),
+            })
+            res["scaling"] = bench_scaling(url, args.max_sessions, args.scaling_seconds)
+            local, remote = bench_infer(url)
+            res.update({"infer_inproc_updates_per_s": local, "infer_stream_updates_per_s": remote,
+                        "infer_vehicles": 100})
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(120)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+    print(f"lockstep session, {args.steps} steps after {args.warmup} warm-up (cpus: {res['cpus']})")
+    print(f"  in-process Session          {res['inproc_steps_per_s']:8.1f} steps/s")
+    print(f"  service, 1 step/request     {r1:8.1f} steps/s   overhead {res['overhead_n1']:.2f}x")
+    print(f"  service, 10 steps/request   {r10:8.1f} steps/s   overhead {res['overhead_n10']:.2f}x "
+          f"(goal <= 1.3x: {'met' if res['overhead_n10'] <= 1.3 else 'NOT met'})")
+    print(f"  stream latency (worker -> subscriber): p50 {res['latency_ms_p50']:.2f} ms, "
+          f"p99 {res['latency_ms_p99']:.2f} ms over {res['frames']} frames")
+    print("realtime sessions at once (factor 0): steps/s per session")
+    for row in res["scaling"]:
+        print(f"  {row['sessions']} sessions: {row['per_session']:8.1f} per session, "
+              f"{row['total']:8.1f} in all")
+    print(f"/v1/infer/stream at 100 vehicles: {res['infer_stream_updates_per_s']:.0f} updates/s "
+          f"(OnlineIIN in-process: {res['infer_inproc_updates_per_s']:.0f}/s)")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
