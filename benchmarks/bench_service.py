@@ -203,7 +203,7 @@ def main() -> None:
                 "service_n10_steps_per_s": r10, "overhead_n1": base / r1,
                 "overhead_n10": base / r10, "goal_overhead_n10": 1.3,
                 "latency_ms_p50": float(np.percentile(lat, 50)),
-                "latency_ms_p99": float(np.percentile(lat, 99)), "frames": int(len(lat)),
+                "latency_ms_p99": float(np.percentile(lat, 99)), "frames": len(lat),
             })
             res["scaling"] = bench_scaling(url, args.max_sessions, args.scaling_seconds)
             local, remote = bench_infer(url)

@@ -7,14 +7,13 @@ The one 5xx the API promises is 503 on ``POST /v1/sessions`` when every slot is 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 schemathesis = pytest.importorskip("schemathesis", reason="needs schemathesis (the test extras)")
-from hypothesis import HealthCheck, settings  # noqa: E402
+from hypothesis import HealthCheck, settings
 
-from tests.test_service import Server, serve  # noqa: E402
+from tests.test_service import Server, serve
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +22,7 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         yield s
 
 
-def _check(case, url: str) -> int:  # noqa: ANN001 - a schemathesis Case
+def _check(case, url: str) -> int:
     resp = case.call(base_url=url, timeout=120)
     full = (resp.status_code == 503 and case.method == "POST" and case.path == "/v1/sessions"
             and "slots are in use" in resp.json()["error"])
@@ -36,9 +35,8 @@ def _check(case, url: str) -> int:  # noqa: ANN001 - a schemathesis Case
 
 
 def test_no_server_error_for_any_input_on_any_endpoint(fuzz_server: Server) -> None:
-    from hypothesis import given
-
     import httpx
+    from hypothesis import given
 
     schema = schemathesis.openapi.from_url(fuzz_server.url + "/openapi.json")
     seen: dict[str, set[int]] = {}
@@ -50,7 +48,7 @@ def test_no_server_error_for_any_input_on_any_endpoint(fuzz_server: Server) -> N
         @given(case=op.as_strategy(GenerationMode.POSITIVE) | op.as_strategy(GenerationMode.NEGATIVE))
         @settings(max_examples=16, deadline=None, database=None,
                   suppress_health_check=list(HealthCheck))
-        def fuzz(case) -> None:  # noqa: ANN001
+        def fuzz(case) -> None:
             code = _check(case, fuzz_server.url)
             seen.setdefault(f"{case.method.upper()} {case.path}", set()).add(code)
 

@@ -31,7 +31,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from charsim import __version__, spaces
 from charsim.service import models as m
-from charsim.service.manager import SessionManager, ServiceError, default_max_sessions
+from charsim.service.manager import ServiceError, SessionManager, default_max_sessions
 
 log = logging.getLogger(__name__)
 

@@ -298,7 +298,7 @@ class SessionHandle:
         self.worker.send((op, req, *args))
         try:
             return await asyncio.wait_for(fut, timeout)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             self._pending.pop(req, None)
             raise ServiceError(504, f"session {self.id} did not answer {op!r} within "
                                     f"{timeout:.0f} s") from None
@@ -372,7 +372,7 @@ class SessionManager:
             else:
                 worker = await self.loop.run_in_executor(
                     None, ProcessWorker, cfg, mode, factor, str(run_dir))
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - spawn or Ray failing: answered 503
             self._slots.discard(sid)
             h.error = f"the worker did not start: {exc}"
             h.state = "failed"
