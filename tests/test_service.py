@@ -457,7 +457,7 @@ def test_token_is_required_everywhere(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------- nothing left behind
-def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None:
+def test_ctrl_c_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None:
     with serve(tmp_path, "--max-sessions", "2") as srv:
         c = srv.client()
         b = c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
@@ -470,9 +470,9 @@ def test_sigterm_closes_every_session_and_leaves_no_child(tmp_path: Path) -> Non
         c.close(delete=False)  # leave them to the server's shutdown
         kids = _descendants(srv.proc.pid)
         assert len(kids) >= 2
-        srv.proc.send_signal(signal.SIGTERM)
-        # a clean shutdown: exit 0, or uvicorn re-raising the signal it handled
-        assert srv.proc.wait(90) in (0, -signal.SIGTERM), srv.log.read_text()
+        os.killpg(srv.proc.pid, signal.SIGINT)  # Ctrl-C: the whole process group gets it
+        assert srv.proc.wait(90) == 130, srv.log.read_text()
+        assert "every session closed" in srv.log.read_text()
         end = time.monotonic() + 10
         while any(_alive(k) for k in kids) and time.monotonic() < end:
             time.sleep(0.2)

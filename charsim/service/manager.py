@@ -104,6 +104,10 @@ class ProcessWorker:
         """Next message; raises EOFError once the worker is gone."""
         return self.conn.recv()
 
+    def pending(self) -> bool:
+        """A message can be received without waiting."""
+        return self.conn.poll(0)
+
     def exit_reason(self) -> str:
         self.proc.join(timeout=5.0)
         return f"the session's worker (pid {self.proc.pid}) {_signal_name(self.proc.exitcode)}"
@@ -155,29 +159,41 @@ class SessionHandle:
         self._reader.start()
 
     def _read(self) -> None:
-        """Reader thread: worker messages -> the event loop, in order."""
+        """Reader thread: worker messages -> the event loop, in order.
+
+        What has arrived is taken as one batch, so a burst of frames costs one hop into the
+        loop (and, in lockstep mode, one wait for the subscribers' room), not one per frame.
+        """
         call = self.loop.call_soon_threadsafe
-        while True:
+        alive = True
+        while alive:
             try:
-                msg = self.worker.recv()
+                batch = [self.worker.recv()]
+                while len(batch) < 256 and self.worker.pending():
+                    batch.append(self.worker.recv())
             except (EOFError, OSError):
                 break
             except Exception as exc:  # noqa: BLE001 - e.g. Ray's errors when the actor dies
                 log.debug("session %s: reader: %s", self.id, exc)
                 break
-            if msg[0] == "frame":
-                body = json.dumps(msg[1], separators=(",", ":"))
-                if self.mode == "lockstep":
-                    fut = asyncio.run_coroutine_threadsafe(self._fanout_wait(body, msg[1]["step"]),
-                                                           self.loop)
-                    try:
-                        fut.result()
-                    except Exception:  # noqa: BLE001 - loop closing at shutdown
-                        break
-                else:
-                    call(self._fanout_drop, body, msg[1]["step"])
-            else:
-                call(self._on_message, msg)
+            frames: list[tuple[str, int]] = []
+            for msg in [*batch, None]:
+                if msg is not None and msg[0] == "frame":
+                    frames.append((json.dumps(msg[1], separators=(",", ":")), msg[1]["step"]))
+                    continue
+                if frames:
+                    if self.mode == "lockstep":
+                        fut = asyncio.run_coroutine_threadsafe(self._fanout_wait(frames), self.loop)
+                        try:
+                            fut.result()
+                        except Exception:  # noqa: BLE001 - loop closing at shutdown
+                            alive = False
+                            break
+                    else:
+                        call(self._fanout_drop, frames)
+                    frames = []
+                if msg is not None:
+                    call(self._on_message, msg)
         reason = self.worker.exit_reason()
         try:
             call(self._on_gone, reason)
@@ -237,20 +253,22 @@ class SessionHandle:
         self.ended.set()
 
     # ------------------------------------------------------------------ fan-out
-    async def _fanout_wait(self, body: str, step: int) -> None:
-        for sub in list(self.subs):
-            if not sub.closed and step % sub.every == 0:
-                await sub.queue.put(body)
+    async def _fanout_wait(self, frames: list[tuple[str, int]]) -> None:
+        for body, step in frames:
+            for sub in list(self.subs):
+                if not sub.closed and step % sub.every == 0:
+                    await sub.queue.put(body)
 
-    def _fanout_drop(self, body: str, step: int) -> None:
-        for sub in self.subs:
-            if sub.closed or step % sub.every:
-                continue
-            q = sub.queue
-            if q.full():
-                q.get_nowait()
-                sub.dropped += 1
-            q.put_nowait(body)
+    def _fanout_drop(self, frames: list[tuple[str, int]]) -> None:
+        for body, step in frames:
+            for sub in self.subs:
+                if sub.closed or step % sub.every:
+                    continue
+                q = sub.queue
+                if q.full():
+                    q.get_nowait()
+                    sub.dropped += 1
+                q.put_nowait(body)
 
     def _push_end(self, sub: Subscriber) -> None:
         q = sub.queue

@@ -134,6 +134,9 @@ class RayWorker:
                 self._done = True
         return self._buf.popleft()
 
+    def pending(self) -> bool:
+        return bool(self._buf)
+
     def exit_reason(self) -> str:
         return f"the session's Ray actor ended ({self._error or 'its loop stopped'})"
 
