@@ -11,6 +11,7 @@ import typer
 from charsim.cli.common import console, errors_to_exit
 
 LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
 SEND_BUFFER = 1 << 18  # [bytes] kernel send buffer of every connection
 
 
@@ -52,6 +53,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--max-sessions {max_sessions}; need >= 1")
         if backend not in ("process", "ray"):
             raise ConfigError(f"--backend {backend!r}; valid: process, ray")
+        if log_level not in LOG_LEVELS:
+            raise ConfigError(f"--log-level {log_level!r}; valid: {', '.join(LOG_LEVELS)}")
         if address is not None and backend != "ray":
             raise ConfigError("--address is for --backend ray")
         if token is not None and not token.strip():

@@ -417,13 +417,20 @@ def test_service_session_equals_charsim_run(server: Server, tmp_path: Path) -> N
 
 
 # ---------------------------------------------------------------------- auth and binding
-def test_non_loopback_bind_without_token_is_refused() -> None:
-    res = subprocess.run([sys.executable, "-m", "charsim", "serve", "--host", "0.0.0.0",
-                          "--port", str(_free_port())], capture_output=True, text=True,
-                         env=_env(None), timeout=60)
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--host", "0.0.0.0"], "token"),
+    (["--host", "192.168.1.7"], "token"),
+    (["--port", "70000"], "0..65535"),
+    (["--max-sessions", "0"], ">= 1"),
+    (["--backend", "k8s"], "process, ray"),
+    (["--log-level", "loud"], "valid"),
+])
+def test_bad_serve_options_are_one_error_line(args: list[str], needle: str) -> None:
+    res = subprocess.run([sys.executable, "-m", "charsim", "serve", *args], capture_output=True,
+                         text=True, env=_env(None), timeout=60)
     assert res.returncode == 2
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and "token" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], res.stderr
 
 
 def test_token_is_required_everywhere(tmp_path: Path) -> None:
