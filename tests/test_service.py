@@ -296,7 +296,8 @@ def test_errors_are_json_4xx(server: Server) -> None:
     r = httpx.post(u + "/v1/infer", content=iter([big[:600_000], big[600_000:]]),
                    headers={"content-type": "application/json"})
     assert r.status_code == 413
-    r = httpx.post(u + "/v1/infer", json={"trajectories": [{"id": "a", "pairs": [[0.0] * 21]}]})
+    r = httpx.post(u + "/v1/infer", json={"trajectories": [{"id": "a", "pairs": [[0.0] * 21]}]},
+                   timeout=60)
     assert r.status_code == 422 and r.json()["field"] == "trajectories.0.pairs.0"
     assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
 

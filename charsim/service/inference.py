@@ -44,10 +44,6 @@ def infer_trajectories(model: str, trajectories: list[dict[str, Any]],
         ValueError: a pair of the wrong width or a non-finite value (the message names the
             trajectory and row).
     """
-    from charsim.iin.data import TrajectorySet
-    from charsim.iin.infer import infer_sequences
-
-    net = net_for(model)
     d = spaces.OBS_DIM + spaces.ACTION_DIM
     xs, steps, lengths = [], [], []
     for k, tr in enumerate(trajectories):
@@ -66,6 +62,11 @@ def infer_trajectories(model: str, trajectories: list[dict[str, Any]],
         xs.append(x)
         steps.append(np.asarray(st if st is not None else np.arange(len(rows)), dtype=np.int64))
         lengths.append(len(rows))
+    # after the checks: bad input is answered without loading torch
+    from charsim.iin.data import TrajectorySet
+    from charsim.iin.infer import infer_sequences
+
+    net = net_for(model)
     n = len(trajectories)
     lens = np.asarray(lengths, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
