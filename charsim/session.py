@@ -80,6 +80,7 @@ class Session:
         self._anon = 0
         self._tables: dict[str, RecordTable] = {}
         self._stream: tuple[Path, Path, bool, int] | None = None  # staging, out, overwrite, chunk
+        self._in_place = False
         self._index = 0
         self._wall = 0.0
         self._started = False
@@ -210,14 +211,16 @@ class Session:
         return t
 
     def record_to(self, out: str | Path, overwrite: bool = False,
-                  chunk_steps: int = CHUNK_STEPS) -> Path:
+                  chunk_steps: int = CHUNK_STEPS, in_place: bool = False) -> Path:
         """Stream this run's records to disk as it goes, into ``<out>.partial/``.
 
         Every ``chunk_steps`` steps the records so far are written as parquet parts, so
         memory stays bounded and a crash loses at most one chunk. :meth:`save` (with no
         ``out``) then completes the directory and moves it to ``out``, or, for a run cut
         short (``complete=False``), leaves it complete-but-partial at ``<out>.partial``.
-        A ``.partial`` directory left by a run that was killed is replaced.
+        A ``.partial`` directory left by a run that was killed is replaced. With
+        ``in_place`` the records stream into ``out`` itself (the service's session
+        directories), marked by an ``INCOMPLETE`` file until :meth:`save`.
 
         Raises:
             ConfigError: ``out`` cannot become a run directory, or another live run is
@@ -226,13 +229,15 @@ class Session:
         if self._index or any(t.rows for t in self._tables.values()):
             raise ConfigError("record_to must be called before the session's first step")
         out = io.check_out_dir(out, overwrite)
-        staging = out.parent / f"{out.name}.partial"
-        _clear_stale_partial(staging)
+        staging = out if in_place else out.parent / f"{out.name}.partial"
+        if not in_place:
+            _clear_stale_partial(staging)
         io.ensure_dir(staging)
         (staging / INCOMPLETE).write_text(f"pid {os.getpid()}\nthis run has not finished: its "
                                           "records so far are in *.parts/\n")
         (staging / "config.yaml").write_text(self.cfg.to_yaml())
         self._stream = (staging, out, overwrite, int(chunk_steps))
+        self._in_place = in_place
         for t in self._tables.values():  # tables hooks opened at attach: stream them too
             t.stream_to(staging, int(chunk_steps))
         return staging
@@ -245,7 +250,7 @@ class Session:
             return None
         staging = self._stream[0]
         self._stream = None
-        if staging.exists() and _has_parts(staging):
+        if staging.exists() and (_has_parts(staging) or self._in_place):
             (staging / INCOMPLETE).write_text("this run failed before it was saved: its records "
                                               "up to the last chunk are in *.parts/\n")
             return staging
@@ -400,6 +405,8 @@ class Session:
                                               "then is here; summary.json says complete: false\n")
             return staging
         (staging / INCOMPLETE).unlink(missing_ok=True)
+        if self._in_place:
+            return target
         io.replace_dir(staging, target, overwrite=over or overwrite)
         for t in self._tables.values():
             t.moved(target)
