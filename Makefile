@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test install clean nets bench bench-service serve models models-policy models-iin paper-noise
+.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-iin paper-noise
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -27,7 +27,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/charsim run --out runs/demo --overwrite
 
+# the whole suite (what CI runs); `make check`: the fast inner loop, without the tests
+# marked slow (end-to-end runs with real processes, servers, training; a few minutes)
 test: $(TSTAMP)
+	$(VPY) -m pytest -q
+
+check: $(TSTAMP)
 	$(VPY) -m pytest -q -m "not slow"
 
 # Rebuild the shipped default network from its plain-XML sources.

@@ -233,6 +233,7 @@ def _assert_counts_match(vehicles: pd.DataFrame, s: dict) -> None:
         assert s[f"{key}_controlled"] == int(((vehicles["outcome"] == outcome) & ctrl).sum()), key
 
 
+@pytest.mark.slow
 def test_counts_match_vehicles_table_with_arrivals(tmp_path: Path) -> None:
     out = run_ok(tmp_path / "run", "--steps", "900", "--seed", "1", "--density", "900",
                  "--controlled-share", "0.5")

@@ -181,6 +181,7 @@ def test_cli_sweep_writes_files_columns_and_consistent_numbers(full: Path) -> No
     assert one.mean_speed_mps == pytest.approx(v.mean_speed.mean())
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_and_equals_an_uninterrupted_one(full: Path, iin: Path,
                                                                   tmp_path: Path) -> None:
     out = tmp_path / "killed"
@@ -215,6 +216,7 @@ def test_interrupted_sweep_resumes_and_equals_an_uninterrupted_one(full: Path, i
     assert "ran 0 cells, skipped 3" in " ".join(res.output.split())
 
 
+@pytest.mark.slow
 def test_ray_backend_runs_two_cells_on_a_local_instance(full: Path, iin: Path,
                                                         tmp_path: Path) -> None:
     ray = pytest.importorskip("ray")

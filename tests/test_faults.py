@@ -22,6 +22,8 @@ import yaml
 
 from tests.procs import alive, children, finish, ignore_sigint, pairs_frame, spawn, wait_for
 
+pytestmark = pytest.mark.slow  # real processes and signals, ~30 s each
+
 EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 

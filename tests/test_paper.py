@@ -22,6 +22,7 @@ from charsim.config import example_scenarios, load_config
 from charsim.evaluation.paper import PAPER_TABLE1, quick_config
 from charsim.iin.model import IINNet, IINSpec, save_iin
 
+
 torch.set_num_threads(1)
 runner = CliRunner()
 N_QUICK = 40
@@ -48,6 +49,7 @@ def report(data: dict[str, Path]) -> tuple[Path, str]:
     return out, res.output
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_quick_report_writes_every_file(report: tuple[Path, str]) -> None:
     out, output = report
     names = {p.name for p in out.iterdir()}
@@ -65,6 +67,7 @@ def test_quick_report_writes_every_file(report: tuple[Path, str]) -> None:
     assert "Table 1" in output and "report in" in output
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_table1_columns_rows_and_paper_numbers(report: tuple[Path, str]) -> None:
     out, _ = report
     t1 = pd.read_parquet(out / "table1.parquet")
@@ -103,6 +106,7 @@ def test_table1_columns_rows_and_paper_numbers(report: tuple[Path, str]) -> None
         assert f"]({f})" in md
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_figure_tables_and_every_inference(report: tuple[Path, str]) -> None:
     out, _ = report
     q = quick_config()
@@ -141,6 +145,7 @@ def test_figure_tables_and_every_inference(report: tuple[Path, str]) -> None:
     assert s["quick"] is True and "REPORT.md" in s["files"]
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_non_empty_out_is_refused_and_overwrite_is_explicit(report: tuple[Path, str]) -> None:
     out, _ = report
     before = sorted(p.name for p in out.iterdir())
@@ -151,6 +156,7 @@ def test_non_empty_out_is_refused_and_overwrite_is_explicit(report: tuple[Path, 
     assert sorted(p.name for p in out.iterdir()) == before
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(data: dict[str, Path], tmp_path: Path) -> None:
     ff = tmp_path / "ff_model"
     save_iin(IINNet(IINSpec(arch="ff", hidden=4)), ff)
@@ -180,6 +186,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(data: dict[str, Path], 
         assert not any(p.name.startswith(".rep") for p in tmp_path.iterdir()), args
 
 
+@pytest.mark.slow  # the quick report: trains small IINs, fits IRC/VI (~2 min)
 def test_overwrite_replaces_a_non_empty_out(data: dict[str, Path], report: tuple[Path, str],
                                            tmp_path: Path) -> None:
     out = tmp_path / "old"

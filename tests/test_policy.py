@@ -169,6 +169,7 @@ def test_shipped_policy_matches_env_spaces() -> None:
         env.close()
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
     cfgfile = tmp_path / "train.yaml"
     tc = tiny(steps=100_000)
@@ -334,6 +335,7 @@ def test_eval_uses_the_models_own_training_scenario(trained: Path, tmp_path: Pat
     assert training_scenario_of(lone / "policy.zip") == default_training_scenario()
 
 
+@pytest.mark.slow
 def test_checkpoint_selection_measures_every_snapshot_and_ships_the_best(trained: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -125,6 +125,7 @@ def _default_signals() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_cli_run_interrupted_keeps_what_it_recorded(tmp_path: Path, sig: int, code: int) -> None:
     out = tmp_path / "run"

@@ -27,6 +27,8 @@ import pytest
 from charsim import spaces
 from charsim.client import Client, ServiceError
 
+pytestmark = pytest.mark.slow  # real servers and session workers (~10 min)
+
 STEPS = 240  # [steps] of the sessions below (24 s of simulated time)
 BUSY = {"sim.steps": STEPS, "demand.density": 900, "demand.controlled_share": 0.6}  # vehicles (and estimates) early
 

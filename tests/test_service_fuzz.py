@@ -15,6 +15,8 @@ from hypothesis import HealthCheck, settings
 
 from tests.test_service import Server, serve
 
+pytestmark = pytest.mark.slow  # schemathesis over every endpoint of a real server
+
 
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:

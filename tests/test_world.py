@@ -285,6 +285,7 @@ def test_every_controller_is_registered() -> None:
     assert set(CONTROLLERS.names()) >= {"sumo", "keep", "random", "idm"}
 
 
+@pytest.mark.slow
 def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> None:
     """IDM sees only its own lane: at the ring entry it hits ring traffic unless guarded."""
     from charsim.controllers import IdmController
