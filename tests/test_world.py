@@ -299,3 +299,32 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
     assert free["collisions_controlled"] >= 5
     assert guarded["collisions_controlled"] == 0
     assert guarded["arrived_controlled"] > free["arrived_controlled"]
+
+
+@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+def test_bulk_observations_equal_the_reference(backend: str) -> None:
+    """The subscription-based observation equals, bit for bit, what the per-vehicle loop
+    of 5df726c observed on the same run (tests/data/make_observation_reference.py)."""
+    from pathlib import Path
+
+    from tests.data.make_observation_reference import reference_run
+
+    ref = np.load(Path(__file__).parent / "data" / "observations_d800.npz")
+    got = reference_run(backend)
+    assert sorted(got) == sorted(ref.files)
+    assert len(ref["ids"]) > 3000  # ~13 controlled vehicles over 300 steps
+    np.testing.assert_array_equal(got["ids"], ref["ids"])
+    np.testing.assert_array_equal(got["step"], ref["step"])
+    for key in ref.files:
+        if key not in ("ids", "step"):
+            np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+
+
+def test_subscribed_variable_ids_are_traci_constants() -> None:
+    import traci.constants as tc
+
+    from charsim.sim import observation as o
+
+    assert (o._SPEED, o._ACC, o._ROAD, o._LANE, o._POS, o._RIDX, o._LEADER, o._FOLLOWER) == (
+        tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ROAD_ID, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION,
+        tc.VAR_ROUTE_INDEX, tc.VAR_LEADER, tc.VAR_FOLLOWER)

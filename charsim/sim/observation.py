@@ -4,8 +4,10 @@
 speed, acceleration, lane, distances along its route, and gap and speed of the six
 neighbours: leader, follower, left/right leader and follower) and normalises them into
 the ``spaces.OBS_DIM`` observation of :mod:`charsim.spaces`, plus the raw values
-(:class:`~charsim.types.Observation`). The :class:`~charsim.sim.world.World` calls it
-once per step (and caches the result for that step).
+(:class:`~charsim.types.Observation`). The :class:`~charsim.sim.world.World` subscribes
+each vehicle when it departs and calls :meth:`ObservationBuilder.build` once per step
+(caching the result for that step): one bulk read of the subscriptions (TraCI's own
+advice for speed, for libsumo and traci alike) plus the side neighbours per vehicle.
 
 It is part of the simulator layer (it reads SUMO through the world's connection).
 """
@@ -24,6 +26,10 @@ from charsim.types import CharacterParams, Observation
 
 __all__ = ["ObservationBuilder", "ObservedAgent", "RouteGeom"]
 
+# TraCI variable ids (traci.constants) of the subscribed values
+_SPEED, _ROAD, _LANE, _POS, _LEADER, _RIDX, _ACC, _FOLLOWER = 0x40, 0x50, 0x51, 0x56, 0x68, 0x69, 0x72, 0x78
+_SUB_VARS = (_SPEED, _ACC, _ROAD, _LANE, _POS, _RIDX, _LEADER, _FOLLOWER)
+_SUB_END = float(2**31 - 1)  # [s] subscriptions last until the vehicle leaves
 # getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
 # (index of the gap in observe()'s raw row, getNeighbors mode) for left leader/follower and
 # right leader/follower, by which side lanes exist: index = has_right + 2 * has_left
@@ -52,12 +58,13 @@ class RouteGeom:
 
 
 class ObservedAgent(Protocol):
-    """What the builder reads and writes of a controlled vehicle's state (the world's agent)."""
+    """What the builder reads and writes of an observed vehicle's state (the world's agent;
+    ``params`` is ``None`` for a vehicle charsim does not drive: no character to give the policy)."""
 
     vid: str
     route: RouteGeom
-    params: CharacterParams
-    momentary: np.ndarray
+    params: CharacterParams | None
+    momentary: np.ndarray | None
     speed: float  # [m/s]
     route_pos: float  # [m]
     dist_to_entry: float  # [m]
@@ -77,9 +84,11 @@ class ObservationBuilder:
         sampled: the policy sees the momentary character c_t (``sampled`` mode) rather
             than (c_mu, c_sigma).
         nchar: character components N.
+        backend: ``libsumo`` or ``traci`` (they take subscription parameters differently).
     """
 
-    def __init__(self, min_gap: float, vmax: float, sampled: bool, nchar: int) -> None:
+    def __init__(self, min_gap: float, vmax: float, sampled: bool, nchar: int,
+                 backend: str = "libsumo") -> None:
         self.min_gap = min_gap
         self.vmax = vmax
         self.sampled = sampled
@@ -87,6 +96,11 @@ class ObservationBuilder:
         self.lane_speed: dict[str, float] = {}
         self.edge_lanes: dict[str, int] = {}
         self.offset_cache: dict[tuple[str, str], float] = {}
+        gr = spaces.GAP_RANGE
+        # libsumo takes a subscription's parameters as plain values, traci as (format, value)
+        self._sub_params: dict[int, Any] = (
+            {_LEADER: gr, _FOLLOWER: gr} if backend == "libsumo"
+            else {_LEADER: ("d", gr), _FOLLOWER: ("d", gr)})
 
     def lane_info(self, api: Any, lane_id: str, edge: str) -> tuple[float, int]:
         """Speed limit [m/s] of a lane and the lane count of its edge (cached)."""
@@ -120,7 +134,27 @@ class ObservationBuilder:
             self.offset_cache[key] = off
         return off
 
-    def build(self, api: Any, veh: Any, active: Mapping[str, ObservedAgent]) -> Observation:
+    def subscribe(self, veh: Any, vid: str) -> None:
+        """Subscribe a vehicle to the values :meth:`build` reads (kept fresh by every SUMO
+        step; dropped by SUMO when the vehicle leaves).
+
+        Args:
+            veh: ``api.vehicle`` of the libsumo module or a traci connection.
+            vid: the vehicle.
+        """
+        veh.subscribe(vid, _SUB_VARS, 0.0, _SUB_END, self._sub_params)
+
+    def _read(self, veh: Any, vid: str) -> dict[int, Any]:
+        """The subscribed values of one vehicle read by single calls (a vehicle whose
+        subscription has no result, e.g. one that is no longer known: SUMO's error then)."""
+        gr = spaces.GAP_RANGE
+        return {_SPEED: veh.getSpeed(vid), _ACC: veh.getAcceleration(vid), _ROAD: veh.getRoadID(vid),
+                _LANE: veh.getLaneID(vid), _POS: veh.getLanePosition(vid),
+                _RIDX: veh.getRouteIndex(vid), _LEADER: veh.getLeader(vid, gr),
+                _FOLLOWER: veh.getFollower(vid, gr)}
+
+    def build(self, api: Any, veh: Any, active: Mapping[str, ObservedAgent],
+              subs: Mapping[str, Mapping[int, Any]] | None = None) -> Observation:
         """Observations of the vehicles in ``active`` (present and running, in order).
 
         Also updates each agent's along-route state (speed, position, last lane).
@@ -128,24 +162,24 @@ class ObservationBuilder:
         Args:
             api: the libsumo module or a traci connection.
             veh: its vehicle domain (a traci connection's fast domain where it has one).
-            active: the controlled vehicles now in the network, by id.
+            active: the controlled vehicles now in the network, by id; each one
+                :meth:`subscribe`-d when it departed.
+            subs: this step's ``getAllSubscriptionResults()`` if already read.
 
-        The per-vehicle loop only gathers raw numbers from SUMO (about a dozen cheap
-        calls) into one flat row of Python floats; all normalisation is done once,
-        vectorised, at the end. (Per-element numpy writes cost more than the calls.)
+        One bulk read (``getAllSubscriptionResults``: own speed, acceleration, lane,
+        position, route index, leader and follower of every subscribed vehicle) and, per
+        vehicle, only the side neighbours SUMO cannot subscribe with their mode
+        (``getNeighbors``) and caches' misses. The raw numbers go into one flat row of
+        Python floats; all normalisation is done once, vectorised, at the end.
         """
+        if subs is None:
+            subs = api.vehicle.getAllSubscriptionResults()
         get_speed = veh.getSpeed
-        get_acc = veh.getAcceleration
-        get_road = veh.getRoadID
-        get_lane = veh.getLaneID
-        get_pos = veh.getLanePosition
-        get_leader = veh.getLeader
-        get_follower = veh.getFollower
         get_neigh = veh.getNeighbors
         gr = spaces.GAP_RANGE
         nan = math.nan
         lane_speed, edge_lanes, offsets = self.lane_speed, self.edge_lanes, self.offset_cache
-        speeds: dict[str, float] = {}
+        speeds: dict[str, float] = {vid: r[_SPEED] for vid, r in subs.items()}
         agents = list(active.values())
         ids = list(active)
         n = len(ids)
@@ -153,13 +187,16 @@ class ObservationBuilder:
         for agent in agents:
             vid = agent.vid
             g = agent.route
-            v = get_speed(vid)
-            speeds[vid] = v
-            road = get_road(vid)
-            lane_id = get_lane(vid)
-            lane_pos = get_pos(vid)
+            r = subs.get(vid)
+            if r is None:
+                r = self._read(veh, vid)
+                speeds[vid] = r[_SPEED]
+            v = r[_SPEED]
+            road = r[_ROAD]
+            lane_id = r[_LANE]
+            lane_pos = r[_POS]
             if road[:1] == ":":
-                ridx = min(max(veh.getRouteIndex(vid), 0), len(g.edges) - 1)
+                ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
                 pos = g.start[ridx] + g.length[ridx] + lane_pos
                 in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
                 vmax = lane_speed.get(lane_id) or self.lane_info(api, lane_id, road)[0]
@@ -185,17 +222,16 @@ class ObservationBuilder:
             agent.dist_to_entry = g.entry_pos - pos
             agent.internal = road[:1] == ":"
             # raw row: 10 own values, then (gap, speed) of the six neighbours
-            row = [v, get_acc(vid), lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
+            row = [v, r[_ACC], lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
                    in_ring, offset, vmax, pos,
                    nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
-            # leader and follower unrolled: this loop is the world's hot path
-            res = get_leader(vid, gr)
+            res = r[_LEADER]
             if res and res[0]:
                 nid = res[0]
                 s = speeds.get(nid)
                 row[10] = res[1]
                 row[11] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            res = get_follower(vid, gr)
+            res = r[_FOLLOWER]
             if res and res[0]:
                 nid = res[0]
                 s = speeds.get(nid)
@@ -245,7 +281,7 @@ class ObservationBuilder:
         }
         nchar = self.nchar
         pchar = np.zeros((n, 2 * nchar), dtype=np.float32)
-        if n:
+        if n and agents[0].params is not None:
             if self.sampled:
                 pchar[:, :nchar] = [a.momentary for a in agents]
             else:

@@ -208,7 +208,8 @@ class World:
                 f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
             ) from None
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
-                                               self.cfg.character.mode == "sampled", self.space.n)
+                                               self.cfg.character.mode == "sampled", self.space.n,
+                                               backend=self.cfg.sim.backend)
 
     # ------------------------------------------------------------------ demand
     def _arrival_rate(self) -> float:
@@ -358,6 +359,7 @@ class World:
                     api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
                 api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
                 agent.speed = api.vehicle.getSpeed(vid)
+                self._observation.subscribe(api.vehicle, vid)
         for col in api.simulation.getCollisions():
             for vid in (col.collider, col.victim):
                 self._end(vid, "collision")
@@ -365,6 +367,7 @@ class World:
             self._end(vid, "teleport")
             if vid in self.agents:
                 try:
+                    api.vehicle.unsubscribe(vid)  # SUMO would update it after the removal
                     api.vehicle.remove(vid)
                 except self._sumo_errors:
                     pass
