@@ -185,7 +185,7 @@ class RewardConfig(_Model):
 
 
 class ObserverConfig(_Model):
-    """The observer (meta-agent): noisy sensing of every controlled vehicle's (o_t, a_t)."""
+    """The observer (meta-agent): noisy sensing of the observed vehicles' (o_t, a_t)."""
 
     noise: float = Field(0.0, ge=0.0)
     """sigma of the Gaussian noise added to each observation feature [normalised units]."""
@@ -195,6 +195,10 @@ class ObserverConfig(_Model):
     """The observer sees vehicles within this distance of ``position`` [m]; ``None`` = all."""
     position: tuple[float, float] | None = None
     """Observer position (x, y) [m] in network coordinates; ``None`` = centre of the network."""
+    targets: Literal["controlled", "all"] = "all"
+    """Which vehicles the online IIN reads [-]: ``all`` = every vehicle in the network
+    (charsim's, SUMO's background drivers, other TraCI clients'); ``controlled`` = charsim's
+    controlled vehicles plus any vehicle with SUMO parameter ``charsim.observe=1``."""
 
     @field_validator("noise", "noise_action", "sensing_range")
     @classmethod

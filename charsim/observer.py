@@ -93,11 +93,13 @@ class Observer:
         position: observer position (x, y) [m] in network coordinates; needed with a
             ``sensing_range``.
         seed: root seed of the noise stream.
+        stream: name of the noise stream under ``seed`` (observers of different vehicle
+            sets draw independent noise).
     """
 
     def __init__(self, sigma_obs: float = 0.0, sigma_act: float | None = None,
                  sensing_range: float | None = None, position: tuple[float, float] | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, stream: str = "observer") -> None:
         sigma_act = sigma_obs if sigma_act is None else sigma_act
         for name, v in (("sigma_obs", sigma_obs), ("sigma_act", sigma_act)):
             if not isinstance(v, int | float | np.floating | np.integer) or not np.isfinite(v) or v < 0:
@@ -118,7 +120,8 @@ class Observer:
                 raise ConfigError(f"observer position={position!r}; need two finite numbers (x, y) [m]")
         self.position = None if position is None else np.asarray(position, dtype=float).ravel()
         self.seed = int(seed)
-        self.rng = seeding.stream(self.seed, "observer")
+        self.stream = stream
+        self.rng = seeding.stream(self.seed, stream)
 
     @property
     def needs_positions(self) -> bool:
@@ -129,7 +132,7 @@ class Observer:
         """Restart the noise stream (same seed -> same noise)."""
         if seed is not None:
             self.seed = int(seed)
-        self.rng = seeding.stream(self.seed, "observer")
+        self.rng = seeding.stream(self.seed, self.stream)
 
     def visible(self, positions: np.ndarray) -> np.ndarray:
         """Mask of the vehicles within sensing range; ``positions`` (n, 2) [m]."""

@@ -12,10 +12,11 @@ Tables (see also ``docs/formats.md``):
   ``traj_id``, ``episode``, ``density``, ``mode`` and ``outcome``, with metadata
   (:func:`read_metadata`).
 - **estimates** (``estimates.parquet`` of a run, ``charsim infer``): ``step``, ``time``,
-  ``vehicle_id``, :func:`mu_hat_cols`, :func:`sigma_hat_cols`.
+  ``vehicle_id``, :func:`mu_hat_cols`, :func:`sigma_hat_cols` (a run's: and ``kind``).
 - **vehicles** (``vehicles.parquet``): :data:`VEHICLE_COLUMNS`, the true character
   (:func:`mu_cols`, :func:`sigma_cols`) of controlled vehicles and, with inference, the
-  final estimate, ``steps_observed``, ``accuracy`` and ``prior_accuracy``.
+  final estimate and ``steps_observed`` of every observed vehicle, ``accuracy`` and
+  ``prior_accuracy`` of controlled ones.
 """
 
 from __future__ import annotations
@@ -48,9 +49,13 @@ RAW_COLUMNS = ("speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ri
 KEY_COLUMNS = ("step", "time", "vehicle_id")
 """The key of a per-step row: step index, simulation time at its start [s], SUMO id."""
 
-VEHICLE_COLUMNS = ("vehicle_id", "controlled", "route", "depart_time", "end_time", "outcome",
-                   "return")
+VEHICLE_COLUMNS = ("vehicle_id", "controlled", "kind", "route", "depart_time", "end_time",
+                   "outcome", "return")
 """Columns of ``vehicles.parquet`` every vehicle has."""
+
+VEHICLE_KINDS = ("controlled", "background", "external")
+"""Who drives a vehicle: charsim's controller, SUMO for charsim (inserted by charsim), or
+someone else (a vehicle charsim did not insert: another TraCI client's, a route file's)."""
 
 
 def mu_cols(n: int = N_CHAR) -> list[str]:
@@ -93,9 +98,10 @@ def reward_col(component: str) -> str:
     return f"r_{component}"
 
 
-def estimate_columns(n: int = N_CHAR) -> list[str]:
-    """Columns of an estimates table."""
-    return [*KEY_COLUMNS, *mu_hat_cols(n), *sigma_hat_cols(n)]
+def estimate_columns(n: int = N_CHAR, kind: bool = False) -> list[str]:
+    """Columns of an estimates table (a run's has ``kind`` last: controlled / background /
+    external, see :data:`VEHICLE_KINDS`)."""
+    return [*KEY_COLUMNS, *mu_hat_cols(n), *sigma_hat_cols(n), *(("kind",) if kind else ())]
 
 
 def step_columns(components: Sequence[str] = ("speed", "safety", "comfort"), n: int = N_CHAR,

@@ -32,7 +32,7 @@ from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
 from charsim.records import CHUNK_STEPS, RecordTable
-from charsim.sim.world import World
+from charsim.sim.world import WatchedStep, World
 from charsim.types import Observation, Transition
 
 
@@ -45,6 +45,7 @@ class SessionStep:
     observation: Observation  # o_t of the vehicles that acted
     transition: Transition  # a_t, rewards, outcomes
     decided: np.ndarray | None = None  # (n,) bool: the vehicle chose a new action this step
+    watched: WatchedStep | None = None  # observed vehicles charsim does not drive (World.watch)
 
 
 class SessionHook(Protocol):
@@ -170,7 +171,7 @@ class Session:
             if d:
                 self._acted.discard(vid)
         self._wall += time.perf_counter() - t0
-        step = SessionStep(self._index, w.time, ob, tr, decided)
+        step = SessionStep(self._index, w.time, ob, tr, decided, w.watched_step)
         self._index += 1
         if len(ob):
             self._speed_sum += float(ob.raw["speed"].sum())
@@ -278,12 +279,14 @@ class Session:
         return self.table("steps").frame()
 
     def vehicles_frame(self) -> pd.DataFrame:
-        """One row per vehicle the run inserted (controlled and background)."""
+        """One row per vehicle that was in the run: inserted by it (controlled, background)
+        or not (external)."""
         w = self.world
         rows = []
         for rec in w.records.values():
             row: dict[str, Any] = {
-                "vehicle_id": rec.vehicle_id, "controlled": rec.controlled, "route": rec.route,
+                "vehicle_id": rec.vehicle_id, "controlled": rec.controlled, "kind": rec.kind,
+                "route": rec.route,
                 "depart_time": rec.depart_time, "end_time": rec.end_time,
                 "outcome": rec.outcome if rec.outcome != "running" else "unfinished",
                 "return": self._return.get(rec.vehicle_id, np.nan),

@@ -8,6 +8,10 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 Outcome = Literal["running", "arrived", "collision", "teleport", "unfinished"]
+VehicleKind = Literal["controlled", "background", "external"]
+"""Who drives a vehicle: charsim's controller (``controlled``), SUMO for charsim
+(``background``, inserted by charsim), or someone else (``external``: a vehicle charsim did
+not insert, e.g. another TraCI client's)."""
 
 
 class CharacterParams(NamedTuple):
@@ -92,6 +96,11 @@ class VehicleRecord:
     outcome: Outcome = "running"
     character: CharacterParams | None = None
     distance: float = 0.0  # [m] along the route when it ended (controlled only)
+    kind: VehicleKind | None = None  # None: controlled if ``controlled`` else background
+
+    def __post_init__(self) -> None:
+        if self.kind is None:
+            self.kind = "controlled" if self.controlled else "background"
 
 
 @dataclass

@@ -158,33 +158,45 @@ def _print_summary(s: dict, out_dir: Path) -> None:
 
 
 LIVE_ROWS = 12
+_KIND_LABEL = {"controlled": "ctrl", "background": "bg", "external": "ext"}  # narrow table column
 
 
 def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = False) -> Table:  # noqa: ANN001
-    """True vs inferred character of the controlled vehicles (live or at the end)."""
+    """True vs inferred character of the observed vehicles, with their kind (live or at the
+    end); only controlled vehicles have a true character (and an accuracy)."""
     live = session.hooks["inference"]
     w = session.world
     n = w.space.n
-    t = Table(title=title, title_justify="left")
+    t = Table(title=title, title_justify="left",
+              caption="kind: ctrl = charsim's, bg = SUMO background, ext = another client's",
+              caption_justify="left")
     t.add_column("vehicle", no_wrap=True)
+    t.add_column("kind", no_wrap=True)
     t.add_column("steps", justify="right")
     for j in range(n):
         t.add_column(f"c{j + 1}", justify="right")
         t.add_column(f"ĉ{j + 1}", justify="right")
     t.add_column("acc", justify="right")
     t.add_column("prior", justify="right")
-    acc = live.accuracy_frame(w)
-    if acc.empty:
+    est = live.final_frame()
+    if est.empty:
         return t
     if not final:
-        active = set(live.online.active)
-        acc = acc[acc.vehicle_id.isin(active)]
-    acc = acc.sort_values("steps", ascending=False).head(rows)
-    for r in acc.itertuples(index=False):
-        cells = [str(r.vehicle_id), str(r.steps)]
+        est = est[est.vehicle_id.isin(set(live.online.active))]
+    acc = live.accuracy_frame(w)
+    if not acc.empty:
+        est = est.merge(acc[["vehicle_id", *schema.mu_cols(n), "accuracy", "prior_accuracy"]],
+                        on="vehicle_id", how="left")
+    est = est.sort_values("steps", ascending=False, kind="stable").head(rows)
+
+    def num(x: object, fmt: str) -> str:
+        return "–" if x is None or x != x else format(x, fmt)  # NaN: no true character
+
+    for r in est.to_dict("records"):
+        cells = [str(r["vehicle_id"]), _KIND_LABEL.get(r["kind"], str(r["kind"])), str(r["steps"])]
         for c, ch in zip(schema.mu_cols(n), schema.mu_hat_cols(n)):
-            cells += [f"{getattr(r, c):.2f}", f"{getattr(r, ch):.2f}"]
-        cells += [f"{r.accuracy:.3f}", f"{r.prior_accuracy:.3f}"]
+            cells += [num(r.get(c), ".2f"), f"{r[ch]:.2f}"]
+        cells += [num(r.get("accuracy"), ".3f"), num(r.get("prior_accuracy"), ".3f")]
         t.add_row(*cells)
     return t
 
@@ -192,7 +204,7 @@ def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = Fal
 def _view(session, progress: Progress, with_table: bool):  # noqa: ANN001, ANN202
     if not with_table:
         return progress
-    return Group(_vehicle_table(session, "controlled vehicles now: true c_mu (c) vs IIN estimate (ĉ)"), progress)
+    return Group(_vehicle_table(session, "observed vehicles now: true c_mu (c) vs IIN estimate (ĉ)"), progress)
 
 
 def _print_accuracy(session, quiet: bool) -> None:  # noqa: ANN001
@@ -204,6 +216,9 @@ def _print_accuracy(session, quiet: bool) -> None:  # noqa: ANN001
         console.print("inference: no vehicle was observed long enough to score")
         return
     console.print(
-        f"inference accuracy 1 - ||c_mu - ĉ_mu||²/N over {s['vehicles']} vehicles seen >= "
+        f"inference accuracy 1 - ||c_mu - ĉ_mu||²/N over {s['vehicles']} controlled vehicles seen >= "
         f"{s['min_steps']} steps: [bold]{s['accuracy_mean']:.4f}[/] ± {s['accuracy_std']:.4f} "
         f"(prior-mean guess {s['prior_accuracy_mean']:.4f}; noise {s['noise']:g})")
+    by = s.get("by_kind") or {}
+    if by:
+        console.print("inferred: " + ", ".join(f"{e['vehicles']} {k}" for k, e in by.items()))

@@ -71,6 +71,7 @@ def test_live_estimates_equal_offline_inference_on_the_same_pairs(live_run) -> N
     session, _, _ = live_run
     steps = session.steps_frame()
     est = session.hooks["inference"].estimates_frame()
+    est = est[est.kind == "controlled"]
     assert len(est) == len(steps) > 100  # noise 0, no range: every controlled vehicle-step
     df = steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0])
     ts = pairs_from_frame(df)
@@ -97,7 +98,7 @@ def test_estimates_stay_in_the_box_and_final_ones_are_kept(live_run) -> None:  #
     assert mu.min() >= 0.0 and mu.max() <= 1.0
     assert est[[f"c_sigma_hat_{j}" for j in (1, 2, 3)]].to_numpy().min() > 0
     acc = session.hooks["inference"].accuracy_frame(session.world)
-    n_seen = est.groupby("vehicle_id").size()
+    n_seen = est[est.kind == "controlled"].groupby("vehicle_id").size()
     assert set(acc.vehicle_id) == set(n_seen.index)
     assert (acc.set_index("vehicle_id").steps == n_seen.reindex(acc.vehicle_id).to_numpy()).all()
     # accuracy column is the paper's formula on the final estimate
@@ -115,15 +116,15 @@ def test_partial_visibility_sees_only_vehicles_in_range(model: Path) -> None:
     rows_seen = 0
     with session:
         for st in session.steps():
-            ob = st.observation
-            if len(ob):
-                pos = session.world.positions(ob.ids)
+            ids = st.observation.ids + (st.watched.observation.ids if st.watched else [])
+            if ids:
+                pos = session.world.positions(ids)
                 centre = np.array(session.world.centre)
-                inside = {v for v, p in zip(ob.ids, pos) if np.hypot(*(p - centre)) <= 40.0}
+                inside = {v for v, p in zip(ids, pos) if np.hypot(*(p - centre)) <= 40.0}
                 rows_seen += len(inside)
     est = session.hooks["inference"].estimates_frame()
     assert len(est) == rows_seen
-    assert len(est) < len(session.steps_frame())
+    assert (est.kind == "controlled").sum() < len(session.steps_frame())
 
 
 def test_observer_noise_changes_estimates_and_is_seeded(model: Path) -> None:
@@ -314,6 +315,7 @@ def test_decision_flags_and_encoder_live_equals_offline(dataset: Path, tmp_path:
                 seen.update(ids)
         steps = session.steps_frame()
         est = session.hooks["inference"].estimates_frame()
+        est = est[est.kind == "controlled"]
     ts = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
     mu, _ = infer_sequences(net, ts)
     off = pd.DataFrame({"vehicle_id": np.repeat(ts.vehicle_id, ts.lengths), "step": ts.steps, "mu": mu[:, 0]})
@@ -363,6 +365,7 @@ def test_policy_inputs_are_zero_at_the_true_character_and_live_equals_offline(
             pass
         steps = session.steps_frame()
         est = session.hooks["inference"].estimates_frame()
+        est = est[est.kind == "controlled"]
     live = pairs_from_frame(steps.assign(traj_id=pd.factorize(steps.vehicle_id)[0]))
     mu, _ = infer_sequences(net, live)
     off = pd.DataFrame({"vehicle_id": np.repeat(live.vehicle_id, live.lengths), "step": live.steps,
@@ -381,3 +384,119 @@ def test_policy_inputs_are_zero_at_the_true_character_and_live_equals_offline(
     with pytest.raises(ConfigError, match="decision interval"):
         train_iin(plain, cfg, tmp_path / "m2")
     assert not (tmp_path / "m2").exists()
+
+
+# ---------------------------------------------------------------------------- every vehicle
+
+
+def _run_all(model: Path, steps: int = 250, **dotted: object):  # noqa: ANN202
+    cfg = default_cfg(**{"sim.steps": steps, "sim.seed": 6, "inference.enabled": True,
+                         "inference.model": str(model), "inference.publish_interval": 0.1,
+                         **dotted})
+    session = build_session(cfg)
+    seen: list = []
+    with session:
+        for st in session.steps():
+            seen.append(st)
+            if st.index == steps - 1:
+                w = session.world
+                bg = [v for v in session.hooks["inference"].online.active if w.kind_of(v) == "background"]
+                published = {v: w.api.vehicle.getParameter(v, "charsim.c_mu.1") for v in bg[:3]}
+    return session, seen, published
+
+
+def test_every_vehicle_is_inferred_with_its_kind_and_controlled_estimates_are_unchanged(
+        model: Path, tmp_path: Path) -> None:
+    s_all, _, published = _run_all(model, **{"observer.noise": 0.05})
+    s_ctl, _, _ = _run_all(model, **{"observer.targets": "controlled", "observer.noise": 0.05})
+    live = s_all.hooks["inference"]
+    est = live.estimates_frame()
+    assert set(est.kind) == {"controlled", "background"}
+    n_bg = sum(1 for r in s_all.world.records.values() if r.kind == "background" and r.depart_time)
+    assert est[est.kind == "background"].vehicle_id.nunique() == n_bg > 5
+    # background vehicles do not change what the controlled ones read as (their own noise)
+    ctl = s_ctl.hooks["inference"].estimates_frame()
+    assert set(ctl.kind) == {"controlled"}
+    pd.testing.assert_frame_equal(est[est.kind == "controlled"].reset_index(drop=True),
+                                  ctl.reset_index(drop=True))
+    # published on background vehicles too
+    assert published and all(v != "" and 0.0 <= float(v) <= 1.0 for v in published.values())
+    # summary: accuracy over controlled; counts per kind
+    summ = s_all.summary()["inference"]
+    assert summ["accuracy_mean"] == s_ctl.summary()["inference"]["accuracy_mean"]
+    by = summ["by_kind"]
+    assert by["background"]["vehicles"] == n_bg and by["external"]["vehicles"] == 0
+    assert by["controlled"]["vehicles"] == ctl.vehicle_id.nunique()
+    assert "accuracy_mean" not in by["background"]
+    out = s_all.save(tmp_path / "run", plot=False)
+    veh = pd.read_parquet(out / "vehicles.parquet")
+    assert set(veh.kind) == {"controlled", "background"}
+    assert (veh.kind == "controlled").tolist() == veh.controlled.tolist()
+    bgv = veh[(veh.kind == "background") & veh.steps_observed.notna()]
+    assert len(bgv) == n_bg and bgv.accuracy.isna().all() and bgv.c_mu_hat_1.notna().all()
+    assert pd.read_parquet(out / "estimates.parquet").kind.isin(["controlled", "background"]).all()
+
+
+def test_a_background_vehicles_action_is_what_it_did(model: Path) -> None:
+    from charsim import spaces
+
+    session, seen, _ = _run_all(model, steps=200)
+    w = session.world
+    checked = 0
+    for st, nxt in zip(seen, seen[1:]):
+        ws, wn = st.watched, nxt.watched
+        assert ws is not None and set(ws.kinds) <= {"background"}
+        np.testing.assert_array_equal(ws.observation.policy_character, 0.0)
+        row = {v: i for i, v in enumerate(wn.observation.ids)}
+        for i, vid in enumerate(ws.observation.ids):
+            j = row.get(vid)
+            if j is None:
+                continue
+            acc = (wn.observation.raw["speed"][j] - ws.observation.raw["speed"][i]) / w.dt
+            want = spaces.encode_accel(acc, w._accel_max, w._decel_max)  # noqa: SLF001
+            assert ws.actions[i, 0] == pytest.approx(float(want), abs=1e-6)
+            dl = wn.observation.raw["lane"][j] - ws.observation.raw["lane"][i]
+            assert ws.actions[i, 1] in (-1.0, 0.0, 1.0)
+            if ws.actions[i, 1] != 0:
+                assert np.sign(dl) == ws.actions[i, 1]
+            checked += 1
+        assert not ws.done[[v in row for v in ws.observation.ids]].any()
+    assert checked > 200
+    # the observation means what it means for controlled vehicles: speed feature = speed
+    ob = seen[-1].watched.observation
+    np.testing.assert_allclose(ob.obs[:, 0] * spaces.V_REF, ob.raw["speed"], rtol=1e-5, atol=1e-4)
+
+
+def test_opt_in_parameter_and_external_vehicles(model: Path) -> None:
+    from charsim.sim.world import OBSERVE_PARAM, OPT_IN_EVERY
+
+    cfg = default_cfg(**{"sim.steps": 200, "sim.seed": 6, "inference.enabled": True,
+                         "inference.model": str(model), "observer.targets": "controlled"})
+    session = build_session(cfg)
+    with session:
+        w = session.world
+        it = session.steps()
+        bgs: list[str] = []
+        while not bgs:
+            next(it)
+            bgs = [v for v in w.api.vehicle.getIDList() if v.startswith("bg_")]
+        bg = bgs[0]
+        w.api.vehicle.setParameter(bg, OBSERVE_PARAM, "1")
+        w.api.vehicle.add("ext_0", next(iter(w.routes)), typeID="background", depart="now")
+        w.api.vehicle.setParameter("ext_0", OBSERVE_PARAM, "1")
+        for _ in range(OPT_IN_EVERY + 40):
+            next(it)
+        live = session.hooks["inference"]
+        assert w.records["ext_0"].kind == "external"
+        kinds = live.final_frame().set_index("vehicle_id").kind
+        assert kinds[bg] == "background" and kinds["ext_0"] == "external"
+        assert set(kinds[kinds != "controlled"].index) == {bg, "ext_0"}
+        assert w.kind_of("ext_0") == "external"
+    assert session.vehicles_frame().set_index("vehicle_id").kind["ext_0"] == "external"
+
+
+def test_observer_targets_is_validated() -> None:
+    from charsim.errors import ConfigError
+
+    with pytest.raises((ConfigError, ValueError), match="targets"):
+        default_cfg(**{"observer.targets": "everyone"})

@@ -116,7 +116,7 @@ def test_zero_noise_returns_the_inputs_unchanged() -> None:
 def test_observer_takes_no_character() -> None:
     init = set(inspect.signature(Observer.__init__).parameters) - {"self"}
     observe = set(inspect.signature(Observer.observe).parameters) - {"self"}
-    assert init == {"sigma_obs", "sigma_act", "sensing_range", "position", "seed"}
+    assert init == {"sigma_obs", "sigma_act", "sensing_range", "position", "seed", "stream"}
     assert observe == {"ids", "obs", "act", "positions"}
     with pytest.raises(TypeError):
         Observer(sigma_obs=0.1, character=np.zeros(3))  # type: ignore[call-arg]

@@ -1,7 +1,11 @@
 """Live character inference in a running session: observer -> online IIN -> sinks.
 
 :class:`LiveInference` is a :class:`~charsim.session.Session` hook. Every simulation step
-it hands the controlled vehicles' (o_t, a_t) to the :class:`~charsim.observer.Observer`,
+it hands the observed vehicles' (o_t, a_t) to the :class:`~charsim.observer.Observer`:
+the controlled vehicles' (their actions) and, with ``observer.targets: all`` or the
+``charsim.observe=1`` opt-in, those charsim does not drive (``SessionStep.watched``: the
+world's observation and their realised actions, see :meth:`World.watch
+<charsim.sim.world.World.watch>`). It
 feeds the noisy pairs of the vehicles it sees to the :class:`~charsim.iin.OnlineIIN` (one
 batched step), records the running estimates, and every ``publish_interval`` writes them
 into SUMO as vehicle parameters ``charsim.c_mu.<j>``, ``charsim.c_sigma.<j>`` and
@@ -27,7 +31,7 @@ from charsim.config import ScenarioConfig
 from charsim.errors import ConfigError
 from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
 from charsim.iin.online import OnlineIIN
-from charsim.observer import Observer
+from charsim.observer import ObservedPairs, Observer
 
 if TYPE_CHECKING:
     from charsim.records import RecordTable
@@ -52,18 +56,25 @@ class LiveInference:
         window: sliding window of the running average [steps]; ``None`` = all.
         publish_every: publish SUMO parameters every this many steps (0 = never) [steps].
         record: keep one row per vehicle and step for :meth:`estimates_frame`.
+        targets: ``all`` (every vehicle) or ``controlled`` (charsim's and opted-in ones).
     """
 
     def __init__(self, net: IINNet, observer: Observer, window: int | None = None,
-                 publish_every: int = 10, record: bool = True) -> None:
+                 publish_every: int = 10, record: bool = True, targets: str = "all") -> None:
         self.net = net
         self.observer = observer
+        # the same observer for the vehicles charsim does not drive, with its own noise stream
+        self.others = Observer(observer.sigma_obs, observer.sigma_act, observer.sensing_range,
+                               None if observer.position is None else tuple(observer.position),
+                               seed=observer.seed, stream="observer-others")
         self.online = OnlineIIN(net, window=window)
         self.publish_every = int(publish_every)
         self.record = record
         self.keys = param_keys(net.n)
         self._table: RecordTable | None = None
         self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.kinds: dict[str, str] = {}  # vehicle -> controlled / background / external
+        self.targets = targets
         self.steps_done = 0
 
     @classmethod
@@ -83,40 +94,65 @@ class LiveInference:
         observer = Observer(oc.noise, oc.noise_action, oc.sensing_range,
                             pos if oc.sensing_range is not None else None, seed=cfg.sim.seed)
         every = max(1, int(round(inf.publish_interval / cfg.sim.step_length))) if inf.publish else 0
-        return cls(net, observer, window=inf.window, publish_every=every, record=record)
+        return cls(net, observer, window=inf.window, publish_every=every, record=record,
+                   targets=oc.targets)
 
     # ------------------------------------------------------------------ the session's calls
     def estimate_columns(self) -> list[str]:
-        return schema.estimate_columns(self.net.n)
+        return schema.estimate_columns(self.net.n, kind=True)
 
     def attach(self, session: Session) -> None:
-        """Keep the per-step estimates in the session's ``estimates`` table (streamed to
-        disk with the run's other records)."""
+        """Ask the world to observe the vehicles it does not drive (``targets``) and keep the
+        per-step estimates in the session's ``estimates`` table (streamed to disk with the
+        run's other records)."""
+        session.world.watch(self.targets)
         if self.record:
             self._table = session.table("estimates", columns=self.estimate_columns())
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
+        self.others.reset(seed)
 
     # ------------------------------------------------------------------ the hook
     def __call__(self, session: Session, step: SessionStep) -> None:
         ob, tr = step.observation, step.transition
-        if len(ob):
-            pos = session.world.positions(ob.ids) if self.observer.needs_positions else None
-            seen = self.observer.observe(ob.ids, ob.obs, tr.actions, pos)
+        w = session.world
+        pos = w.positions(ob.ids) if self.observer.needs_positions else None
+        seen = self.observer.observe(ob.ids, ob.obs, tr.actions, pos)
+        kinds = ["controlled"] * len(seen)
+        decided = step.decided
+        done = [vid for vid, d in zip(tr.ids, tr.done) if d]
+        ws = step.watched
+        if ws is not None and len(ws.observation):
+            # their own noise stream: what the controlled vehicles read as does not depend
+            # on how many others are watched
+            wo = ws.observation
+            wpos = w.positions(wo.ids) if self.observer.needs_positions else None
+            other = self.others.observe(wo.ids, wo.obs, ws.actions, wpos)
+            n_c = len(ob)
+            seen = ObservedPairs(ids=seen.ids + other.ids, obs=np.concatenate([seen.obs, other.obs]),
+                                 act=np.concatenate([seen.act, other.act]),
+                                 index=np.concatenate([seen.index, other.index + n_c]))
+            kinds += [ws.kinds[i] for i in other.index]
+            if decided is not None:  # every step of theirs is an action they took
+                decided = np.concatenate([decided, np.ones(len(wo), dtype=bool)])
+            done += [vid for vid, d in zip(wo.ids, ws.done) if d]
+        if len(ob) or (ws is not None and len(ws.observation)):
             if len(seen):
                 dec = None
-                if self.net.spec.uses_decisions and step.decided is not None:
-                    dec = step.decided[seen.index]
+                if self.net.spec.uses_decisions and decided is not None:
+                    dec = decided[seen.index]
                 mu, sg = self.online.update(seen.ids, seen.pairs(), dec)
                 for i, vid in enumerate(seen.ids):
                     self.last[vid] = (mu[i], sg[i])
+                    self.kinds[vid] = kinds[i]
                 if self.record:
                     n = len(seen)
                     row: dict[str, np.ndarray] = {
                         "step": np.full(n, step.index, dtype=np.int64),
                         "time": np.full(n, step.time - session.world.dt),
                         "vehicle_id": np.array(seen.ids, dtype=object),
+                        "kind": np.array(kinds, dtype=object),
                     }
                     for j, c in enumerate(schema.mu_hat_cols(self.net.n)):
                         row[c] = mu[:, j]
@@ -125,7 +161,6 @@ class LiveInference:
                     self._rows().append(row)
                 if self.publish_every and step.index % self.publish_every == 0:
                     self._publish(session, seen.ids, mu, sg)
-            done = [vid for vid, d in zip(tr.ids, tr.done) if d]
             if done:
                 self.online.finish(done)
         self.steps_done += 1
@@ -154,14 +189,33 @@ class LiveInference:
         return self._rows().frame()
 
     def vehicle_columns(self, session: Session) -> pd.DataFrame | None:
-        """Final estimate, steps observed and accuracy per controlled vehicle, for
-        ``vehicles.parquet``."""
-        acc = self.accuracy_frame(session.world)
-        if acc.empty:
+        """Final estimate and steps observed per observed vehicle (every kind) and, for
+        controlled ones, accuracy and prior accuracy, for ``vehicles.parquet``."""
+        est = self.final_frame()
+        if est.empty:
             return None
-        keep = ["vehicle_id", "steps"] + [c for c in acc.columns if "_hat_" in c] \
-            + ["accuracy", "prior_accuracy"]
-        return acc[keep].rename(columns={"steps": "steps_observed"})
+        acc = self.accuracy_frame(session.world)
+        if not acc.empty:
+            est = est.merge(acc[["vehicle_id", "accuracy", "prior_accuracy"]], on="vehicle_id",
+                            how="left")
+        else:
+            est["accuracy"] = np.nan
+            est["prior_accuracy"] = np.nan
+        return est.drop(columns=["kind"]).rename(columns={"steps": "steps_observed"})
+
+    def final_frame(self) -> pd.DataFrame:
+        """Per observed vehicle (every kind): ``vehicle_id``, ``kind``, ``steps`` seen and
+        the final estimate (c_mu_hat_*, c_sigma_hat_*)."""
+        n = self.net.n
+        rows = []
+        for vid, est in self.online.estimates().items():
+            row: dict[str, Any] = {"vehicle_id": vid, "kind": self.kinds.get(vid, "controlled"),
+                                   "steps": est.steps}
+            row.update(zip(schema.mu_hat_cols(n), np.asarray(est.mu, dtype=float).tolist()))
+            row.update(zip(schema.sigma_hat_cols(n), np.asarray(est.sigma, dtype=float).tolist()))
+            rows.append(row)
+        return pd.DataFrame(rows, columns=["vehicle_id", "kind", "steps", *schema.mu_hat_cols(n),
+                                           *schema.sigma_hat_cols(n)])
 
     def write(self, session: Session, directory: Path, vehicles: pd.DataFrame, plot: bool) -> None:
         """The run directory's estimates.png (estimates.parquet is the session's table)."""
@@ -196,9 +250,24 @@ class LiveInference:
         return pd.DataFrame(rows)
 
     def summary(self, session: Session) -> dict[str, Any]:
-        """The ``inference`` entry of ``summary.json``: :meth:`accuracy_summary` over vehicles
-        seen at least :data:`INFERENCE_MIN_STEPS` steps."""
-        return self.accuracy_summary(session.world, INFERENCE_MIN_STEPS)
+        """The ``inference`` entry of ``summary.json``: :meth:`accuracy_summary` (controlled
+        vehicles, the only ones with a true character) over vehicles seen at least
+        :data:`INFERENCE_MIN_STEPS` steps, and ``by_kind``: per kind the vehicles observed
+        (``vehicles``), those seen >= the minimum (``scored``) and, for controlled, the
+        accuracy."""
+        out = self.accuracy_summary(session.world, INFERENCE_MIN_STEPS)
+        out["targets"] = self.targets
+        fin = self.final_frame()
+        by: dict[str, dict[str, Any]] = {}
+        for kind in ("controlled", "background", "external"):
+            rows = fin[fin.kind == kind]
+            entry: dict[str, Any] = {"vehicles": int(len(rows)),
+                                     "scored": int((rows.steps >= INFERENCE_MIN_STEPS).sum())}
+            if kind == "controlled":
+                entry["accuracy_mean"] = out.get("accuracy_mean")
+            by[kind] = entry
+        out["by_kind"] = by
+        return out
 
     def accuracy_summary(self, world: Any, min_steps: int = 1) -> dict[str, Any]:
         """Overall accuracy of the final estimates (vehicles seen >= ``min_steps``)."""

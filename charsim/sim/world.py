@@ -36,7 +36,15 @@ from charsim.rewards import (
 )
 from charsim.sim.backend import Connection, exception_types, sumo_command
 from charsim.sim.observation import ObservationBuilder, RouteGeom
-from charsim.types import CharacterParams, Observation, Outcome, RunCounts, Transition, VehicleRecord
+from charsim.types import (
+    CharacterParams,
+    Observation,
+    Outcome,
+    RunCounts,
+    Transition,
+    VehicleKind,
+    VehicleRecord,
+)
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +79,53 @@ class _Agent:
     outcome: Outcome = "running"
 
 
+@dataclass
+class _Watched:
+    """State the world keeps per observed vehicle it does not drive (background, external)."""
+
+    vid: str
+    route: RouteGeom
+    kind: VehicleKind
+    params: None = None  # no character to hand a policy
+    momentary: None = None
+    speed: float = 0.0  # [m/s]
+    last_edge: str = ""
+    last_lane: int = 0
+    last_lanes: int = 1
+    last_offset: float = 0.0
+    dist_to_entry: float = 0.0  # [m]
+    internal: bool = False
+    route_pos: float = 0.0  # [m]
+
+
+@dataclass(frozen=True)
+class WatchedStep:
+    """One step of the observed vehicles charsim does not drive (see :meth:`World.watch`).
+
+    Attributes:
+        observation: their o_t, built exactly as for controlled vehicles (its
+            ``policy_character`` is zeros: they have no known character).
+        actions: what each did over the step, (n, ACTION_DIM), scaled as the action space:
+            realised acceleration a / accel_max (a >= 0) or a / decel_max (a < 0) of the
+            ``charsim_rl`` vType, and the lane change +1 left / -1 right / 0.
+        done: (n,) bool, the vehicle left the network during the step.
+        kinds: ``background`` (inserted by charsim, SUMO-driven) or ``external`` (a vehicle
+            charsim did not insert: another client's, a route file's), per row.
+    """
+
+    observation: Observation
+    actions: np.ndarray
+    done: np.ndarray
+    kinds: list[VehicleKind]
+
+
+OBSERVE_PARAM = "charsim.observe"
+"""A vehicle with SUMO parameter ``charsim.observe=1`` (set by any client) is observed even
+with ``observer.targets: controlled``."""
+OPT_IN_EVERY = 10
+"""[steps] how often the world looks for vehicles newly opted in with :data:`OBSERVE_PARAM`."""
+
+
 class World:
     """One SUMO simulation of a scenario.
 
@@ -97,6 +152,7 @@ class World:
         self.decision_dt = self.dt * self.repeat
         self.conn: Connection | None = None
         self._sumo_errors = exception_types()
+        self._watch: str | None = None  # None: observe controlled vehicles only
         self._reset_state(cfg.sim.seed)
 
     # ------------------------------------------------------------------ lifecycle
@@ -113,6 +169,11 @@ class World:
         self._n_bg = 0
         self._n_rl = 0
         self._obs_cache: Observation | None = None
+        self._subs: dict[str, dict[int, object]] | None = None
+        self._watched: dict[str, _Watched] = {}  # observed, not driven: present, in departure order
+        self._unwatched: set[str] = set()  # not driven, not observed, present (opt-in candidates)
+        self._watched_cache: Observation | None = None
+        self.watched_step: WatchedStep | None = None
         self._act_ids: list[str] = []
         self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
 
@@ -179,23 +240,11 @@ class World:
         self.routes: dict[str, RouteGeom] = {}
         self.routes_by_entry: dict[str, list[str]] = {}
         ring = info.ring_edges
+        self._other_routes: dict[tuple[str, ...], RouteGeom] = {}
         for i, r in enumerate(routes):
             rid = f"r{i}_{r.entry}_{r.exit}"
             api.route.add(rid, list(r.edges))
-            lengths = np.array([api.lane.getLength(f"{e}_0") for e in r.edges], dtype=float)
-            starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
-            mask = np.array([e in ring for e in r.edges])
-            if mask.any():
-                first = int(np.argmax(mask))
-                last = len(mask) - 1 - int(np.argmax(mask[::-1]))
-                entry_pos = float(starts[first])
-                exit_pos = float(starts[last + 1]) if last + 1 < len(starts) else float(lengths.sum())
-            else:
-                entry_pos, exit_pos = 0.0, float(lengths.sum())
-            geom = RouteGeom(rid, tuple(r.edges), {e: j for j, e in enumerate(r.edges)},
-                             tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
-                             tuple(bool(m) for m in mask))
-            self.routes[rid] = geom
+            self.routes[rid] = self._route_geom(rid, tuple(r.edges))
             self.routes_by_entry.setdefault(r.entry, []).append(rid)
         self.entries = sorted(self.routes_by_entry)
         try:
@@ -210,6 +259,24 @@ class World:
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
                                                self.cfg.character.mode == "sampled", self.space.n,
                                                backend=self.cfg.sim.backend)
+
+    def _route_geom(self, rid: str, edges: tuple[str, ...]) -> RouteGeom:
+        """Along-route geometry of ``edges`` (the ring's entry and exit positions)."""
+        get_len = self.api.lane.getLength
+        ring = self.net_info.ring_edges
+        lengths = np.array([get_len(f"{e}_0") for e in edges], dtype=float)
+        starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+        mask = np.array([e in ring for e in edges], dtype=bool)
+        if mask.any():
+            first = int(np.argmax(mask))
+            last = len(mask) - 1 - int(np.argmax(mask[::-1]))
+            entry_pos = float(starts[first])
+            exit_pos = float(starts[last + 1]) if last + 1 < len(starts) else float(lengths.sum())
+        else:
+            entry_pos, exit_pos = 0.0, float(lengths.sum())
+        return RouteGeom(rid, edges, {e: j for j, e in enumerate(edges)},
+                         tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
+                         tuple(bool(m) for m in mask))
 
     # ------------------------------------------------------------------ demand
     def _arrival_rate(self) -> float:
@@ -342,15 +409,25 @@ class World:
         except self._sumo_errors as exc:
             raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
         self._obs_cache = None
+        self._watched_cache = None
+        self._subs = None
         self.step_count += 1
         self.time = float(api.simulation.getTime())
         for vid in api.simulation.getDepartedIDList():
             self.counts.inserted += 1
             rec = self.records.get(vid)
-            if rec is not None:
-                rec.depart_time = self.time
+            if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
+                rec = VehicleRecord(vid, False, str(api.vehicle.getRouteID(vid)), kind="external")
+                self.records[vid] = rec
+            rec.depart_time = self.time
             agent = self.agents.get(vid)
-            if agent is not None:
+            if agent is None:
+                if self._watch is not None:
+                    if self._watch == "all" or self._opted_in(vid):
+                        self._start_watching(vid, rec)
+                    else:
+                        self._unwatched.add(vid)
+            else:
                 self.counts.inserted_controlled += 1
                 agent.present = True
                 self._active[vid] = agent
@@ -373,10 +450,60 @@ class World:
                     pass
         for vid in api.simulation.getArrivedIDList():
             self._end(vid, "arrived")
+        if self._unwatched and self.step_count % OPT_IN_EVERY == 0:
+            for vid in [v for v in self._unwatched if self._opted_in(v)]:
+                self._start_watching(vid, self.records[vid])
         if self.cfg.character.mode == "sampled":
             for agent in self._active.values():
                 if self.time >= agent.next_resample:
                     self._resample(agent)
+
+    # ------------------------------------------------------------------ vehicles not driven
+    def watch(self, targets: str) -> None:
+        """Also observe vehicles charsim does not drive, from their next departure on.
+
+        Their observations are built exactly as for controlled vehicles
+        (:meth:`observe_watched`) and :attr:`watched_step` holds, after each
+        :meth:`advance`, what they did (:class:`WatchedStep`). Call before :meth:`start`.
+
+        Args:
+            targets: ``all``: every vehicle; ``controlled``: only those with SUMO parameter
+                :data:`OBSERVE_PARAM` = ``1`` (checked at departure and every
+                :data:`OPT_IN_EVERY` steps).
+
+        Raises:
+            ConfigError: ``targets`` is neither.
+        """
+        if targets not in ("controlled", "all"):
+            raise ConfigError(f"observer targets {targets!r} is not valid; valid: controlled, all")
+        self._watch = targets
+
+    def kind_of(self, vid: str) -> VehicleKind:
+        """``controlled``, ``background`` or ``external`` (a vehicle charsim did not insert)."""
+        rec = self.records.get(vid)
+        return rec.kind if rec is not None and rec.kind is not None else "external"
+
+    def _opted_in(self, vid: str) -> bool:
+        try:
+            return self.api.vehicle.getParameter(vid, OBSERVE_PARAM) == "1"
+        except self._sumo_errors:  # it left meanwhile
+            self._unwatched.discard(vid)
+            return False
+
+    def _start_watching(self, vid: str, rec: VehicleRecord) -> None:
+        self._unwatched.discard(vid)
+        geom = self.routes.get(rec.route)
+        if geom is None:  # not one of ours: its own route's geometry (cached by its edges)
+            edges = tuple(self.api.vehicle.getRoute(vid))
+            geom = self._other_routes.get(edges)
+            if geom is None:
+                geom = self._route_geom(f"~{len(self._other_routes)}:{rec.route}", edges)
+                self._other_routes[edges] = geom
+        kind = rec.kind if rec.kind is not None else "background"
+        w = _Watched(vid, geom, kind)
+        w.speed = float(self.api.vehicle.getSpeed(vid))
+        self._watched[vid] = w
+        self._observation.subscribe(self.api.vehicle, vid)
 
     def _end(self, vid: str, outcome: Outcome) -> None:
         rec = self.records.get(vid)
@@ -394,6 +521,8 @@ class World:
         elif outcome == "teleport":
             self.counts.teleports += 1
             self.counts.teleports_controlled += ctrl
+        self._watched.pop(vid, None)
+        self._unwatched.discard(vid)
         if ctrl:
             agent = self.agents[vid]
             agent.outcome = outcome
@@ -406,10 +535,17 @@ class World:
         prev = self._obs_cache if self._obs_cache is not None else self.observe()
         agents = [self.agents[vid] for vid in prev.ids]
         start_lane = [(a.last_edge, a.last_lane) for a in agents]
+        watched = None
+        if self._watch is not None:
+            prev_w = self.observe_watched()
+            w_agents = [self._watched[vid] for vid in prev_w.ids]
+            watched = (prev_w, w_agents, [(a.last_edge, a.last_lane) for a in w_agents])
         k = self.repeat if steps is None else int(steps)
         n = len(agents)
         for _ in range(k):
             self._sim_step()
+        if watched is not None:
+            self.watched_step = self._watched_step(*watched, k * self.dt)
         ob = self.observe()
         # rows of the acting vehicles in the new observation; -1: gone (use their last values)
         row = {vid: i for i, vid in enumerate(ob.ids)}
@@ -421,12 +557,7 @@ class World:
             return np.where(here, ob.raw[key][jj], prev.raw[key]) if len(ob) else prev.raw[key]
 
         speed = now("speed")
-        lane_change = np.zeros(n, dtype=np.int8)
-        for i in np.flatnonzero(here):
-            a = agents[i]
-            edge0, lane0 = start_lane[i]
-            if a.last_edge == edge0 and a.last_lane != lane0:
-                lane_change[i] = 1 if a.last_lane > lane0 else -1
+        lane_change = _lane_changes(agents, start_lane, here)
         outcomes: list[Outcome] = [a.outcome for a in agents]
         dt = k * self.dt
         accel = (speed - prev.raw["speed"]) / dt
@@ -449,8 +580,7 @@ class World:
                 actions = np.array([a.action for a in agents], dtype=np.float32)
                 actions = actions.reshape(n, spaces.ACTION_DIM)
         else:
-            actions = np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
-                                lane_change.astype(np.float32)], axis=1).astype(np.float32)
+            actions = self._realised_actions(accel, lane_change)
         for a, acc_i in zip(agents, accel.tolist()):
             a.prev_accel = acc_i
         done = np.fromiter((o != "running" for o in outcomes), dtype=bool, count=n)
@@ -459,6 +589,24 @@ class World:
             reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
             lane_change=lane_change,
         )
+
+    def _realised_actions(self, accel: np.ndarray, lane_change: np.ndarray) -> np.ndarray:
+        """What vehicles did, as actions: acceleration [m/s^2] scaled as the action space
+        (by the ``charsim_rl`` vType's accel / decel), lane change +1 / -1 / 0."""
+        return np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
+                         lane_change.astype(np.float32)], axis=1).astype(np.float32)
+
+    def _watched_step(self, prev: Observation, agents: list[_Watched],
+                      start_lane: list[tuple[str, int]], dt: float) -> WatchedStep:
+        ob = self.observe_watched()
+        row = {vid: i for i, vid in enumerate(ob.ids)}
+        j = np.fromiter((row.get(v, -1) for v in prev.ids), dtype=np.int64, count=len(prev))
+        here = j >= 0
+        v0 = prev.raw["speed"]
+        speed = np.where(here, ob.raw["speed"][np.where(here, j, 0)], v0) if len(ob) else v0
+        accel = (speed - v0) / dt
+        actions = self._realised_actions(accel, _lane_changes(agents, start_lane, here))
+        return WatchedStep(prev, actions, ~here, [a.kind for a in agents])
 
     def run_to(self, steps: int) -> None:
         """Advance SUMO with no decisions (warm-up) for ``steps`` steps."""
@@ -473,9 +621,27 @@ class World:
         Built by :class:`~charsim.sim.observation.ObservationBuilder`.
         """
         if self._obs_cache is None:
-            veh = self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
-            self._obs_cache = self._observation.build(self.api, veh, self._active)
+            self._obs_cache = self._observation.build(self.api, self._fast_vehicle(), self._active,
+                                                      self._bulk())
         return self._obs_cache
+
+    def observe_watched(self) -> Observation:
+        """Observations of the vehicles :meth:`watch` asked for that charsim does not drive
+        (cached per step; empty when not watching). Built as :meth:`observe`'s, with zero
+        ``policy_character``."""
+        if self._watched_cache is None:
+            self._watched_cache = self._observation.build(self.api, self._fast_vehicle(),
+                                                          self._watched, self._bulk())
+        return self._watched_cache
+
+    def _fast_vehicle(self):  # noqa: ANN202 - libsumo's raw functions or a traci domain
+        return self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
+
+    def _bulk(self) -> dict[str, dict[int, object]]:
+        """This step's subscription results of every subscribed vehicle (one read)."""
+        if self._subs is None:
+            self._subs = self.api.vehicle.getAllSubscriptionResults()
+        return self._subs
 
     # ------------------------------------------------------------------ reporting
     def character_of(self, vid: str) -> CharacterParams:
@@ -523,3 +689,14 @@ class World:
                 if rec.depart_time is None:
                     self.counts.pending += 1
         return self.counts
+
+
+def _lane_changes(agents: list, start_lane: list[tuple[str, int]], here: np.ndarray) -> np.ndarray:
+    """+1 / -1 per vehicle that moved one lane left / right on the same edge, else 0."""
+    out = np.zeros(len(agents), dtype=np.int8)
+    for i in np.flatnonzero(here):
+        a = agents[i]
+        edge0, lane0 = start_lane[i]
+        if a.last_edge == edge0 and a.last_lane != lane0:
+            out[i] = 1 if a.last_lane > lane0 else -1
+    return out
