@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 
 CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
+_SPEED_VAR = 0x40  # traci.constants.VAR_SPEED, a subscribed value
 _FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
 
 
@@ -239,8 +240,9 @@ class World:
         routes = list(info.routes)
         self.routes: dict[str, RouteGeom] = {}
         self.routes_by_entry: dict[str, list[str]] = {}
-        ring = info.ring_edges
         self._other_routes: dict[tuple[str, ...], RouteGeom] = {}
+        self._ring_of = {e: k for k, rb in enumerate(info.roundabouts) for e in rb.edges
+                         if e in info.ring_edges}
         for i, r in enumerate(routes):
             rid = f"r{i}_{r.entry}_{r.exit}"
             api.route.add(rid, list(r.edges))
@@ -261,22 +263,15 @@ class World:
                                                backend=self.cfg.sim.backend)
 
     def _route_geom(self, rid: str, edges: tuple[str, ...]) -> RouteGeom:
-        """Along-route geometry of ``edges`` (the ring's entry and exit positions)."""
+        """Along-route geometry of ``edges``: per edge, the entry and exit positions of the
+        roundabout it is on or reaches next (see :func:`ring_spans`)."""
         get_len = self.api.lane.getLength
-        ring = self.net_info.ring_edges
         lengths = np.array([get_len(f"{e}_0") for e in edges], dtype=float)
         starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
-        mask = np.array([e in ring for e in edges], dtype=bool)
-        if mask.any():
-            first = int(np.argmax(mask))
-            last = len(mask) - 1 - int(np.argmax(mask[::-1]))
-            entry_pos = float(starts[first])
-            exit_pos = float(starts[last + 1]) if last + 1 < len(starts) else float(lengths.sum())
-        else:
-            entry_pos, exit_pos = 0.0, float(lengths.sum())
+        entry_at, exit_at = ring_spans(edges, self._ring_of, starts.tolist(), float(lengths.sum()))
         return RouteGeom(rid, edges, {e: j for j, e in enumerate(edges)},
-                         tuple(starts.tolist()), tuple(lengths.tolist()), entry_pos, exit_pos,
-                         tuple(bool(m) for m in mask))
+                         tuple(starts.tolist()), tuple(lengths.tolist()), entry_at, exit_at,
+                         tuple(e in self._ring_of for e in edges))
 
     # ------------------------------------------------------------------ demand
     def _arrival_rate(self) -> float:
@@ -396,6 +391,14 @@ class World:
                 if want != agent.safe_mode:
                     agent.safe_mode = want
                     set_mode(agent.vid, _SAFE if want else _FREE)
+        if not fresh and self.cfg.sim.backend == "traci":
+            # traci holds every step's subscription results already (no round trip each)
+            subs = self._bulk()
+            for agent in self._active.values():
+                r = subs.get(agent.vid)
+                v = r[_SPEED_VAR] if r is not None else veh.getSpeed(agent.vid)
+                veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
+            return
         for agent in self._active.values():
             v = agent.speed if fresh else veh.getSpeed(agent.vid)
             veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
@@ -700,3 +703,46 @@ def _lane_changes(agents: list, start_lane: list[tuple[str, int]], here: np.ndar
         if a.last_edge == edge0 and a.last_lane != lane0:
             out[i] = 1 if a.last_lane > lane0 else -1
     return out
+
+
+def ring_spans(edges: tuple[str, ...], ring_of: dict[str, int], starts: list[float],
+               total: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per route edge, where the roundabout it is on or heads for next starts and ends.
+
+    A route's passage through one roundabout is its edges from the first to the last edge
+    of that roundabout's ring (before another roundabout's edge). Edge ``i`` refers to the
+    first passage that ends at or after ``i`` (past the last one: the last one).
+
+    Args:
+        edges: the route's edges.
+        ring_of: ring edge -> roundabout index.
+        starts: start offset of each edge along the route [m].
+        total: route length [m].
+
+    Returns:
+        (entry position, exit position) per edge [m]: the start of the passage's first
+        edge and of the edge after its last (``total`` at the route's end); (0, ``total``)
+        on a route through no roundabout.
+    """
+    spans: list[list[int]] = []  # [roundabout, first edge, last edge]
+    for i, e in enumerate(edges):
+        k = ring_of.get(e)
+        if k is None:
+            continue
+        if spans and spans[-1][0] == k:
+            spans[-1][2] = i
+        else:
+            spans.append([k, i, i])
+    n = len(edges)
+    if not spans:
+        return (0.0,) * n, (total,) * n
+    entry: list[float] = []
+    exit_: list[float] = []
+    s = 0
+    for i in range(n):
+        while s < len(spans) - 1 and spans[s][2] < i:
+            s += 1
+        _, first, last = spans[s]
+        entry.append(starts[first])
+        exit_.append(starts[last + 1] if last + 1 < n else total)
+    return tuple(entry), tuple(exit_)
