@@ -9,7 +9,14 @@ import typer
 from rich.table import Table
 
 from charsim.cli.common import console, err_console, errors_to_exit
-from charsim.network import NetInfo, RoundaboutSpec, build_roundabout, inspect_net, write_sources
+from charsim.network import (
+    NetInfo,
+    RoundaboutSpec,
+    build_roundabout,
+    inspect_net,
+    parse_grid,
+    write_sources,
+)
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Build and check SUMO networks.")
@@ -42,17 +49,23 @@ def build(
     sources: Path | None = typer.Option(
         None, help="Also write the plain-XML sources (roundabout.nod.xml, roundabout.edg.xml) "
                    "into this existing directory."),
+    grid: str | None = typer.Option(
+        None, help="Build a town: ROWSxCOLS roundabouts (each with the options above, arms=4) "
+                   "joined by two-way roads 2 x arm_length long, e.g. 2x2."),
 ) -> None:
-    """Build a roundabout network with SUMO's netconvert."""
+    """Build a roundabout network (or a --grid town of them) with SUMO's netconvert."""
     spec = RoundaboutSpec(radius=radius, ring_lanes=ring_lanes, arms=arms, arm_length=arm_length,
                           arm_lanes=arm_lanes, speed=speed, ring_speed=ring_speed)
-    path = build_roundabout(spec, out)
+    cells = parse_grid(grid) if grid is not None else None
+    path = build_roundabout(spec, out, grid=cells)
     if sources is not None:
-        nod, edg = write_sources(spec, sources)
+        nod, edg = write_sources(spec, sources, grid=cells)
         console.print(f"sources: {nod}, {edg}", highlight=False, soft_wrap=True)
     info = inspect_net(path)
     console.print(
-        f"[bold green]built[/] {path}: {spec.arms} arms x {spec.arm_lanes} lanes, "
+        f"[bold green]built[/] {path}: "
+        f"{f'{cells[0]}x{cells[1]} town of {len(info.roundabouts)} roundabouts, ' if cells else ''}"
+        f"{spec.arms} arms x {spec.arm_lanes} lanes, "
         f"ring r={spec.radius:g} m x {spec.ring_lanes} lanes, "
         f"{spec.speed:g}/{spec.ring_speed_mps:g} m/s (arms/ring); "
         f"{len(info.entry_edges)} entries, {len(info.exit_edges)} exits, "

@@ -418,3 +418,30 @@ def test_cli_build_help_states_units_and_ranges() -> None:
     assert res.exit_code == 0
     for text in ("[m], 10..200", "[-], 1..4", "[-], 3..6", "[m], 20..2000", "[m/s], 1..40"):
         assert text in res.output, text
+
+
+def test_grid_town_builds_every_roundabout_and_routes_through_several(tmp_path: Path) -> None:
+    from charsim.network import parse_grid
+
+    out = tmp_path / "town.net.xml"
+    res = CliRunner().invoke(net_cli.app, ["build", "--grid", "2x3", "--ring-lanes", "1",
+                                           "--arm-length", "120", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    info = inspect_net(out)
+    assert len(info.roundabouts) == 6
+    assert all(rb.radius_m == pytest.approx(35.0, abs=0.1) for rb in info.roundabouts)
+    assert info.ring_lanes == 1
+    assert len(info.entry_edges) == len(info.exit_edges) == 2 * (2 + 3)  # border arms
+    rings = [{e for e in rb.edges} for rb in info.roundabouts]
+    passes = [sum(any(e in ring for e in r.edges) for ring in rings) for r in info.routes]
+    assert max(passes) >= 3 and min(passes) >= 1  # routes cross several roundabouts
+    check = CliRunner().invoke(net_cli.app, ["check", str(out)])
+    assert check.exit_code == 0 and check.output.count("roundabout ") >= 6
+    assert parse_grid("3X4") == (3, 4)
+    for bad, named in (("2y2", "ROWSxCOLS"), ("0x2", "1..10")):
+        with pytest.raises(ConfigError, match=named):
+            parse_grid(bad)
+    res = CliRunner().invoke(net_cli.app, ["build", "--grid", "2x2", "--arms", "3", "--out",
+                                           str(tmp_path / "bad.net.xml")])
+    assert res.exit_code == 2 and "arms=4" in res.output
+    assert not (tmp_path / "bad.net.xml").exists()

@@ -328,3 +328,52 @@ def test_subscribed_variable_ids_are_traci_constants() -> None:
     assert (o._SPEED, o._ACC, o._ROAD, o._LANE, o._POS, o._RIDX, o._LEADER, o._FOLLOWER) == (
         tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ROAD_ID, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION,
         tc.VAR_ROUTE_INDEX, tc.VAR_LEADER, tc.VAR_FOLLOWER)
+
+
+def test_ring_features_refer_to_the_current_or_next_roundabout() -> None:
+    from charsim.sim.world import ring_spans
+
+    # in, ring A (2 edges), link, ring B (1 edge), out; each edge 10 m
+    edges = ("in", "a1", "a2", "link", "b1", "out")
+    ring_of = {"a1": 0, "a2": 0, "b1": 1}
+    starts = [0.0, 10.0, 20.0, 30.0, 40.0, 50.0]
+    entry, exit_ = ring_spans(edges, ring_of, starts, 60.0)
+    assert entry == (10.0, 10.0, 10.0, 40.0, 40.0, 40.0)  # A until it is left, then B
+    assert exit_ == (30.0, 30.0, 30.0, 50.0, 50.0, 50.0)
+    # one roundabout: its first..last edge on the route, as before towns
+    assert ring_spans(("in", "a1", "out"), {"a1": 0}, [0.0, 5.0, 9.0], 12.0) == (
+        (5.0, 5.0, 5.0), (9.0, 9.0, 9.0))
+    # a route ending on a ring exits at the route's end; no roundabout: (0, length)
+    assert ring_spans(("in", "a1"), {"a1": 0}, [0.0, 5.0], 7.0)[1] == (7.0, 7.0)
+    assert ring_spans(("x", "y"), {}, [0.0, 4.0], 8.0) == ((0.0, 0.0), (8.0, 8.0))
+
+
+def test_a_town_route_meets_each_roundabout_in_turn(tmp_path, world_factory) -> None:  # noqa: ANN001
+    from charsim.network import RoundaboutSpec, build_roundabout
+
+    net = build_roundabout(RoundaboutSpec(arm_length=80.0), tmp_path / "town.net.xml", grid=(1, 2))
+    w = world_factory(make_cfg(net=str(net), sim={"steps": 3000, "seed": 1},
+                               demand={"density": 0}, control={"controller": "sumo"}), drives=False)
+    rid = next(r for r in w.routes if r.split("_", 1)[1].startswith("in0x0_2_out0x1_0"))
+    vid = w.insert(rid, controlled=True)
+    rows = []
+    while True:
+        ob = w.observe()
+        if vid in ob.ids:
+            i = ob.ids.index(vid)
+            rows.append((ob.obs[i, 5] * spaces.D_REF, ob.obs[i, 4] * spaces.D_REF, ob.obs[i, 6]))
+        tr = w.advance()
+        if vid in tr.ids and tr.done[tr.ids.index(vid)]:
+            break
+        assert w.step_count < 3000
+    entry, exit_, ring = (np.array(c) for c in zip(*rows))
+    # in_ring switches on twice (one ring, the link road, the other ring)
+    assert int(np.sum(np.diff(ring) > 0)) == 2
+    first_out = int(np.argmax(np.diff(ring) < 0)) + 1
+    link = slice(first_out, first_out + int(np.argmax(ring[first_out:] > 0)))
+    # on the link road (past the first ring's exit junction) the distance to the next ring
+    # entry counts down again from ~2 x arm length
+    on_link = entry[link][entry[link] > 0]
+    assert on_link[0] > 100.0 and np.all(np.diff(on_link) <= 1e-6) and len(on_link) > 20
+    assert np.all(entry[ring > 0] == 0.0)
+    assert exit_[link].max() > entry[link].max()  # and its exit lies beyond its entry

@@ -21,7 +21,13 @@ Modules: :mod:`~charsim.network.build` (spec, sources, netconvert),
 
 from __future__ import annotations
 
-from charsim.network.build import SOURCE_STEM, RoundaboutSpec, build_roundabout, write_sources
+from charsim.network.build import (
+    SOURCE_STEM,
+    RoundaboutSpec,
+    build_roundabout,
+    parse_grid,
+    write_sources,
+)
 from charsim.network.inspect import (
     DRIVABLE_VCLASS,
     NetInfo,
@@ -33,6 +39,7 @@ from charsim.network.inspect import (
 from charsim.network.shipped import DEFAULT_NET, default_net, shipped_file
 
 __all__ = [
+    "parse_grid",
     "DEFAULT_NET",
     "DRIVABLE_VCLASS",
     "SOURCE_STEM",

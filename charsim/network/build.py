@@ -1,10 +1,16 @@
-"""Build the parametric roundabout: its plain-XML sources and SUMO's ``netconvert``.
+"""Build the parametric roundabout (or a town of them): plain-XML sources and ``netconvert``.
 
 Geometry of the built roundabout (right-hand traffic, counter-clockwise ring): arm
 ``i`` points at ``360 * i / arms`` degrees from east. Node ``r<i>`` is where arm ``i``
 meets the ring, node ``f<i>`` is its fringe (dead-end) node. Edge ``in_<i>`` runs
 ``f<i> -> r<i>``, ``out_<i>`` runs ``r<i> -> f<i>`` and ``ring_<i>_<i+1>`` is the ring
 arc ``r<i> -> r<i+1>`` (a polyline, so its length is the real arc length).
+
+A town (``grid=(rows, cols)``, 4 arms) is rows x cols such roundabouts, ``2 * (radius +
+arm_length)`` apart: roundabout ``<r>x<c>`` has ring nodes ``n<r>x<c>_<i>`` and ring edges
+``ring<r>x<c>_<i>_<i+1>``; an arm facing a neighbour becomes the two-way road joining them
+(``link<a>_<b>`` from ring node to ring node, ``2 * arm_length`` long), the arms on the
+town's border keep their fringe (``in<r>x<c>_<i>``, ``out<r>x<c>_<i>``, node ``f<r>x<c>_<i>``).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from charsim.sumo_paths import sumo_binary, sumo_home
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SOURCE_STEM", "RoundaboutSpec", "build_roundabout", "write_sources"]
+__all__ = ["SOURCE_STEM", "RoundaboutSpec", "build_roundabout", "parse_grid", "write_sources"]
 
 #: Base name of the plain-XML sources (``<stem>.nod.xml``, ``<stem>.edg.xml``).
 SOURCE_STEM = "roundabout"
@@ -161,8 +167,78 @@ def _write_xml(root: ET.Element, path: Path) -> None:
         fh.write(b"\n")
 
 
+def parse_grid(text: str) -> tuple[int, int]:
+    """``"RxC"`` -> (rows, cols), each 1..10.
+
+    Raises:
+        ConfigError: not of that form or out of range.
+    """
+    parts = text.lower().split("x")
+    try:
+        rows, cols = (int(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"grid {text!r} is not ROWSxCOLS (e.g. 2x2)") from None
+    if not (1 <= rows <= 10 and 1 <= cols <= 10):
+        raise ConfigError(f"grid {text!r}: rows and cols must be 1..10")
+    return rows, cols
+
+
+def _town_elements(spec: RoundaboutSpec, rows: int, cols: int,
+                   comment: str) -> tuple[ET.Element, ET.Element]:
+    """Node and edge elements of a rows x cols town of ``spec`` roundabouts."""
+    if spec.arms != 4:
+        raise ConfigError(f"a grid town needs arms=4 (one arm per neighbour direction), "
+                          f"got arms={spec.arms}")
+    d = 2.0 * (spec.radius + spec.arm_length)
+    nodes = ET.Element("nodes")
+    nodes.append(ET.Comment(comment))
+    edges = ET.Element("edges")
+    edges.append(ET.Comment(comment))
+    arm = {"numLanes": str(spec.arm_lanes), "speed": _xml_num(spec.speed), "priority": "2"}
+    ring = {"numLanes": str(spec.ring_lanes), "speed": _xml_num(spec.ring_speed_mps),
+            "priority": "3", "spreadType": "center"}
+    # arm i -> the neighbour it faces (row, col offset) and that neighbour's facing arm
+    faces = {0: (0, 1, 2), 1: (1, 0, 3), 2: (0, -1, 0), 3: (-1, 0, 1)}
+    rbs = []
+    for r in range(rows):
+        for c in range(cols):
+            t = f"{r}x{c}"
+            cx, cy = c * d, r * d
+            for i in range(4):
+                x, y = _node_xy(spec, i, spec.radius)
+                ET.SubElement(nodes, "node", id=f"n{t}_{i}", x=_xml_num(cx + x), y=_xml_num(cy + y),
+                              type="priority")
+            for i in range(4):
+                dr, dc, j = faces[i]
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < rows and 0 <= cc < cols:
+                    u = f"{rr}x{cc}"
+                    ET.SubElement(edges, "edge", {"id": f"link{t}_{u}", "from": f"n{t}_{i}",
+                                                  "to": f"n{u}_{j}", **arm})
+                    continue
+                x, y = _node_xy(spec, i, spec.radius + spec.arm_length)
+                ET.SubElement(nodes, "node", id=f"f{t}_{i}", x=_xml_num(cx + x), y=_xml_num(cy + y),
+                              type="priority", fringe="outer")
+                ET.SubElement(edges, "edge", {"id": f"in{t}_{i}", "from": f"f{t}_{i}",
+                                              "to": f"n{t}_{i}", **arm})
+                ET.SubElement(edges, "edge", {"id": f"out{t}_{i}", "from": f"n{t}_{i}",
+                                              "to": f"f{t}_{i}", **arm})
+            ring_ids = [f"ring{t}_{i}_{(i + 1) % 4}" for i in range(4)]
+            for i in range(4):
+                shape = " ".join(
+                    f"{_xml_num(cx + float(px))},{_xml_num(cy + float(py))}"
+                    for px, py in (p.split(",") for p in _arc_shape(spec, i).split()))
+                ET.SubElement(edges, "edge", {"id": ring_ids[i], "from": f"n{t}_{i}",
+                                              "to": f"n{t}_{(i + 1) % 4}", "shape": shape, **ring})
+            rbs.append((" ".join(f"n{t}_{i}" for i in range(4)), " ".join(ring_ids)))
+    for nodes_s, edges_s in rbs:
+        ET.SubElement(edges, "roundabout", nodes=nodes_s, edges=edges_s)
+    return nodes, edges
+
+
 def write_sources(
-    spec: RoundaboutSpec, directory: Path, stem: str = SOURCE_STEM
+    spec: RoundaboutSpec, directory: Path, stem: str = SOURCE_STEM,
+    grid: tuple[int, int] | None = None,
 ) -> tuple[Path, Path]:
     """Write the plain-XML node and edge files of ``spec`` for netconvert.
 
@@ -173,6 +249,7 @@ def write_sources(
         spec: roundabout parameters.
         directory: existing directory to write into.
         stem: base name of the files.
+        grid: (rows, cols) for a town of roundabouts (arms=4); ``None``: one roundabout.
 
     Returns:
         Paths of ``<stem>.nod.xml`` and ``<stem>.edg.xml``.
@@ -187,6 +264,14 @@ def write_sources(
         f" speed={_fmt(spec.speed)} m/s, ring_speed={_fmt(spec.ring_speed_mps)} m/s."
         " Generated by charsim.network.write_sources; edit the spec, not this file. "
     )
+    if grid is not None and tuple(grid) != (1, 1):
+        comment = comment.replace(" charsim roundabout:", f" charsim town {grid[0]}x{grid[1]}:")
+        nodes, edges = _town_elements(spec, int(grid[0]), int(grid[1]), comment)
+        nod_path = directory / f"{stem}.nod.xml"
+        edg_path = directory / f"{stem}.edg.xml"
+        _write_xml(nodes, nod_path)
+        _write_xml(edges, edg_path)
+        return nod_path, edg_path
 
     nodes = ET.Element("nodes")
     nodes.append(ET.Comment(comment))
@@ -222,8 +307,9 @@ def write_sources(
     return nod_path, edg_path
 
 
-def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
-    """Build the roundabout of ``spec`` with netconvert and write it to ``out``.
+def build_roundabout(spec: RoundaboutSpec, out: Path, grid: tuple[int, int] | None = None) -> Path:
+    """Build the roundabout of ``spec`` (or a ``grid`` town of them) with netconvert and
+    write it to ``out``.
 
     The write is atomic: netconvert runs in a scratch directory and the result is
     renamed into place, so a failed build leaves ``out`` untouched (or absent).
@@ -231,6 +317,7 @@ def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
     Args:
         spec: roundabout parameters.
         out: target ``.net.xml`` path; its directory must exist.
+        grid: (rows, cols) of a town (see :func:`write_sources`); ``None``: one roundabout.
 
     Returns:
         ``out`` as an absolute path.
@@ -244,7 +331,7 @@ def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
         raise ConfigError(f"output directory '{out.parent}' does not exist; create it first")
     with tempfile.TemporaryDirectory(prefix="charsim-net-") as tmp:
         tmpdir = Path(tmp)
-        nod, edg = write_sources(spec, tmpdir)
+        nod, edg = write_sources(spec, tmpdir, grid=grid)
         net_name = f"{SOURCE_STEM}.net.xml"
         # Relative names and cwd=tmp keep scratch paths out of the net's header.
         cmd = [sumo_binary("netconvert"), "--node-files", nod.name, "--edge-files", edg.name,
@@ -264,16 +351,27 @@ def build_roundabout(spec: RoundaboutSpec, out: Path) -> Path:
             msg = next((ln for ln in proc.stderr.splitlines() if "Error" in ln),
                        proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "")
             raise NetworkError(f"netconvert failed (exit {proc.returncode}): {msg}")
-        _check_built(spec, load_net(built))
+        _check_built(spec, load_net(built), grid)
         _atomic_copy(built, out)
     log.info("wrote %s", out)
     return out
 
 
-def _check_built(spec: RoundaboutSpec, net: sumolib.net.Net) -> None:
+def _check_built(spec: RoundaboutSpec, net: sumolib.net.Net,
+                 grid: tuple[int, int] | None = None) -> None:
     """Reject geometry netconvert could only realise with degenerate edges."""
     if not net.getRoundabouts():
         raise NetworkError("netconvert produced a network without a <roundabout>")
+    if grid is not None and tuple(grid) != (1, 1):
+        want = grid[0] * grid[1]
+        if len(net.getRoundabouts()) != want:
+            raise NetworkError(f"netconvert produced {len(net.getRoundabouts())} roundabouts, "
+                               f"not the grid's {want}")
+        short = min(e.getLength() for e in net.getEdges())
+        if short < _MIN_EDGE_M:
+            raise NetworkError(f"an edge of the town is {short:.1f} m long after the junctions "
+                               f"(need >= {_fmt(_MIN_EDGE_M)} m); increase radius or arm_length")
+        return
     ring = min(net.getEdge(_ring_edge_id(spec, i)).getLength() for i in range(spec.arms))
     if ring < _MIN_EDGE_M:
         raise NetworkError(

@@ -52,8 +52,10 @@ class RouteGeom:
     # scalar indexing costs more than the SUMO call it serves.
     start: tuple[float, ...]  # [m] cumulative start offset of each edge (internal lanes ignored)
     length: tuple[float, ...]  # [m]
-    entry_pos: float  # [m] start of the first ring edge (0 if none)
-    exit_pos: float  # [m] start of the ring exit edge (route end if none)
+    # Per edge of the route, the roundabout it is on or heads for next (the last one once
+    # past every roundabout): where that ring starts and where the route leaves it.
+    entry_at: tuple[float, ...]  # [m] start of that ring's first edge on the route (0 if none)
+    exit_at: tuple[float, ...]  # [m] start of the edge leaving that ring (route end if none)
     ring_mask: tuple[bool, ...]
 
 
@@ -219,10 +221,10 @@ class ObservationBuilder:
                 agent.last_offset = offset
             agent.speed = v
             agent.route_pos = pos
-            agent.dist_to_entry = g.entry_pos - pos
+            agent.dist_to_entry = g.entry_at[ridx] - pos
             agent.internal = road[:1] == ":"
             # raw row: 10 own values, then (gap, speed) of the six neighbours
-            row = [v, r[_ACC], lane_idx, lanes, g.exit_pos - pos, g.entry_pos - pos,
+            row = [v, r[_ACC], lane_idx, lanes, g.exit_at[ridx] - pos, g.entry_at[ridx] - pos,
                    in_ring, offset, vmax, pos,
                    nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
             res = r[_LEADER]
