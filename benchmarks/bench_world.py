@@ -131,10 +131,15 @@ def main(argv: list[str] | None = None) -> int:
     in_run = ratios["world_total_over_own_sumo_step_libsumo"] <= 3.0
     print(f"\ngoal world/raw (libsumo) <= 3x: {'met' if goal else 'NOT met'} (separate raw run); "
           f"{'met' if in_run else 'NOT met'} (world step / its own SUMO step, same traffic)")
+    # issue 24: the world step within 2x its own SUMO step at 0.1 s decisions, 1.3x at 0.5 s
+    goals = {"world<=2x_own_sumo_step_libsumo": ratios["world_total_over_own_sumo_step_libsumo"] <= 2.0,
+             "world5<=1.3x_own_sumo_step_libsumo": ratios["world5_total_over_own_sumo_step_libsumo"] <= 1.3}
+    for name, ok in goals.items():
+        print(f"goal {name}: {'met' if ok else 'NOT met'}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"results": results, "ratios": ratios, "goal_met": goal,
-                       "goal_met_same_traffic": in_run}, f, indent=2)
+                       "goal_met_same_traffic": in_run, "goals": goals}, f, indent=2)
     return 0
 
 
