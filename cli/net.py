@@ -11,7 +11,14 @@ from rich.table import Table
 from rich.text import Text
 
 from charsim.cli.common import console, err_console, errors_to_exit
-from charsim.network import SOURCE_STEM, NetInfo, RoundaboutSpec, build_roundabout, inspect_net
+from charsim.network import (
+    SOURCE_STEM,
+    NetInfo,
+    RoundaboutSpec,
+    build_roundabout,
+    inspect_net,
+    parse_grid,
+)
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Build and check SUMO networks.")
@@ -46,18 +53,24 @@ def build(
                    "into this existing directory."),
     overwrite: bool = typer.Option(False, "--overwrite",
                                    help="Replace an existing --out (and existing source files)."),
+    grid: str | None = typer.Option(
+        None, help="Build a town: ROWSxCOLS roundabouts (each with the options above, arms=4) "
+                   "joined by two-way roads 2 x arm_length long, e.g. 2x2."),
 ) -> None:
-    """Build a roundabout network with SUMO's netconvert."""
+    """Build a roundabout network (or a --grid town of them) with SUMO's netconvert."""
     spec = RoundaboutSpec(radius=radius, ring_lanes=ring_lanes, arms=arms, arm_length=arm_length,
                           arm_lanes=arm_lanes, speed=speed, ring_speed=ring_speed)
+    cells = parse_grid(grid) if grid is not None else None
     # every output is checked before netconvert runs: a bad one writes nothing
-    path = build_roundabout(spec, out, overwrite=overwrite, sources=sources)
+    path = build_roundabout(spec, out, overwrite=overwrite, sources=sources, grid=cells)
     if sources is not None:
         nod, edg = (sources / f"{SOURCE_STEM}.nod.xml", sources / f"{SOURCE_STEM}.edg.xml")
         console.print(Text(f"sources: {nod}, {edg}"), highlight=False, soft_wrap=True)
     info = inspect_net(path)
     console.print(
-        f"[bold green]built[/] {escape(str(path))}: {spec.arms} arms x {spec.arm_lanes} lanes, "
+        f"[bold green]built[/] {escape(str(path))}: "
+        f"{f'{cells[0]}x{cells[1]} town of {len(info.roundabouts)} roundabouts, ' if cells else ''}"
+        f"{spec.arms} arms x {spec.arm_lanes} lanes, "
         f"ring r={spec.radius:g} m x {spec.ring_lanes} lanes, "
         f"{spec.speed:g}/{spec.ring_speed_mps:g} m/s (arms/ring); "
         f"{len(info.entry_edges)} entries, {len(info.exit_edges)} exits, "

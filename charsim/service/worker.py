@@ -126,7 +126,7 @@ class SessionWorker:
         vehicles = []
         for i, vid in enumerate(snap.ids):
             kind = snap.kind[i]
-            est = self._estimate(vid) if kind == "controlled" else None
+            est = self._estimate(vid)  # every observed vehicle (observer.targets)
             vehicles.append({
                 "id": vid, "kind": kind, "x": _r(snap.x[i], 2), "y": _r(snap.y[i], 2),
                 "angle": _r(snap.angle[i], 1), "speed": _r(snap.speed[i], 3), "lane": snap.lane[i],
@@ -153,11 +153,11 @@ class SessionWorker:
             if kind == "controlled" and rec is not None and rec.character is not None:
                 row["character"] = {"c_mu": [float(v) for v in rec.character.mu],
                                     "c_sigma": [float(v) for v in rec.character.sigma]}
-                est = self._estimate(vid)
-                if est is not None:
-                    row["estimate"] = {"c_mu": [float(v) for v in est.mu],
-                                       "c_sigma": [float(v) for v in est.sigma],
-                                       "steps": int(est.steps)}
+            est = self._estimate(vid)  # every observed vehicle (observer.targets)
+            if est is not None:
+                row["estimate"] = {"c_mu": [float(v) for v in est.mu],
+                                   "c_sigma": [float(v) for v in est.sigma],
+                                   "steps": int(est.steps)}
             out.append(row)
         return {"step": snap.step, "time": _r(snap.time), "vehicles": out}
 
