@@ -91,6 +91,8 @@ __all__ = ["FORMAT", "METADATA_KEY", "DatasetSummary", "episode_seed", "generate
            "schema", "sidecar_path"]
 
 MODES = ("expected", "sampled")
+BACKENDS = ("local", "ray")
+"""Where episodes run: local processes or Ray tasks (both via :mod:`charsim.parallel`)."""
 DEFAULT_EPISODE_S = 180.0
 """Default episode length [s]."""
 
@@ -235,6 +237,8 @@ def generate(
     min_steps: int = 1,
     progress: Progress | None = None,
     overwrite: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> DatasetSummary:
     """Simulate ``episodes`` episodes and write their controlled-vehicle trajectories.
 
@@ -255,6 +259,10 @@ def generate(
         progress: called as ``progress(done, total)`` [episodes] at the start and after
             each finished episode.
         overwrite: replace an existing ``out`` (only once the new dataset is complete).
+        backend: where episodes run: ``local`` (``workers`` processes on this machine) or
+            ``ray`` (one Ray task per episode, on the cluster at ``address`` or on a local
+            instance with ``workers`` CPUs). The dataset is the same either way.
+        address: Ray cluster address (``ray`` backend only); ``None`` starts a local one.
 
     Returns:
         A :class:`DatasetSummary` of what was written.
@@ -279,6 +287,11 @@ def generate(
         raise ConfigError(f"min_steps={min_steps!r} is invalid; need an integer >= 1 [steps]")
     if mode is not None and mode not in MODES:
         raise ConfigError(f"mode={mode!r} is unknown; valid: {', '.join(MODES)}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend={backend!r} is unknown; valid: {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ConfigError(f"address {address!r} is only used by the ray backend; "
+                          "pass backend 'ray' or drop the address")
     ep_s = DEFAULT_EPISODE_S if episode_s is None else episode_s
     if not isinstance(ep_s, (int, float)) or not math.isfinite(ep_s) or ep_s <= 0:
         raise ConfigError(f"episode_s={episode_s!r} is invalid; need a duration > 0 [s]")
@@ -366,43 +379,62 @@ def generate(
 
     side = sidecar_path(out)
     side_written = False
-    try:
-        with io.atomic_path(out, suffix=".parquet") as tmp:
-            with pq.ParquetWriter(tmp, arrow_schema) as writer:
-                for df in _results(jobs, min(int(workers), episodes), progress):
-                    write(writer, df)
-            n_traj = state["next_id"]
-            summary = DatasetSummary(
-                path=out, sidecar=side, episodes=episodes, trajectories=n_traj,
-                rows=state["rows"], dropped=state["dropped"],
-                mean_length=(state["rows"] / n_traj) if n_traj else 0.0,
-                outcomes={k: v for k, v in outcomes.items() if v},
-                wall_time_s=round(time.perf_counter() - t0, 3), metadata=metadata,
-            )
-            # the sidecar lands first; renaming the parquet (same directory) completes the pair
-            io.write_json(side, {**metadata, "summary": summary.to_dict()})
-            side_written = True
-    except BaseException:
-        if side_written:  # the parquet could not be renamed into place: no lone sidecar
-            side.unlink(missing_ok=True)
-        raise
+    n_workers = min(int(workers), episodes)
+    with contextlib.ExitStack() as stack:
+        # Ray starts (or is reached) before anything is written: a missing package or an
+        # unreachable cluster is one error and no file
+        ray = (stack.enter_context(parallel.ray_session(int(workers), address))
+               if backend == "ray" else None)
+        try:
+            with io.atomic_path(out, suffix=".parquet") as tmp:
+                with pq.ParquetWriter(tmp, arrow_schema) as writer:
+                    for df in _results(jobs, n_workers, progress, ray):
+                        write(writer, df)
+                n_traj = state["next_id"]
+                summary = DatasetSummary(
+                    path=out, sidecar=side, episodes=episodes, trajectories=n_traj,
+                    rows=state["rows"], dropped=state["dropped"],
+                    mean_length=(state["rows"] / n_traj) if n_traj else 0.0,
+                    outcomes={k: v for k, v in outcomes.items() if v},
+                    wall_time_s=round(time.perf_counter() - t0, 3), metadata=metadata,
+                )
+                # the sidecar lands first; renaming the parquet (same dir) completes the pair
+                io.write_json(side, {**metadata, "summary": summary.to_dict()})
+                side_written = True
+        except BaseException:
+            if side_written:  # the parquet could not be renamed into place: no lone sidecar
+                side.unlink(missing_ok=True)
+            raise
     return summary
 
 
-def _results(jobs: list[_Episode], workers: int, progress: Progress | None) -> Iterator[pd.DataFrame]:
-    """Yield the frames of ``jobs`` in episode order, computed by ``workers`` processes."""
+def _results(jobs: list[_Episode], workers: int, progress: Progress | None,
+             ray: Any = None) -> Iterator[pd.DataFrame]:
+    """Yield the frames of ``jobs`` in episode order, computed by ``workers`` processes
+    (or as Ray tasks when ``ray``, the module from :func:`charsim.parallel.ray_session`,
+    is given)."""
     total = len(jobs)
     if progress is not None:
         progress(0, total)
     on_done = (lambda k: progress(k, total)) if progress is not None else None
     # at most 2 x workers episodes in flight or waiting to be written: bounds memory
+    if ray is not None:
+        cpus = max(int(ray.cluster_resources().get("CPU", workers)), 1)
+        frames: Iterator[pd.DataFrame] = parallel.ray_imap(
+            ray, _run_episode, jobs, ordered=True, window=2 * cpus)
+        with contextlib.closing(frames):
+            for k, df in enumerate(frames, 1):
+                if on_done is not None:
+                    on_done(k)
+                yield df
+        return
     with contextlib.closing(parallel.imap(_run_episode, jobs, workers, ordered=True,
-                                          window=2 * workers, on_done=on_done)) as frames:
-        for _, df in frames:
+                                          window=2 * workers, on_done=on_done)) as results:
+        for _, df in results:
             yield df
 
 
 __all__ = [
-    "DEFAULT_EPISODE_S", "FORMAT", "METADATA_KEY", "MODES", "DatasetSummary", "episode_seed",
+    "BACKENDS", "DEFAULT_EPISODE_S", "FORMAT", "METADATA_KEY", "MODES", "DatasetSummary", "episode_seed",
     "generate", "read_metadata", "schema", "sidecar_path",
 ]

@@ -7,7 +7,8 @@ simulations. libsumo allows one simulation per process, so the work goes to proc
   (fresh interpreters: no libsumo state inherited), yielding results as they finish or
   in job order; ``workers <= 1`` runs everything in this process.
 - :func:`ray_session` and :func:`ray_imap` do the same on a Ray cluster (or a local
-  instance) for ``charsim eval densities --backend ray``.
+  instance) for ``charsim eval densities --backend ray`` and
+  ``charsim data generate --backend ray``.
 
 Every child has an owner (DESIGN rule 13):
 
@@ -221,25 +222,50 @@ def ray_session(workers: int, address: str | None = None) -> Iterator[Any]:
             ray.shutdown()
 
 
-def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J]) -> Iterator[R]:
+def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J], *, ordered: bool = False,
+             window: int | None = None) -> Iterator[R]:
     """Yield ``fn(job)`` for every job as its Ray task finishes (one CPU each, no retries).
+
+    Args:
+        ray: the ``ray`` module (from :func:`ray_session`).
+        fn: a picklable (module-level) function of one job.
+        jobs: the jobs, picklable.
+        ordered: yield in job order (results that finish early wait in memory); else as
+            they finish.
+        window: at most this many tasks submitted but not yet yielded (bounds the memory
+            of finished results); ``None``: all at once.
 
     A job's own exception is re-raised as itself (not Ray's wrapper); on any exit before
     the end the remaining tasks are cancelled.
     """
+    if window is not None and window < 1:
+        raise ValueError(f"window={window}; need >= 1 (or None)")
+    total = len(jobs)
+    limit = total if window is None else window
     task = ray.remote(num_cpus=1, max_retries=0)(fn)
-    refs = [task.remote(j) for j in jobs]
+    pending: dict[Any, int] = {}  # ref -> job index
+    ready: dict[int, R] = {}
+    submitted = yielded = 0
     try:
-        while refs:
-            ready, refs = ray.wait(refs, num_returns=1)
-            try:
-                res = ray.get(ready[0])
-            except ray.exceptions.RayTaskError as exc:
-                cause = getattr(exc, "cause", None)
-                if isinstance(cause, Exception):  # the job's own error, not Ray's wrapper
-                    raise cause from None
-                raise
+        while yielded < total:
+            while submitted < total and submitted - yielded < limit:
+                pending[task.remote(jobs[submitted])] = submitted
+                submitted += 1
+            nxt = yielded if ordered else next(iter(ready), None)
+            if nxt is None or nxt not in ready:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                k = pending.pop(done[0])
+                try:
+                    ready[k] = ray.get(done[0])
+                except ray.exceptions.RayTaskError as exc:
+                    cause = getattr(exc, "cause", None)
+                    if isinstance(cause, Exception):  # the job's own error, not Ray's wrapper
+                        raise cause from None
+                    raise
+                continue
+            res = ready.pop(nxt)
+            yielded += 1
             yield res
     finally:
-        for r in refs:
+        for r in pending:
             ray.cancel(r, force=True)

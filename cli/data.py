@@ -66,6 +66,8 @@ def generate(
     workers: int = typer.Option(1, "--workers", "-j", help="Parallel simulation processes [processes], >= 1; the dataset does not depend on it."),
     config: str | None = typer.Option(None, "--config", "-c", help="Scenario YAML file, or the name of a shipped scenario (default, dense, traci)."),
     min_steps: int = typer.Option(1, "--min-steps", help="Drop trajectories shorter than this [steps], >= 1."),
+    backend: str = typer.Option("local", "--backend", help="Where episodes run: local (processes on this machine) or ray (one Ray task per episode); the dataset does not depend on it."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address (with --backend ray) [default: start a local instance with --workers CPUs]."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file (only once the new dataset is complete)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
 ) -> None:
@@ -100,6 +102,7 @@ def generate(
             cfg, episodes=episodes, seed=seed, out=out, workers=workers, density=densities,
             mode=mode, net=str(net) if net is not None else None, episode_s=episode_s,
             controller=controller, min_steps=min_steps, progress=report, overwrite=overwrite,
+            backend=backend, address=address,
         )
     finally:
         if tasks:

@@ -160,6 +160,22 @@ def test_same_seed_same_dataset_and_workers_do_not_matter(frame: pd.DataFrame,
     assert read_metadata(tmp_path / "two.parquet") == read_metadata(tmp_path / "again.parquet")
 
 
+def test_ray_backend_makes_the_same_dataset(frame: pd.DataFrame, ds: tuple,
+                                           tmp_path: Path) -> None:
+    """Episodes as Ray tasks on a local 2-CPU instance (loopback): the same rows, the same
+    metadata as local workers, and the instance this call started is shut down."""
+    ray = pytest.importorskip("ray")
+    assert not ray.is_initialized()
+    calls: list[tuple[int, int]] = []
+    summary = make(tmp_path / "ray.parquet", workers=2, backend="ray",
+                   progress=lambda d, n: calls.append((d, n)))
+    assert not ray.is_initialized()
+    assert_frame_equal(pd.read_parquet(tmp_path / "ray.parquet"), frame)
+    assert read_metadata(tmp_path / "ray.parquet") == read_metadata(ds[0])
+    assert summary.rows == ds[1].rows and summary.trajectories == ds[1].trajectories
+    assert calls == [(k, 3) for k in range(4)]
+
+
 def test_other_seed_other_dataset(frame: pd.DataFrame, tmp_path: Path) -> None:
     make(tmp_path / "b.parquet", seed=6)
     other = pd.read_parquet(tmp_path / "b.parquet")
@@ -206,6 +222,8 @@ BAD = [
     ({"episode_s": 0.0}, "episode_s=0.0"),
     ({"min_steps": 0}, "min_steps=0"),
     ({"seed": -1}, "seed=-1"),
+    ({"backend": "slurm"}, "backend='slurm'"),
+    ({"address": "10.0.0.1:6379"}, "only used by the ray backend"),
 ]
 
 
@@ -324,6 +342,8 @@ def test_cli_generate_writes_the_dataset(tmp_path: Path) -> None:
     (["--density", "200,abc"], "'abc'"),
     (["--density", "-5"], "density=-5"),
     (["--controller", "nope"], "'nope'"),
+    (["--backend", "slurm"], "'slurm'"),
+    (["--address", "10.0.0.1:6379"], "ray backend"),
 ])
 def test_cli_bad_input_exits_2_with_one_line(args: list[str], named: str, tmp_path: Path) -> None:
     out = tmp_path / "x.parquet"
