@@ -56,8 +56,12 @@ class RecordTable:
         """Add one block (a dict of equal-length arrays); streams a part when one is full."""
         self._blocks.append(block)
         self.rows += len(next(iter(block.values()))) if block else 0
-        if self.directory is not None and len(self._blocks) >= self.chunk_steps:
-            self.flush()
+        if len(self._blocks) >= self.chunk_steps:
+            if self.directory is not None:
+                self.flush()
+            else:  # in memory: one block per chunk (a block's own overhead is not per row)
+                self._blocks = [{c: np.concatenate([b[c] for b in self._blocks])
+                                 for c in self._blocks[0]}]
 
     def _concat(self, blocks: list[Block]) -> pd.DataFrame:
         if not blocks:

@@ -33,7 +33,10 @@ from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
 from charsim.records import CHUNK_STEPS, RecordTable
 from charsim.sim.world import World
-from charsim.types import Observation, Transition
+from charsim.types import Observation, Transition, VehicleRecord
+
+_VEHICLE_BASE = ["vehicle_id", "controlled", "route", "depart_time", "end_time", "outcome",
+                 "return", "order"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +68,8 @@ class Session:
     Args:
         cfg: the scenario.
         controller: a controller object; default: the one named in ``cfg.control``.
-        record: keep per-step rows for :meth:`steps_frame` / :meth:`save`.
+        record: keep per-step rows for :meth:`steps_frame` / :meth:`save` and the rows of
+            :meth:`vehicles_frame`; ``False`` keeps only what :meth:`summary` needs.
         hooks: hooks to attach, by name (see :meth:`add_hook`).
     """
 
@@ -75,6 +79,9 @@ class Session:
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
         self.world = World(cfg, controller_drives=self.controller.drives)
+        # vehicles that ended leave the world after each step; their vehicles.parquet rows
+        # go to _done (streamed with the other records after record_to)
+        self.world.release_finished = True
         self.record = record
         self.hooks: dict[str, Hook] = {}
         self._anon = 0
@@ -87,6 +94,7 @@ class Session:
         self._speed_n = 0
         self._return: dict[str, float] = {}
         self._acted: set[str] = set()
+        self._done = RecordTable("vehicles.done", columns=_VEHICLE_BASE)
         for name, hook in (hooks or {}).items():
             self.add_hook(hook, name)
 
@@ -181,7 +189,32 @@ class Session:
                 self._record(step)
         for hook in self.hooks.values():
             hook(self, step)
+        self._release()
         return step
+
+    def _release(self) -> None:
+        """Move the vehicles that ended this step out of the world: their
+        ``vehicles.parquet`` rows into the ``_done`` table (``record=True``), nothing kept."""
+        done = self.world.pop_finished()
+        if not done:
+            return
+        if self.record:
+            self._done.append(self._vehicle_block(done))
+        for rec in done:
+            self._return.pop(rec.vehicle_id, None)
+            self._acted.discard(rec.vehicle_id)
+
+    def live_state(self) -> dict[str, int]:
+        """Entries of the per-vehicle state this session holds now (for memory checks):
+        world records and agents, returns, vehicles that acted, and each hook's own
+        ``live_state()``."""
+        out = {"world.records": len(self.world.records), "world.agents": len(self.world.agents),
+               "session.return": len(self._return), "session.acted": len(self._acted)}
+        for name, hook in self.hooks.items():
+            fn = getattr(hook, "live_state", None)
+            if fn is not None:
+                out.update({f"{name}.{k}": v for k, v in fn().items()})
+        return out
 
     def steps(self) -> Iterator[SessionStep]:
         """Iterate simulation steps until the configured number has run."""
@@ -233,6 +266,11 @@ class Session:
                                           "records so far are in *.parts/\n")
         (staging / "config.yaml").write_text(self.cfg.to_yaml())
         self._stream = (staging, out, overwrite, int(chunk_steps))
+        self._done.stream_to(staging, int(chunk_steps))
+        for hook in self.hooks.values():  # hooks' own per-vehicle rows (the online IIN's)
+            stream = getattr(hook, "stream_to", None)
+            if stream is not None:
+                stream(staging, int(chunk_steps))
         for t in self._tables.values():  # tables hooks opened at attach: stream them too
             t.stream_to(staging, int(chunk_steps))
         return staging
@@ -278,24 +316,48 @@ class Session:
         return self.table("steps").frame()
 
     def vehicles_frame(self) -> pd.DataFrame:
-        """One row per vehicle the run inserted (controlled and background)."""
-        w = self.world
-        rows = []
-        for rec in w.records.values():
-            row: dict[str, Any] = {
-                "vehicle_id": rec.vehicle_id, "controlled": rec.controlled, "route": rec.route,
-                "depart_time": rec.depart_time, "end_time": rec.end_time,
-                "outcome": rec.outcome if rec.outcome != "running" else "unfinished",
-                "return": self._return.get(rec.vehicle_id, np.nan),
-            }
-            if rec.character is not None:
-                n = len(rec.character.mu)
-                for cm, cs, m, s in zip(schema.mu_cols(n), schema.sigma_cols(n),
-                                        rec.character.mu, rec.character.sigma):
-                    row[cm] = float(m)
-                    row[cs] = float(s)
-            rows.append(row)
-        return pd.DataFrame(rows)
+        """One row per vehicle the run inserted (controlled and background), in insertion
+        order: those that ended (kept by the session as they left) and those still here."""
+        live = list(self.world.records.values())
+        frames = [self._done.frame()] if self._done.rows else []
+        if live:
+            frames.append(pd.DataFrame(self._vehicle_block(live)))
+        if not frames:
+            return pd.DataFrame()
+        df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+        df = df.sort_values("order", kind="stable").drop(columns="order").reset_index(drop=True)
+        if not df["controlled"].any():  # character columns only where a vehicle has one
+            df = df.drop(columns=[c for c in df.columns if c.startswith("c_")])
+        return df
+
+    def _vehicle_block(self, recs: list[VehicleRecord]) -> dict[str, np.ndarray]:
+        """``vehicles.parquet`` columns of ``recs`` (plus ``order``, the insertion order)."""
+        nchar = self.world.space.n
+        nan = np.full(nchar, np.nan)
+        mu = np.array([r.character.mu if r.character is not None else nan for r in recs],
+                      dtype=float).reshape(len(recs), nchar)
+        sg = np.array([r.character.sigma if r.character is not None else nan for r in recs],
+                      dtype=float).reshape(len(recs), nchar)
+
+        def num(x: float | None) -> float:
+            return np.nan if x is None else float(x)
+
+        block: dict[str, np.ndarray] = {
+            "vehicle_id": np.array([r.vehicle_id for r in recs], dtype=object),
+            "controlled": np.array([r.controlled for r in recs], dtype=bool),
+            "route": np.array([r.route for r in recs], dtype=object),
+            "depart_time": np.array([num(r.depart_time) for r in recs], dtype=float),
+            "end_time": np.array([num(r.end_time) for r in recs], dtype=float),
+            "outcome": np.array([r.outcome if r.outcome != "running" else "unfinished"
+                                 for r in recs], dtype=object),
+            "return": np.array([self._return.get(r.vehicle_id, np.nan) for r in recs],
+                               dtype=float),
+        }
+        for j, (cm, cs) in enumerate(zip(schema.mu_cols(nchar), schema.sigma_cols(nchar))):
+            block[cm] = mu[:, j]
+            block[cs] = sg[:, j]
+        block["order"] = np.array([r.order for r in recs], dtype=np.int64)
+        return block
 
     def summary(self) -> dict[str, Any]:
         """Counts and rates of the run so far (what ``summary.json`` holds); each named
@@ -337,7 +399,8 @@ class Session:
              complete: bool = True) -> Path:
         """Write the run directory: config.yaml, steps.parquet, vehicles.parquet,
         summary.json, and each hook's tables and files (the online IIN: estimates.parquet,
-        its final estimates in vehicles.parquet, estimates.png).
+        its final estimates in vehicles.parquet, estimates.png). A session with
+        ``record=False`` writes config.yaml and summary.json only.
 
         Without :meth:`record_to` the directory is assembled under a temporary name and
         renamed to ``out`` (``overwrite`` replaces an existing one only then). After
@@ -348,26 +411,30 @@ class Session:
         """
         summary = self.summary()
         summary["complete"] = bool(complete)
-        vehicles = self.vehicles_frame()
-        for hook in self.hooks.values():
-            cols = getattr(hook, "vehicle_columns", None)
-            extra = cols(self) if cols is not None else None
-            if extra is not None and not extra.empty:
-                vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
-        self.table("steps")  # every run has its steps table, if empty
+        if self.record:
+            vehicles = self.vehicles_frame()
+            for hook in self.hooks.values():
+                cols = getattr(hook, "vehicle_columns", None)
+                extra = cols(self) if cols is not None else None
+                if extra is not None and not extra.empty:
+                    vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
+            self.table("steps")  # every run has its steps table, if empty
 
         def fill(d: Path) -> None:
             (d / "config.yaml").write_text(self.cfg.to_yaml())
-            for t in self._tables.values():
-                if t.directory is not None:
-                    t.finish()
-                else:
-                    t.write(d / f"{t.name}.parquet")
-            vehicles.to_parquet(d / "vehicles.parquet", index=False)
-            for hook in self.hooks.values():
-                write = getattr(hook, "write", None)
-                if write is not None:
-                    write(self, d, vehicles, plot)
+            if self.record:  # record=False: the summary only
+                for t in self._tables.values():
+                    if t.directory is not None:
+                        t.finish()
+                    else:
+                        t.write(d / f"{t.name}.parquet")
+                vehicles.to_parquet(d / "vehicles.parquet", index=False)
+                for hook in self.hooks.values():
+                    write = getattr(hook, "write", None)
+                    if write is not None:
+                        write(self, d, vehicles, plot)
+            for parts in d.glob("*.parts"):  # private rows (now in vehicles.parquet, summary)
+                shutil.rmtree(parts, ignore_errors=True)
             io.write_json(d / "summary.json", summary)
 
         if self._stream is None:

@@ -92,6 +92,7 @@ class VehicleRecord:
     outcome: Outcome = "running"
     character: CharacterParams | None = None
     distance: float = 0.0  # [m] along the route when it ended (controlled only)
+    order: int = 0  # insertion order in its run (0-based)
 
 
 @dataclass

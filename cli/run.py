@@ -64,12 +64,14 @@ def register(app: typer.Typer) -> None:
         window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps], for IINs with readout mean (the shipped LSTM reads its latest output: none) [default: all]."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out directory (only once the new run is complete)."),
+        record: bool = typer.Option(True, "--record/--no-record", help="Record every step (steps, estimates, vehicles tables); --no-record keeps and writes only config.yaml and summary.json (long runs, services)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
     ) -> None:
         """Run a scenario: controlled vehicles among SUMO traffic, recorded per step.
 
         Writes OUT/config.yaml (resolved config), OUT/steps.parquet (one row per
-        controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json.
+        controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json
+        (with --no-record: config.yaml and summary.json only).
         """
         from charsim.config import override
         from charsim.controllers import CONTROLLERS
@@ -99,7 +101,7 @@ def register(app: typer.Typer) -> None:
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
-        session = build_session(cfg)
+        session = build_session(cfg, record=record)
         with session:
             # records stream into OUT.partial/ as the run goes; moved to OUT when complete
             session.record_to(out_dir, overwrite=overwrite)
@@ -173,7 +175,7 @@ def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = Fal
         t.add_column(f"ĉ{j + 1}", justify="right")
     t.add_column("acc", justify="right")
     t.add_column("prior", justify="right")
-    acc = live.accuracy_frame(w)
+    acc = live.accuracy_frame(w, finished=final)
     if acc.empty:
         return t
     if not final:

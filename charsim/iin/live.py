@@ -65,6 +65,7 @@ class LiveInference:
         self._table: RecordTable | None = None
         self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.steps_done = 0
+        self._finished = _new_finished_table()
 
     @classmethod
     def from_config(cls, cfg: ScenarioConfig, centre: tuple[float, float] | None = None,
@@ -94,6 +95,11 @@ class LiveInference:
         disk with the run's other records)."""
         if self.record:
             self._table = session.table("estimates", columns=self.estimate_columns())
+
+    def stream_to(self, directory: Path, chunk_steps: int) -> None:
+        """The session streams its records to ``directory``: the accuracy rows of vehicles
+        that left go there too (as parts, until the run is saved)."""
+        self._finished.stream_to(directory, chunk_steps)
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
@@ -127,8 +133,20 @@ class LiveInference:
                     self._publish(session, seen.ids, mu, sg)
             done = [vid for vid, d in zip(tr.ids, tr.done) if d]
             if done:
-                self.online.finish(done)
+                # the final estimates of vehicles that left become accuracy rows now (the
+                # world still has their records); nothing else is kept for them
+                final = self.online.finish(done, keep=False)
+                rows = self._accuracy_rows(session.world, final)
+                if rows:
+                    self._finished.append(_block(rows))
+                for vid in done:
+                    self.last.pop(vid, None)
         self.steps_done += 1
+
+    def live_state(self) -> dict[str, int]:
+        """Entries of per-vehicle state held now (slots, final estimates, last estimates)."""
+        return {"online.slots": len(self.online._slot), "online.final": len(self.online.final),  # noqa: SLF001
+                "last": len(self.last)}
 
     def _publish(self, session: Session, ids: list[str], mu: np.ndarray, sg: np.ndarray) -> None:
         w = session.world
@@ -170,13 +188,24 @@ class LiveInference:
 
             plot_estimates(self.estimates_frame(), vehicles, Path(directory) / "estimates.png")
 
-    def accuracy_frame(self, world: Any) -> pd.DataFrame:
+    def accuracy_frame(self, world: Any, finished: bool = True) -> pd.DataFrame:
         """Per controlled vehicle: true c_mu/c_sigma, final estimate, steps seen, paper accuracy
-        1 - ||c_mu - ĉ_mu||^2 / N, and the prior-mean guess's accuracy."""
+        1 - ||c_mu - ĉ_mu||^2 / N, and the prior-mean guess's accuracy (vehicles that left
+        first, in the order they left, then those still driving; ``finished=False``: only
+        those still driving)."""
+        frames = [self._finished.frame()] if finished and self._finished.rows else []
+        live = self._accuracy_rows(world, self.online.estimates())
+        if live:
+            frames.append(pd.DataFrame(live))
+        if not frames:
+            return pd.DataFrame()
+        return pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+
+    def _accuracy_rows(self, world: Any, estimates: dict[str, Estimate]) -> list[dict[str, Any]]:
         space = world.space
         prior = space.prior_mean()
         rows = []
-        for vid, est in self.online.estimates().items():
+        for vid, est in estimates.items():
             rec = world.records.get(vid)
             if rec is None or rec.character is None:
                 continue
@@ -193,7 +222,7 @@ class LiveInference:
             row["accuracy"] = float(space.accuracy(mu, est.mu))
             row["prior_accuracy"] = float(space.accuracy(mu, prior))
             rows.append(row)
-        return pd.DataFrame(rows)
+        return rows
 
     def summary(self, session: Session) -> dict[str, Any]:
         """The ``inference`` entry of ``summary.json``: :meth:`accuracy_summary` over vehicles
@@ -216,3 +245,16 @@ class LiveInference:
             "mean_steps": float(acc.steps.mean()),
             "noise": self.observer.sigma_obs,
         }
+
+
+def _new_finished_table() -> RecordTable:
+    from charsim.records import RecordTable
+
+    return RecordTable("inference.finished")
+
+
+def _block(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Rows (dicts with the same keys) as one column block of a record table, with the
+    dtypes ``pandas.DataFrame(rows)`` gives them."""
+    df = pd.DataFrame(rows)
+    return {c: df[c].to_numpy() for c in df.columns}

@@ -194,18 +194,23 @@ class OnlineIIN:
         avg = self.sums[s] / d
         return Estimate(avg[: self.n].copy(), avg[self.n:].copy(), cnt)
 
-    def finish(self, ids: list[str]) -> None:
-        """Vehicles that left: keep their final estimates, free their slots."""
+    def finish(self, ids: list[str], keep: bool = True) -> dict[str, Estimate]:
+        """Vehicles that left: free their slots; returns their final estimates (kept in
+        :attr:`final` too unless ``keep=False``, which holds nothing for them)."""
+        out: dict[str, Estimate] = {}
         for vid in ids:
             s = self._slot.get(vid)
             if s is None:
                 continue
             est = self.estimate(vid)
             if est is not None:
-                self.final[vid] = est
+                out[vid] = est
+                if keep:
+                    self.final[vid] = est
             del self._slot[vid]
             self._free.append(s)
             self._last_ids = None  # a freed slot may go to another vehicle
+        return out
 
     def estimates(self) -> dict[str, Estimate]:
         """Every vehicle's estimate: final ones and those still driving."""

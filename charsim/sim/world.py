@@ -97,6 +97,10 @@ class World:
         self.decision_dt = self.dt * self.repeat
         self.conn: Connection | None = None
         self._sumo_errors = exception_types()
+        self.release_finished = False
+        """If True, vehicles that ended are collected for :meth:`pop_finished` (their
+        records and agents leave the world then); if False (default) they stay in
+        :attr:`records` and :attr:`agents` for the whole run."""
         self._reset_state(cfg.sim.seed)
 
     # ------------------------------------------------------------------ lifecycle
@@ -109,6 +113,8 @@ class World:
         self.agents: dict[str, _Agent] = {}
         self._active: dict[str, _Agent] = {}  # present and running, in departure order
         self.records: dict[str, VehicleRecord] = {}
+        self._ended: list[str] = []  # ended since the last pop_finished (release_finished)
+        self._n_inserted = 0
         self.counts = RunCounts()
         self._n_bg = 0
         self._n_rl = 0
@@ -270,7 +276,9 @@ class World:
             self._n_bg += 1
             api.vehicle.add(vid, route_id, typeID=BACKGROUND_TYPE, depart="now",
                             departLane="best", departSpeed="max")
-        self.records[vid] = VehicleRecord(vid, controlled, route_id, character=character)
+        self.records[vid] = VehicleRecord(vid, controlled, route_id, character=character,
+                                          order=self._n_inserted)
+        self._n_inserted += 1
         return vid
 
     def _new_agent(self, vid: str, route_id: str, ch: CharacterParams) -> _Agent:
@@ -381,6 +389,8 @@ class World:
             return
         rec.outcome = outcome
         rec.end_time = self.time
+        if self.release_finished:
+            self._ended.append(vid)
         ctrl = vid in self.agents
         if outcome == "arrived":
             self.counts.arrived += 1
@@ -456,6 +466,23 @@ class World:
             reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
             lane_change=lane_change,
         )
+
+    def pop_finished(self) -> list[VehicleRecord]:
+        """Records of the vehicles that ended since the last call (with
+        :attr:`release_finished`), removed from :attr:`records` with their agents: a long
+        run holds per-vehicle state only for vehicles in (or waiting for) the network.
+
+        Call it after the step's transition was used (:meth:`advance` reports a vehicle that
+        ended during the step, which needs its agent).
+        """
+        out: list[VehicleRecord] = []
+        for vid in self._ended:
+            self.agents.pop(vid, None)
+            rec = self.records.pop(vid, None)
+            if rec is not None:
+                out.append(rec)
+        self._ended = []
+        return out
 
     def run_to(self, steps: int) -> None:
         """Advance SUMO with no decisions (warm-up) for ``steps`` steps."""

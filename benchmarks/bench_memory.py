@@ -1,0 +1,116 @@
+"""Memory over a long run: resident memory after warm-up vs at the end (flat = ratio ~1).
+
+One simulated hour by default (36,000 steps of 0.1 s) on the shipped roundabout with
+continuous arrivals (``--density`` veh/h per entry), the shipped policy and, unless
+``--no-inference``, the online IIN; the records stream to a temporary run directory in
+chunks (``Session.record_to``), as ``charsim run`` does, or nothing is recorded
+(``--no-record``, as ``charsim run --no-record``). Resident memory (RSS, /proc) is sampled
+every ``--every`` steps after a garbage collection; the warm-up is the first
+``--warmup`` share of the steps (the network fills, caches and the IIN's slots grow).
+
+Reported: RSS at the end of the warm-up, the peak after it and at the end [MiB]; the ratio
+end / warm-up (the goal: <= 1.10, i.e. flat), the growth rate after warm-up [MiB per
+simulated hour], the vehicles that passed and the largest per-vehicle state held
+(``Session.live_state``: entries bounded by the vehicles in the network).
+
+    python benchmarks/bench_memory.py [--steps 36000] [--density 800] [--no-inference]
+        [--no-record] [--every 500] [--warmup 0.1] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+GOAL_RATIO = 1.10
+"""End-of-run RSS / end-of-warm-up RSS at most this (flat memory)."""
+
+
+def rss_mib() -> float:
+    """Resident set size of this process [MiB]."""
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def run(args: argparse.Namespace) -> dict:
+    from charsim.config import build_config
+    from charsim.pipeline import build_session
+
+    cfg = build_config({"sim": {"steps": args.steps, "seed": args.seed},
+                        "demand": {"density": args.density},
+                        "inference": {"enabled": not args.no_inference}})
+    warm = max(int(args.steps * args.warmup), args.every)
+    samples: list[tuple[int, float]] = []
+    peak_state: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_memory_") as d:
+        session = build_session(cfg, record=not args.no_record)
+        t0 = time.perf_counter()
+        with session:
+            session.record_to(Path(d) / "run")
+            for st in session.steps():
+                if (st.index + 1) % args.every == 0:
+                    gc.collect()
+                    samples.append((st.index + 1, rss_mib()))
+                    for k, v in session.live_state().items():
+                        peak_state[k] = max(peak_state.get(k, 0), v)
+            wall = time.perf_counter() - t0
+            counts = session.world.counts
+            session.save()
+        run_mib = sum(p.stat().st_size for p in (Path(d) / "run").rglob("*") if p.is_file()) / 2**20
+    at_warm = next(r for s, r in samples if s >= warm)
+    after = [r for s, r in samples if s >= warm]
+    end = samples[-1][1]
+    sim_h_after = (args.steps - warm) * cfg.sim.step_length / 3600.0
+    return {
+        "steps": args.steps, "density": args.density, "inference": not args.no_inference,
+        "record": not args.no_record, "warmup_steps": warm, "wall_s": wall,
+        "sim_s_per_wall_s": args.steps * cfg.sim.step_length / wall,
+        "rss_warmup_mib": at_warm, "rss_peak_after_warmup_mib": max(after), "rss_end_mib": end,
+        "ratio_end_over_warmup": end / at_warm,
+        "growth_mib_per_sim_hour": (end - at_warm) / sim_h_after if sim_h_after > 0 else 0.0,
+        "vehicles_inserted": counts.inserted, "controlled_inserted": counts.inserted_controlled,
+        "peak_live_state": peak_state, "run_dir_mib": run_mib, "samples": samples,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=36000, help="simulation steps (0.1 s each)")
+    ap.add_argument("--density", type=float, default=800.0, help="veh/h per entry")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-inference", action="store_true", help="policy only, no online IIN")
+    ap.add_argument("--no-record", action="store_true", help="record nothing (summary only)")
+    ap.add_argument("--every", type=int, default=500, help="sample RSS every N steps")
+    ap.add_argument("--warmup", type=float, default=0.1, help="share of the steps")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    r = run(args)
+    print(f"{args.steps} steps ({args.steps / 36000:.2f} simulated h) at {args.density:g} veh/h "
+          f"per entry, policy{' + online IIN' if r['inference'] else ''}, "
+          f"{'records streamed' if r['record'] else 'no records'}; {r['wall_s']:.0f} s wall "
+          f"({r['sim_s_per_wall_s']:.1f} sim s per wall s)")
+    print(f"vehicles passed: {r['vehicles_inserted']} ({r['controlled_inserted']} controlled); "
+          f"run directory {r['run_dir_mib']:.1f} MiB")
+    print(f"RSS after warm-up (step {r['warmup_steps']}): {r['rss_warmup_mib']:.1f} MiB; "
+          f"peak after: {r['rss_peak_after_warmup_mib']:.1f} MiB; end: {r['rss_end_mib']:.1f} MiB")
+    print(f"growth after warm-up: {r['growth_mib_per_sim_hour']:+.1f} MiB per simulated hour")
+    print("largest per-vehicle state held: " +
+          ", ".join(f"{k} {v}" for k, v in r["peak_live_state"].items()))
+    met = r["ratio_end_over_warmup"] <= GOAL_RATIO
+    print(f"goal memory flat (RSS end / after warm-up <= {GOAL_RATIO:.2f}): "
+          f"{'met' if met else 'NOT met'} ({r['ratio_end_over_warmup']:.3f})")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({**r, "goal_ratio": GOAL_RATIO, "goal_met": met}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
