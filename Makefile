@@ -73,9 +73,10 @@ paper-noise: $(STAMP)
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_ff.train.yaml --noise 0.1 --out runs/models/iin_ff_noise0.1 --overwrite
 	$(VENV)/bin/charsim eval paper --table1-only --noise 0.1 --held-out $(IIN_DATA)/held.parquet --lstm runs/models/iin_lstm_noise0.1 --ff runs/models/iin_ff_noise0.1 --out reports/paper_noise0.1 --overwrite
 
+# Every speed and memory goal (world step, online IIN, scale curve, memory, service) from
+# one run, as met / not met with ratios; benchmarks are not tests (BENCH_OPTS=--quick).
 bench: $(STAMP)
-	$(VPY) benchmarks/bench_world.py
-	$(VPY) benchmarks/bench_iin.py
+	$(VPY) benchmarks/goals.py $(BENCH_OPTS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info runs .pytest_cache

@@ -58,6 +58,9 @@ def run(args: argparse.Namespace) -> dict:
                 if (st.index + 1) % args.every == 0:
                     gc.collect()
                     samples.append((st.index + 1, rss_mib()))
+                    if args.verbose:
+                        print(f"step {st.index + 1}: RSS {samples[-1][1]:.1f} MiB, "
+                              f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
                     for k, v in session.live_state().items():
                         peak_state[k] = max(peak_state.get(k, 0), v)
             wall = time.perf_counter() - t0
@@ -89,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-record", action="store_true", help="record nothing (summary only)")
     ap.add_argument("--every", type=int, default=500, help="sample RSS every N steps")
     ap.add_argument("--warmup", type=float, default=0.1, help="share of the steps")
+    ap.add_argument("--verbose", "-v", action="store_true", help="print every sample")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     r = run(args)
