@@ -12,8 +12,8 @@ about N vehicles in the network:
 - ``raw``: the same demand with SUMO driving the same vehicles (controller ``sumo``), and
   only ``simulationStep()`` timed.
 
-Both first fill the network (SUMO stepping only, not timed) until N controlled vehicles
-drive or ``--max-warmup`` steps passed, then time ``--steps`` steps. Ratios, measured in
+Both first fill the network (SUMO stepping and driving everyone, not timed) until N
+controlled vehicles drive or ``--max-warmup`` steps passed, then time ``--steps`` steps. Ratios, measured in
 the same run: full s/step / raw s/step (goals: <= 2.5 at 100 controlled, <= 2 at 1000)
 and full s/step / its own SUMO step (same traffic).
 
@@ -94,9 +94,13 @@ def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue) -
     with session:
         w = session.world
         warm = 0
+        # the fill: SUMO drives everyone (vehicles the policy has not yet seen would only
+        # hold their departure speed); from the first timed step on the controller drives
+        drives, w.controller_drives = w.controller_drives, False
         while warm < args.max_warmup and len(w._active) < n:  # noqa: SLF001 - live controlled
             w.run_to(50)
             warm += 50
+        w.controller_drives = drives
         session.step()  # the first step observes every vehicle anew: not timed
         libsumo.simulationStep = timed_step
         n_ctrl = n_veh = 0
@@ -208,8 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as d:
         net = args.net or str(build_net(Path(d) / "big.net.xml"))
-        print(f"{'N':>5} {'ctrl':>6} {'veh':>6} {'full ms':>8} {'SUMO ms':>8} {'raw ms':>7} "
-              f"{'full/raw':>8} {'full/own':>8} {'us/veh':>7}", flush=True)
+        print(f"{'N':>5} {'ctrl':>6} {'veh':>6} {'full ms':>8} {'SUMO ms':>8} {'raw veh':>7} "
+              f"{'raw ms':>7} {'full/raw':>8} {'full/own':>8} {'us/veh':>7}", flush=True)
         from concurrent.futures import ThreadPoolExecutor
 
         cases = [(n, full) for n in sorted(sizes, reverse=True) for full in (True, False)]
@@ -224,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
             rows += [full, raw]
             print(f"{n:5d} {full['mean_controlled']:6.0f} {full['mean_vehicles']:6.0f} "
                   f"{1e3 * full['s_per_step']:8.2f} {1e3 * full['sumo_s_per_step']:8.2f} "
-                  f"{1e3 * raw['s_per_step']:7.2f} {full['over_raw']:8.2f} "
+                  f"{raw['mean_vehicles']:7.0f} {1e3 * raw['s_per_step']:7.2f} {full['over_raw']:8.2f} "
                   f"{full['over_own_sumo']:8.2f} {full['overhead_us_per_vehicle']:7.1f}", flush=True)
     goals = []
     for n, limit in GOALS.items():
