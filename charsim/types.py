@@ -97,6 +97,7 @@ class VehicleRecord:
     character: CharacterParams | None = None
     distance: float = 0.0  # [m] along the route when it ended (controlled only)
     kind: VehicleKind | None = None  # None: controlled if ``controlled`` else background
+    order: int = 0  # insertion order in its run (0-based)
 
     def __post_init__(self) -> None:
         if self.kind is None:

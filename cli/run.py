@@ -65,12 +65,14 @@ def register(app: typer.Typer) -> None:
         window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps], for IINs with readout mean (the shipped LSTM reads its latest output: none) [default: all]."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out directory (only once the new run is complete)."),
+        record: bool = typer.Option(True, "--record/--no-record", help="Record every step (steps, estimates, vehicles tables); --no-record keeps and writes only config.yaml and summary.json (long runs, services)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the summary."),
     ) -> None:
         """Run a scenario: controlled vehicles among SUMO traffic, recorded per step.
 
         Writes OUT/config.yaml (resolved config), OUT/steps.parquet (one row per
-        controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json.
+        controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json
+        (with --no-record: config.yaml and summary.json only).
         """
         from charsim.config import override
         from charsim.controllers import CONTROLLERS
@@ -101,7 +103,7 @@ def register(app: typer.Typer) -> None:
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
-        session = build_session(cfg)
+        session = build_session(cfg, record=record)
         live_view = session.hooks.get("inference") is not None
         try:
             # records stream into OUT.partial/ as the run goes; moved to OUT when complete

@@ -34,6 +34,7 @@ from charsim.iin.online import OnlineIIN
 from charsim.observer import ObservedPairs, Observer
 
 if TYPE_CHECKING:
+    from charsim.iin.online import Estimate
     from charsim.records import RecordTable
     from charsim.session import Session, SessionStep
 
@@ -76,6 +77,7 @@ class LiveInference:
         self.kinds: dict[str, str] = {}  # vehicle -> controlled / background / external
         self.targets = targets
         self.steps_done = 0
+        self._finished = _new_finished_table()
 
     @classmethod
     def from_config(cls, cfg: ScenarioConfig, centre: tuple[float, float] | None = None,
@@ -108,6 +110,11 @@ class LiveInference:
         session.world.watch(self.targets)
         if self.record:
             self._table = session.table("estimates", columns=self.estimate_columns())
+
+    def stream_to(self, directory: Path, chunk_steps: int) -> None:
+        """The session streams its records to ``directory``: the accuracy rows of vehicles
+        that left go there too (as parts, until the run is saved)."""
+        self._finished.stream_to(directory, chunk_steps)
 
     def reset(self, seed: int) -> None:
         self.observer.reset(seed)
@@ -162,8 +169,19 @@ class LiveInference:
                 if self.publish_every and step.index % self.publish_every == 0:
                     self._publish(session, seen.ids, mu, sg)
             if done:
-                self.online.finish(done)
+                # the final estimates of vehicles that left become accuracy rows now (the
+                # world still has their records); nothing else is kept for them
+                final = self.online.finish(done, keep=False)
+                if final:
+                    self._finished.append(self._final_block(session.world, final))
+                for vid in done:
+                    self.last.pop(vid, None)
         self.steps_done += 1
+
+    def live_state(self) -> dict[str, int]:
+        """Entries of per-vehicle state held now (slots, final estimates, last estimates)."""
+        return {"online.slots": len(self.online._slot), "online.final": len(self.online.final),  # noqa: SLF001
+                "last": len(self.last)}
 
     def _publish(self, session: Session, ids: list[str], mu: np.ndarray, sg: np.ndarray) -> None:
         w = session.world
@@ -203,11 +221,35 @@ class LiveInference:
             est["prior_accuracy"] = np.nan
         return est.drop(columns=["kind"]).rename(columns={"steps": "steps_observed"})
 
-    def final_frame(self) -> pd.DataFrame:
-        """Per observed vehicle (every kind): ``vehicle_id``, ``kind``, ``steps`` seen and
-        the final estimate (c_mu_hat_*, c_sigma_hat_*)."""
+    def _final_block(self, world: Any, final: dict[str, Estimate]) -> dict[str, np.ndarray]:
+        """The final estimates of vehicles that left, every kind, with the accuracy columns
+        (NaN where a vehicle has no true character): one block of the ``finished`` table."""
         n = self.net.n
-        rows = []
+        acc = {r["vehicle_id"]: r for r in self._accuracy_rows(world, final)}
+        nan = float("nan")
+        cols: dict[str, list[Any]] = {c: [] for c in _FINISHED_COLUMNS(n)}
+        for vid, est in final.items():
+            a = acc.get(vid, {})
+            rec = world.records.get(vid)
+            row = {"vehicle_id": vid, "kind": self.kinds.get(vid, "controlled"), "steps": est.steps,
+                   "outcome": a.get("outcome", rec.outcome if rec is not None else "unfinished")}
+            for c, ch, v in zip(schema.mu_cols(n), schema.mu_hat_cols(n), est.mu):
+                row[c], row[ch] = a.get(c, nan), float(v)
+            for c, ch, v in zip(schema.sigma_cols(n), schema.sigma_hat_cols(n), est.sigma):
+                row[c], row[ch] = a.get(c, nan), float(v)
+            row["accuracy"] = a.get("accuracy", nan)
+            row["prior_accuracy"] = a.get("prior_accuracy", nan)
+            for c in cols:
+                cols[c].append(row[c])
+        return {c: np.array(v, dtype=object if c in ("vehicle_id", "kind", "outcome") else
+                            (np.int64 if c == "steps" else float)) for c, v in cols.items()}
+
+    def final_frame(self) -> pd.DataFrame:
+        """Per observed vehicle (every kind), those that left first: ``vehicle_id``,
+        ``kind``, ``steps`` seen and the final estimate (c_mu_hat_*, c_sigma_hat_*)."""
+        n = self.net.n
+        keep = ["vehicle_id", "kind", "steps", *schema.mu_hat_cols(n), *schema.sigma_hat_cols(n)]
+        rows = self._finished.frame()[keep].to_dict("records") if self._finished.rows else []
         for vid, est in self.online.estimates().items():
             row: dict[str, Any] = {"vehicle_id": vid, "kind": self.kinds.get(vid, "controlled"),
                                    "steps": est.steps}
@@ -224,13 +266,29 @@ class LiveInference:
 
             plot_estimates(self.estimates_frame(), vehicles, Path(directory) / "estimates.png")
 
-    def accuracy_frame(self, world: Any) -> pd.DataFrame:
+    def accuracy_frame(self, world: Any, finished: bool = True) -> pd.DataFrame:
         """Per controlled vehicle: true c_mu/c_sigma, final estimate, steps seen, paper accuracy
-        1 - ||c_mu - ĉ_mu||^2 / N, and the prior-mean guess's accuracy."""
+        1 - ||c_mu - ĉ_mu||^2 / N, and the prior-mean guess's accuracy (vehicles that left
+        first, in the order they left, then those still driving; ``finished=False``: only
+        those still driving)."""
+        frames = []
+        if finished and self._finished.rows:
+            done = self._finished.frame()
+            done = done[done["accuracy"].notna()].drop(columns=["kind"])
+            if not done.empty:
+                frames.append(done[_ACCURACY_COLUMNS(self.net.n)].reset_index(drop=True))
+        live = self._accuracy_rows(world, self.online.estimates())
+        if live:
+            frames.append(pd.DataFrame(live))
+        if not frames:
+            return pd.DataFrame()
+        return pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+
+    def _accuracy_rows(self, world: Any, estimates: dict[str, Estimate]) -> list[dict[str, Any]]:
         space = world.space
         prior = space.prior_mean()
         rows = []
-        for vid, est in self.online.estimates().items():
+        for vid, est in estimates.items():
             rec = world.records.get(vid)
             if rec is None or rec.character is None:
                 continue
@@ -247,7 +305,7 @@ class LiveInference:
             row["accuracy"] = float(space.accuracy(mu, est.mu))
             row["prior_accuracy"] = float(space.accuracy(mu, prior))
             rows.append(row)
-        return pd.DataFrame(rows)
+        return rows
 
     def summary(self, session: Session) -> dict[str, Any]:
         """The ``inference`` entry of ``summary.json``: :meth:`accuracy_summary` (controlled
@@ -285,3 +343,22 @@ class LiveInference:
             "mean_steps": float(acc.steps.mean()),
             "noise": self.observer.sigma_obs,
         }
+
+
+def _ACCURACY_COLUMNS(n: int) -> list[str]:  # noqa: N802 - a column list, like a constant
+    """Columns of :meth:`LiveInference.accuracy_frame`, in order."""
+    return ["vehicle_id", "steps", "outcome",
+            *[c for pair in zip(schema.mu_cols(n), schema.mu_hat_cols(n)) for c in pair],
+            *[c for pair in zip(schema.sigma_cols(n), schema.sigma_hat_cols(n)) for c in pair],
+            "accuracy", "prior_accuracy"]
+
+
+def _FINISHED_COLUMNS(n: int) -> list[str]:  # noqa: N802
+    """Columns of the table of vehicles that left: the accuracy columns plus ``kind``."""
+    return ["vehicle_id", "kind", *_ACCURACY_COLUMNS(n)[1:]]
+
+
+def _new_finished_table() -> RecordTable:
+    from charsim.records import RecordTable
+
+    return RecordTable("inference.finished")
