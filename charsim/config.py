@@ -45,7 +45,15 @@ class SimConfig(_Model):
     traci_port: int | None = Field(None, ge=1024, le=65535)
     """TCP port for the TraCI backend [port]; ``None`` picks a free one."""
     num_clients: int = Field(1, ge=1, le=16)
-    """TraCI clients SUMO waits for (co-simulation: other clients join with their own order)."""
+    """TraCI clients SUMO runs in lockstep [clients] (co-simulation, ``backend: traci``
+    only): charsim is one of them; the others connect to ``traci_port`` and call
+    ``setOrder`` with an order of their own."""
+    order: int = Field(1, ge=-(2**31), le=2**31 - 1)
+    """charsim's TraCI client order [-] with ``num_clients > 1``: in every step SUMO serves
+    the clients in increasing order (unique per client, need not be consecutive)."""
+    client_timeout: float = Field(60.0, gt=0.0)
+    """Longest wait for the other ``num_clients - 1`` clients to connect [s]; then the run
+    stops with an error (and the SUMO charsim started is stopped)."""
 
 
 class DemandConfig(_Model):
@@ -223,6 +231,11 @@ class InferenceConfig(_Model):
     """Publish estimates as SUMO vehicle parameters ``charsim.c_mu.<j>`` / ``charsim.c_sigma.<j>``."""
     publish_interval: float = Field(1.0, gt=0.0)
     """Time between two parameter updates per vehicle [s] (rounded to whole steps)."""
+    gui_colour: Literal["speed", "safety", "comfort", "none"] = "speed"
+    """With ``sim.gui``: colour each observed vehicle in sumo-gui by this component of its
+    estimated character ĉ_mu (speed = c_1, safety = c_2, comfort = c_3), on the map of
+    :data:`charsim.iin.live.COLOUR_MAP` (blue = low, green = middle, red = high), updated
+    at ``publish_interval``; ``none`` leaves SUMO's colours."""
 
 
 class ScenarioConfig(_Model):
@@ -254,6 +267,16 @@ class ScenarioConfig(_Model):
             )
         if self.sim.gui and self.sim.backend != "traci":
             raise ValueError("sim.gui=true needs sim.backend='traci' (libsumo has no GUI)")
+        if self.sim.num_clients > 1 and self.sim.backend != "traci":
+            raise ValueError(
+                f"sim.num_clients={self.sim.num_clients} needs sim.backend='traci': other "
+                "clients connect over a TraCI socket, which libsumo (in-process) does not open"
+            )
+        if self.sim.num_clients > 1 and self.sim.traci_port is None:
+            raise ValueError(
+                f"sim.num_clients={self.sim.num_clients} needs sim.traci_port (--port): the "
+                "other clients must know the port to connect to"
+            )
         if len(self.reward.components) != 3:
             # The character space is 3-D throughout (paper section 4).
             raise ValueError(

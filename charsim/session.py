@@ -116,7 +116,14 @@ class Session:
         return self
 
     def close(self) -> None:
+        """Stop SUMO (every exit path; a co-simulation's SUMO too)."""
         self.world.close()
+
+    def leave(self) -> None:
+        """End the simulation normally: leave SUMO (in a co-simulation: its lockstep, without
+        waiting for the other clients). :meth:`save` does it first, so no other client
+        waits while the run directory is written."""
+        self.world.leave()
 
     def __enter__(self) -> Session:
         return self.start()
@@ -321,6 +328,8 @@ class Session:
             "collisions_controlled": c.collisions_controlled,
             "teleports": c.teleports,
             "teleports_controlled": c.teleports_controlled,
+            "removed": c.removed,
+            "removed_controlled": c.removed_controlled,
             "collision_rate_controlled": _rate(c.collisions_controlled, c.inserted_controlled),
             "collision_rate_background": _rate(bg_coll, bg_inserted),
             "mean_speed_controlled_mps": (self._speed_sum / self._speed_n) if self._speed_n else None,
@@ -345,7 +354,15 @@ class Session:
         and the directory moved into place; with ``complete=False`` (a run cut short) it
         stays at ``<out>.partial``, readable, with ``"complete": false`` in its summary.
         Returns where the directory is.
+
+        SUMO is done with first: a complete run leaves it (:meth:`leave`), a run cut short
+        stops it (:meth:`close`), so in a co-simulation the other clients never wait for
+        the writing and an aborted charsim leaves no SUMO behind.
         """
+        if complete:
+            self.leave()
+        else:
+            self.close()
         summary = self.summary()
         summary["complete"] = bool(complete)
         vehicles = self.vehicles_frame()

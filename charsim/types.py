@@ -7,7 +7,10 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-Outcome = Literal["running", "arrived", "collision", "teleport", "unfinished"]
+Outcome = Literal["running", "arrived", "collision", "teleport", "removed", "unfinished"]
+"""How a vehicle's run ended: ``arrived`` at its route's end, a ``collision``, a
+``teleport``, ``removed`` mid-route by another TraCI client (co-simulation), or still in
+the network at the end (``unfinished``)."""
 
 
 class CharacterParams(NamedTuple):
@@ -106,5 +109,7 @@ class RunCounts:
     collisions_controlled: int = 0
     teleports: int = 0
     teleports_controlled: int = 0
+    removed: int = 0  # taken out mid-route by another TraCI client
+    removed_controlled: int = 0
     pending: int = 0
     extra: dict[str, float] = field(default_factory=dict)

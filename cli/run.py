@@ -57,6 +57,10 @@ def register(app: typer.Typer) -> None:
         seed: int | None = typer.Option(None, "--seed", help="Root seed (numpy, SUMO, torch)."),
         step_length: float | None = typer.Option(None, "--step-length", help="Simulation step [s], in (0, 1]."),
         backend: str | None = typer.Option(None, "--backend", help="libsumo (in-process) or traci (socket)."),
+        num_clients: int | None = typer.Option(None, "--num-clients", help="Co-simulation: TraCI clients SUMO runs in lockstep, charsim included [clients] (needs --backend traci and --port)."),
+        port: int | None = typer.Option(None, "--port", help="TraCI port SUMO listens on [port] (--backend traci) [default: a free one]."),
+        order: int | None = typer.Option(None, "--order", help="Co-simulation: charsim's TraCI client order; SUMO serves clients in increasing order each step [default: 1]."),
+        client_timeout: float | None = typer.Option(None, "--client-timeout", help="Co-simulation: longest wait for the other clients to connect [s] [default: 60]."),
         gui: bool | None = typer.Option(None, "--gui/--no-gui", help="Open sumo-gui (needs --backend traci and a display)."),
         controller: str | None = typer.Option(None, "--controller", help=f"Who drives the controlled vehicles: {', '.join(_controller_names())}."),
         noise: float | None = typer.Option(None, "--noise", help="Observer noise on observations and actions [normalised units], >= 0."),
@@ -89,6 +93,10 @@ def register(app: typer.Typer) -> None:
                 "sim.seed": seed,
                 "sim.step_length": step_length,
                 "sim.backend": backend,
+                "sim.num_clients": num_clients,
+                "sim.traci_port": port,
+                "sim.order": order,
+                "sim.client_timeout": client_timeout,
                 "sim.gui": gui,
                 "control.controller": controller,
                 "observer.noise": noise,
@@ -101,6 +109,16 @@ def register(app: typer.Typer) -> None:
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         session = build_session(cfg)
+        sim = cfg.sim
+        if sim.num_clients > 1:
+            console.print(f"co-simulation: SUMO on port {sim.traci_port} waits up to "
+                          f"{sim.client_timeout:g} s for {sim.num_clients - 1} other TraCI "
+                          f"client(s); charsim is order {sim.order}", highlight=False)
+        try:  # Ctrl-C, SIGTERM or a timeout while waiting: SUMO is stopped, nothing kept
+            session.start()
+        except BaseException:
+            session.close()
+            raise
         with session:
             # records stream into OUT.partial/ as the run goes; moved to OUT when complete
             session.record_to(out_dir, overwrite=overwrite)

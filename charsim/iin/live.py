@@ -6,7 +6,8 @@ feeds the noisy pairs of the vehicles it sees to the :class:`~charsim.iin.Online
 batched step), records the running estimates, and every ``publish_interval`` writes them
 into SUMO as vehicle parameters ``charsim.c_mu.<j>``, ``charsim.c_sigma.<j>`` and
 ``charsim.steps`` (readable by any TraCI client: ``vehicle.getParameter(vid,
-"charsim.c_mu.1")``). Vehicles that leave keep their final estimate.
+"charsim.c_mu.1")``) and, for sumo-gui, colours each vehicle by one component of its
+estimate (:func:`character_colour`). Vehicles that leave keep their final estimate.
 
     session = build_session(cfg)              # charsim.pipeline: attached when cfg.inference.enabled
     live = session.hooks["inference"]
@@ -36,6 +37,29 @@ if TYPE_CHECKING:
 PARAM_PREFIX = "charsim"
 INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 
+COLOUR_COMPONENTS = {"speed": 0, "safety": 1, "comfort": 2}
+"""``inference.gui_colour`` -> the component j of ĉ_mu that colours a vehicle (c_1, c_2, c_3)."""
+
+COLOUR_MAP: tuple[tuple[float, tuple[int, int, int]], ...] = (
+    (0.0, (0, 0, 255)),    # low: blue
+    (0.5, (0, 255, 0)),    # middle of the character box: green
+    (1.0, (255, 0, 0)),    # high: red
+)
+"""Colour stops (share of the character box [low, high], RGB); linear in between."""
+
+
+def character_colour(value: float, low: float = 0.0, high: float = 1.0) -> tuple[int, int, int, int]:
+    """RGBA colour of an estimated component ``value`` in the box [``low``, ``high``] on
+    :data:`COLOUR_MAP` (clipped to the box; alpha 255)."""
+    x = 0.0 if high <= low else min(1.0, max(0.0, (float(value) - low) / (high - low)))
+    for (x0, c0), (x1, c1) in zip(COLOUR_MAP, COLOUR_MAP[1:]):
+        if x <= x1:
+            f = (x - x0) / (x1 - x0)
+            r, g, b = (int(round(a + f * (b_ - a))) for a, b_ in zip(c0, c1))
+            return (r, g, b, 255)
+    r, g, b = COLOUR_MAP[-1][1]  # pragma: no cover - x <= 1 always hits a segment
+    return (r, g, b, 255)
+
 
 def param_keys(n: int) -> list[str]:
     """SUMO parameter names the estimates are published under."""
@@ -52,10 +76,15 @@ class LiveInference:
         window: sliding window of the running average [steps]; ``None`` = all.
         publish_every: publish SUMO parameters every this many steps (0 = never) [steps].
         record: keep one row per vehicle and step for :meth:`estimates_frame`.
+        colour_component: colour each published vehicle by this component of ĉ_mu
+            (:func:`character_colour`, for sumo-gui); ``None`` = leave SUMO's colours.
+        box: the character box (low, high) the colour map spans [-].
     """
 
     def __init__(self, net: IINNet, observer: Observer, window: int | None = None,
-                 publish_every: int = 10, record: bool = True) -> None:
+                 publish_every: int = 10, record: bool = True,
+                 colour_component: int | None = None,
+                 box: tuple[float, float] = (0.0, 1.0)) -> None:
         self.net = net
         self.observer = observer
         self.online = OnlineIIN(net, window=window)
@@ -65,6 +94,11 @@ class LiveInference:
         self._table: RecordTable | None = None
         self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.steps_done = 0
+        if colour_component is not None and not 0 <= colour_component < net.n:
+            raise ConfigError(f"colour component {colour_component} is not one of the IIN's "
+                              f"{net.n} character components (0..{net.n - 1})")
+        self.colour_component = colour_component
+        self.box = (float(box[0]), float(box[1]))
 
     @classmethod
     def from_config(cls, cfg: ScenarioConfig, centre: tuple[float, float] | None = None,
@@ -83,7 +117,11 @@ class LiveInference:
         observer = Observer(oc.noise, oc.noise_action, oc.sensing_range,
                             pos if oc.sensing_range is not None else None, seed=cfg.sim.seed)
         every = max(1, int(round(inf.publish_interval / cfg.sim.step_length))) if inf.publish else 0
-        return cls(net, observer, window=inf.window, publish_every=every, record=record)
+        colour = COLOUR_COMPONENTS.get(inf.gui_colour) if cfg.sim.gui else None
+        if colour is not None and not every:  # colours ride on publishing: keep its cadence
+            every = max(1, int(round(inf.publish_interval / cfg.sim.step_length)))
+        return cls(net, observer, window=inf.window, publish_every=every, record=record,
+                   colour_component=colour, box=(cfg.character.low, cfg.character.high))
 
     # ------------------------------------------------------------------ the session's calls
     def estimate_columns(self) -> list[str]:
@@ -123,9 +161,14 @@ class LiveInference:
                     for j, c in enumerate(schema.sigma_hat_cols(self.net.n)):
                         row[c] = sg[:, j]
                     self._rows().append(row)
-                if self.publish_every and step.index % self.publish_every == 0:
-                    self._publish(session, seen.ids, mu, sg)
             done = [vid for vid, d in zip(tr.ids, tr.done) if d]
+            if len(seen) and self.publish_every and step.index % self.publish_every == 0:
+                # only vehicles still in SUMO: one that just left would make SUMO print
+                # "Vehicle ... is not known" for every parameter
+                gone = set(done)
+                keep = [i for i, vid in enumerate(seen.ids) if vid not in gone]
+                if keep:
+                    self._publish(session, [seen.ids[i] for i in keep], mu[keep], sg[keep])
             if done:
                 self.online.finish(done)
         self.steps_done += 1
@@ -140,6 +183,8 @@ class LiveInference:
                 w.set_parameter(vid, keys[k], f"{vals[k]:.4f}")
             est = self.online.estimate(vid)
             w.set_parameter(vid, keys[-1], str(est.steps if est else 0))
+            if self.colour_component is not None:
+                w.set_colour(vid, character_colour(mu[i][self.colour_component], *self.box))
 
     def _rows(self) -> RecordTable:
         if self._table is None:  # used without a session table (kept in memory)

@@ -9,8 +9,11 @@ silently sharing state.
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 from types import ModuleType
@@ -43,12 +46,16 @@ class Connection:
     """
 
     def __init__(self, backend: str, cmd: list[str], port: int | None = None,
-                 num_clients: int = 1) -> None:
+                 num_clients: int = 1, order: int = 1, client_timeout: float = 60.0) -> None:
         sumo_home()
         self.backend = backend
         self.port: int | None = None
+        self.num_clients = int(num_clients)
         self._closed = False
         if backend == "libsumo":
+            if num_clients > 1:  # config validation refuses it; a direct caller gets this
+                raise SimulationError(f"num_clients={num_clients} needs backend 'traci': other "
+                                      "clients connect over a TraCI socket, libsumo opens none")
             with _libsumo_lock:
                 if _libsumo_owner:
                     raise SimulationError(
@@ -68,16 +75,22 @@ class Connection:
 
             self.tc: ModuleType = tc
         elif backend == "traci":
+            if port is not None:
+                check_port_free(port)  # before SUMO starts: a foreign listener would hang us
             self.port = port or _free_port()
             _label_counter[0] += 1
             self.label = f"charsim-{_label_counter[0]}"
             if num_clients > 1:
                 cmd = [*cmd, "--num-clients", str(num_clients)]
-            self.api = _start_traci(cmd, self.port, self.label)
+            self.api = _start_traci(cmd, self.port, self.label, handshake=num_clients == 1)
+            try:
+                if num_clients > 1:
+                    _join_lockstep(self.api, self.port, num_clients, order, client_timeout)
+            except BaseException:  # an error, a timeout, Ctrl-C, SIGTERM: SUMO must not outlive it
+                _stop_process(self.api._process, grace_s=0.0)
+                raise
             _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
-            if num_clients > 1:
-                self.api.setOrder(1)
             import traci.constants as tc
 
             self.tc = tc
@@ -90,7 +103,10 @@ class Connection:
 
     def close(self) -> None:
         """Stop SUMO. Never raises, and never leaves the ``sumo`` process of the traci
-        backend running: it gets the close command, then SIGTERM, then SIGKILL."""
+        backend running: it gets the close command, then SIGTERM, then SIGKILL (to its
+        whole process group). With other clients still connected SUMO would run on for
+        them; this is the abort path (error, Ctrl-C, SIGTERM), so it is stopped at once.
+        To end a co-simulation normally, :meth:`leave` first."""
         if self._closed:
             return
         self._closed = True
@@ -104,11 +120,31 @@ class Connection:
             log.debug("closing SUMO: %s", exc)
         finally:
             if proc is not None:
-                _stop_process(proc)
+                _stop_process(proc, grace_s=5.0 if self.num_clients == 1 else 0.0)
             if self.backend == "libsumo":
                 with _libsumo_lock:
                     if self in _libsumo_owner:
                         _libsumo_owner.remove(self)
+
+    def leave(self) -> None:
+        """End this client's part normally: close the connection without waiting.
+
+        Alone (``num_clients == 1``) SUMO ends with the connection, as in :meth:`close`.
+        In a co-simulation the other clients go on: SUMO runs on in lockstep with them and
+        exits when the last one closes; charsim neither waits for that nor stops it.
+        """
+        if self._closed:
+            return
+        if self.backend != "traci" or self.num_clients == 1:
+            self.close()
+            return
+        self._closed = True
+        try:
+            self.api.close(wait=False)
+        except Exception as exc:
+            log.debug("leaving the co-simulation: %s", exc)
+        log.info("left the co-simulation on port %s; SUMO runs on for the other clients",
+                 self.port)
 
     @property
     def closed(self) -> bool:
@@ -144,7 +180,7 @@ def _raw_libsumo_vehicle() -> Any:
 _TRACI_CONNECT_S = 60.0
 
 
-def _start_traci(cmd: list[str], port: int, label: str) -> Any:
+def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) -> Any:
     """Start ``sumo --remote-port PORT`` and connect to it; the connection (a traci
     ``Connection`` registered under ``label``).
 
@@ -159,7 +195,15 @@ def _start_traci(cmd: list[str], port: int, label: str) -> Any:
     from traci.connection import Connection as TraCIConnection
 
     try:
-        proc = subprocess.Popen([*cmd, "--remote-port", str(port)])
+        # its own process group: a terminal's Ctrl-C reaches charsim only, and charsim
+        # stops SUMO (and anything it forked) as one group on every exit path
+        # SUMO's output goes to a file, not to charsim's stdout/stderr: a SUMO that runs on
+        # for other clients must not hold charsim's pipes open (``charsim run | tee`` and a
+        # parent reading them would wait for SUMO), nor print into charsim's terminal
+        out = tempfile.TemporaryFile(prefix="charsim-sumo-")
+        proc = subprocess.Popen([*cmd, "--remote-port", str(port)], start_new_session=True,
+                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        proc.output = out  # type: ignore[attr-defined]
     except OSError as exc:
         raise SimulationError(f"SUMO (traci) failed to start: {exc.strerror or exc}") from None
     try:
@@ -171,12 +215,14 @@ def _start_traci(cmd: list[str], port: int, label: str) -> Any:
             except OSError:
                 if proc.poll() is not None:
                     raise SimulationError(f"SUMO (traci) failed to start: it exited with code "
-                                          f"{proc.returncode} before opening port {port}") from None
+                                          f"{proc.returncode} before opening port {port}"
+                                          f"{sumo_said(proc)}") from None
                 if time.monotonic() > deadline:
                     raise SimulationError(f"SUMO (traci) failed to start: port {port} not open "
                                           f"after {_TRACI_CONNECT_S:g} s") from None
                 time.sleep(0.05)
-        api.getVersion()
+        if handshake:  # a co-simulation's SUMO answers only once every client is there
+            api.getVersion()
         return api
     except BaseException:  # an error or an interrupt: SUMO must not outlive it
         _stop_process(proc, grace_s=0.0)
@@ -210,19 +256,105 @@ def _guard_traci(api: Any, port: int | None) -> None:
 
 
 def _stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """Wait for ``proc`` to exit after its close command; terminate, then kill it if not."""
+    """Wait ``grace_s`` for ``proc`` to exit after its close command; then SIGTERM, then
+    SIGKILL its process group (SUMO runs in a group of its own)."""
     try:
         proc.wait(timeout=grace_s)
         return
     except subprocess.TimeoutExpired:
         if grace_s > 0:
             log.warning("SUMO (pid %d) did not exit after close; terminating it", proc.pid)
-    proc.terminate()
+    for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, None)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:  # already gone
+            pass
+        except PermissionError:  # pragma: no cover - not our group after all
+            proc.send_signal(sig)
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def sumo_said(proc: subprocess.Popen) -> str:
+    """``": <SUMO's last error line>"`` from its output file, or ``""``."""
+    out = getattr(proc, "output", None)
+    if out is None:
+        return ""
     try:
-        proc.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        out.seek(0)
+        lines = [ln.strip() for ln in out.read().decode(errors="replace").splitlines()]
+    except (OSError, ValueError):
+        return ""
+    errors = [ln for ln in lines if ln.startswith("Error")]
+    return f": {errors[-1]}" if errors else ""
+
+
+def check_port_free(port: int) -> None:
+    """Refuse a TCP port something already listens on (before SUMO is started on it).
+
+    Raises:
+        SimulationError: the port is taken (another program, or a SUMO left running).
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as SUMO binds it
+        try:
+            s.bind(("", int(port)))
+        except OSError as exc:
+            raise SimulationError(
+                f"TraCI port {port} is in use ({exc.strerror or exc}): another program or a "
+                "SUMO still running listens on it; pick another --port or stop that process"
+            ) from None
+
+
+def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s: float) -> None:
+    """Take TraCI client ``order`` and wait, at most ``timeout_s``, for the other clients.
+
+    SUMO answers no client's command before all ``num_clients`` have connected, so the
+    first command (``getVersion``) blocks until then; a read timeout bounds that wait.
+
+    Raises:
+        SimulationError: the order is taken, the others did not connect in time, or SUMO
+            ended while waiting.
+    """
+    import traci.exceptions as te
+
+    others = num_clients - 1
+    log.info("waiting up to %g s on port %d for %d other TraCI client(s)", timeout_s, port, others)
+    proc = getattr(api, "_process", None)
+    sock = api._socket
+    sock.settimeout(timeout_s)  # traci reports a timed-out read as "connection closed"
+    t0 = time.monotonic()
+    step = "waiting for the other clients"
+    try:
+        api.getVersion()  # answered once all clients are connected
+        step = f"asking for client order {order}"
+        api.setOrder(int(order))
+        api.simulation.getTime()
+    except te.TraCIException as exc:  # SUMO answered with an error: the order is taken
+        raise SimulationError(f"TraCI client order {order} on port {port} is refused by SUMO "
+                              f"({_first_line(exc)}); give charsim another --order") from None
+    except (te.FatalTraCIError, OSError) as exc:
+        code = proc.poll() if proc is not None else None
+        if code is None and time.monotonic() - t0 >= timeout_s - 0.05:
+            raise SimulationError(
+                f"waited {timeout_s:g} s on port {port} for {others} other TraCI client(s) "
+                f"(--num-clients {num_clients}); none came: start them with "
+                f"traci.init(port={port}) and setOrder, or raise sim.client_timeout"
+            ) from None
+        how = f"exited with code {code}" if code is not None else "closed the connection"
+        hint = "; is the order taken by another client? give charsim another --order" \
+            if step.startswith("asking") else ""
+        raise SimulationError(f"SUMO on port {port} {how} while {step} "
+                              f"({_first_line(exc)}){hint}") from None
+    finally:
+        try:
+            sock.settimeout(None)
+        except OSError:
+            pass
+    log.info("all %d TraCI clients connected on port %d", num_clients, port)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -18,6 +18,8 @@ Typical loop (what :class:`charsim.session.Session` and the envs do)::
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
 from dataclasses import dataclass, field
@@ -115,6 +117,10 @@ class World:
         self._obs_cache: Observation | None = None
         self._act_ids: list[str] = []
         self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
+        # co-simulation: other clients may remove vehicles mid-route; SUMO reports those
+        # as arrived too, so the world tells them apart by where the vehicle last was
+        self._cosim = self.cfg.sim.num_clients > 1
+        self._route_index: dict[str, list[int]] = {}  # non-controlled vid -> [edges, last index]
 
     def _sumo_args(self) -> list[str]:
         s = self.cfg.sim
@@ -147,14 +153,24 @@ class World:
             cmd = [sumo_command(self.cfg.sim.gui), *args]
             if self.cfg.sim.gui:
                 cmd += ["--start", "--quit-on-end"]
-            self.conn = Connection(self.cfg.sim.backend, cmd, port=self.cfg.sim.traci_port,
-                                   num_clients=self.cfg.sim.num_clients)
+            s = self.cfg.sim
+            self.conn = Connection(s.backend, cmd, port=s.traci_port, num_clients=s.num_clients,
+                                   order=s.order, client_timeout=s.client_timeout)
         self._setup_routes()
         return self
 
     def close(self) -> None:
+        """Stop SUMO (on every path; in a co-simulation too, see :meth:`leave`)."""
         if self.conn is not None:
             self.conn.close()
+            self.conn = None
+
+    def leave(self) -> None:
+        """End normally: leave SUMO's lockstep without waiting for the other clients of a
+        co-simulation (SUMO runs on with them); alone, the same as :meth:`close`. The
+        world's records and counts stay readable."""
+        if self.conn is not None:
+            self.conn.leave()
             self.conn = None
 
     def __enter__(self) -> World:
@@ -337,17 +353,28 @@ class World:
         self._insert_demand()
         self._drive()
         try:
-            api.simulationStep()
+            if self._route_index:
+                # traci prints "Error! Vehicle ... is not known" on stdout for a watched
+                # vehicle another client removed; that is what the watch is for
+                with contextlib.redirect_stdout(io.StringIO()) as said:
+                    api.simulationStep()
+                if said.getvalue():
+                    log.debug("traci: %s", said.getvalue().strip())
+            else:
+                api.simulationStep()
         except self._sumo_errors as exc:
             raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
         self._obs_cache = None
         self.step_count += 1
         self.time = float(api.simulation.getTime())
+        if self._route_index:
+            self._update_route_index()
         for vid in api.simulation.getDepartedIDList():
             self.counts.inserted += 1
             rec = self.records.get(vid)
-            if rec is not None:
-                rec.depart_time = self.time
+            if rec is None:  # added by another TraCI client (co-simulation)
+                rec = self.records[vid] = VehicleRecord(vid, False, _route_of(api, vid))
+            rec.depart_time = self.time
             agent = self.agents.get(vid)
             if agent is not None:
                 self.counts.inserted_controlled += 1
@@ -358,6 +385,8 @@ class World:
                     api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
                 api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
                 agent.speed = api.vehicle.getSpeed(vid)
+            elif self._cosim:
+                self._watch_route(vid)
         for col in api.simulation.getCollisions():
             for vid in (col.collider, col.victim):
                 self._end(vid, "collision")
@@ -369,11 +398,43 @@ class World:
                 except self._sumo_errors:
                     pass
         for vid in api.simulation.getArrivedIDList():
-            self._end(vid, "arrived")
+            self._end(vid, "arrived" if self._reached_end(vid) else "removed")
         if self.cfg.character.mode == "sampled":
             for agent in self._active.values():
                 if self.time >= agent.next_resample:
                     self._resample(agent)
+
+    def _watch_route(self, vid: str) -> None:
+        """Follow a non-controlled vehicle's route index (a subscription: no extra round
+        trip per step) so that its end can be told apart from a removal."""
+        api = self.api
+        try:
+            n_edges = len(api.vehicle.getRoute(vid))
+            api.vehicle.subscribe(vid, (self.conn.tc.VAR_ROUTE_INDEX,))  # type: ignore[union-attr]
+        except self._sumo_errors as exc:
+            log.debug("cannot follow vehicle %s: %s", vid, exc)
+            return
+        self._route_index[vid] = [n_edges, 0]
+
+    def _reached_end(self, vid: str) -> bool:
+        """Did vehicle ``vid``, now gone, end at its route's end (arrived) rather than being
+        removed mid-route by another client? Alone, every reported arrival is one."""
+        agent = self.agents.get(vid)
+        if agent is not None:
+            total = agent.route.start[-1] + agent.route.length[-1]
+            reach = (self._vmax + 1.0) * self.decision_dt + 2.0  # [m] one decision's travel
+            return agent.route_pos >= total - reach
+        watched = self._route_index.get(vid)
+        return watched is None or watched[1] >= watched[0] - 1
+
+    def _update_route_index(self) -> None:
+        """The route index of every watched vehicle still here (from the step's
+        subscription results; a vehicle gone keeps its last one)."""
+        key = self.conn.tc.VAR_ROUTE_INDEX  # type: ignore[union-attr]
+        for vid, res in self.api.vehicle.getAllSubscriptionResults().items():
+            watched = self._route_index.get(vid)
+            if watched is not None and key in res:
+                watched[1] = int(res[key])
 
     def _end(self, vid: str, outcome: Outcome) -> None:
         rec = self.records.get(vid)
@@ -391,6 +452,10 @@ class World:
         elif outcome == "teleport":
             self.counts.teleports += 1
             self.counts.teleports_controlled += ctrl
+        elif outcome == "removed":
+            self.counts.removed += 1
+            self.counts.removed_controlled += ctrl
+        self._route_index.pop(vid, None)
         if ctrl:
             agent = self.agents[vid]
             agent.outcome = outcome
@@ -501,6 +566,13 @@ class World:
         except self._sumo_errors:
             log.debug("vehicle %s left before parameter %s was set", vid, key)
 
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int]) -> None:
+        """Colour a vehicle in SUMO (what sumo-gui draws) [RGBA, 0..255 each]."""
+        try:
+            self.api.vehicle.setColor(vid, tuple(int(c) for c in rgba))
+        except self._sumo_errors:
+            log.debug("vehicle %s left before its colour was set", vid)
+
     def vehicle_count(self) -> int:
         """Vehicles now in the network."""
         return int(self.api.vehicle.getIDCount())
@@ -520,3 +592,11 @@ class World:
                 if rec.depart_time is None:
                     self.counts.pending += 1
         return self.counts
+
+
+def _route_of(api: object, vid: str) -> str:
+    """Route id of a vehicle another client added ("" if SUMO no longer knows it)."""
+    try:
+        return str(api.vehicle.getRouteID(vid))  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 - a vehicle gone again at once
+        return ""
