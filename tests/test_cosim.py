@@ -288,3 +288,73 @@ def test_published_colours_read_back_over_traci() -> None:
     assert checked >= 20
     mu3 = [float(m[2]) for m, _ in live.last.values()]
     assert len({character_colour(v) for v in mu3}) > 1  # estimates differ: so do colours
+
+
+# ---------------------------------------------------------------------------- attach (library)
+def _own_sumo(tmp_path: Path, port: int, step_length: float) -> subprocess.Popen:
+    """``sumo --num-clients 2`` on the shipped net with a route file and a vType of its own."""
+    from charsim.network import default_net, inspect_net
+    from charsim.sim.backend import sumo_command
+
+    edges = " ".join(inspect_net(default_net()).routes[0].edges)
+    routes = tmp_path / "own.rou.xml"
+    routes.write_text(f"""<routes>
+  <vType id="mine" accel="2.0" decel="4.0" sigma="0.3" length="4.5" maxSpeed="15" color="1,1,0"/>
+  <route id="own_route" edges="{edges}"/>
+  <flow id="own" type="mine" route="own_route" begin="0" end="100" period="2"/>
+</routes>""")
+    return subprocess.Popen([sumo_command(), "-n", str(default_net()), "-r", str(routes),
+                             "--step-length", f"{step_length}", "--remote-port", str(port),
+                             "--num-clients", "2", "--no-step-log", "true"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+@pytest.mark.parametrize("step_length, stride", [(0.05, 2), (0.1, 1), (0.03, None)])
+def test_attach_joins_someone_elses_sumo_and_checks_the_step(tmp_path: Path, step_length: float,
+                                                             stride: int | None) -> None:
+    from charsim.sim.backend import Connection, observe_stride
+
+    port = free_port()
+    sumo = _own_sumo(tmp_path, port, step_length)
+    driver = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time, traci\n"
+        f"port = {port}\n"
+        "for _ in range(600):\n"
+        "    try:\n        traci.init(port=port, numRetries=0); break\n"
+        "    except Exception:\n        time.sleep(0.05)\n"
+        "traci.setOrder(1)\n"
+        "for _ in range(200):\n    traci.simulationStep()\n"
+        "traci.close()\n")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        conn = Connection.attach(port, order=2, timeout_s=60.0)
+        try:
+            dt = float(conn.api.simulation.getDeltaT())
+            assert dt == pytest.approx(step_length)
+            if stride is None:
+                with pytest.raises(SimulationError, match=r"step length 0.03 s does not divide"):
+                    observe_stride(dt)
+            else:
+                assert observe_stride(dt) == stride
+            for _ in range(40):
+                conn.api.simulationStep()
+            ids = conn.api.vehicle.getIDList()
+            assert ids and all(v.startswith("own.") for v in ids)
+            assert conn.api.vehicle.getTypeID(ids[0]) == "mine"
+        finally:
+            conn.leave()  # charsim leaves; the driver and its SUMO go on
+        assert driver.wait(timeout=120) == 0, driver.communicate()[1].decode()
+        assert sumo.wait(timeout=30) == 0  # SUMO ended with its last client, not before
+    finally:
+        for p in (driver, sumo):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def test_attach_with_nobody_listening_is_a_clear_error() -> None:
+    from charsim.sim.backend import Connection
+
+    port = free_port()
+    with pytest.raises(SimulationError, match=rf"no SUMO listens on localhost:{port}"):
+        Connection.attach(port, timeout_s=0.5)

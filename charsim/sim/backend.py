@@ -97,6 +97,52 @@ class Connection:
         else:  # pragma: no cover - config validation forbids it
             raise SimulationError(f"unknown backend {backend!r}; valid: libsumo, traci")
 
+    @classmethod
+    def attach(cls, port: int, host: str = "localhost", order: int = 1,
+               timeout_s: float = 60.0) -> Connection:
+        """Join a SUMO someone else started (``sumo --remote-port PORT --num-clients N``)
+        as one more TraCI client with ``order``; charsim never stops that SUMO.
+
+        Raises:
+            SimulationError: nothing listens on ``host:port`` within ``timeout_s``, the
+                order is refused, or SUMO closed the connection.
+        """
+        from traci.connection import Connection as TraCIConnection
+
+        self = cls.__new__(cls)
+        self.backend = "traci"
+        self.port = int(port)
+        self.num_clients = 2  # at least: someone else runs SUMO; leave() never stops it
+        self._closed = False
+        _label_counter[0] += 1
+        self.label = f"charsim-attach-{_label_counter[0]}"
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                api = TraCIConnection(host, int(port), None, None, True, self.label)
+                break
+            except OSError as exc:
+                if time.monotonic() > deadline:
+                    raise SimulationError(f"no SUMO listens on {host}:{port} (waited "
+                                          f"{timeout_s:g} s: {exc.strerror or exc}); start it "
+                                          "with --remote-port and --num-clients") from None
+                time.sleep(0.1)
+        self.api = api
+        try:
+            _join_lockstep(api, int(port), 2, order, timeout_s)
+        except BaseException:
+            try:
+                api.close(wait=False)
+            except Exception:  # noqa: BLE001 - the connection is already broken
+                pass
+            raise
+        _guard_traci(api, int(port))
+        self.fast_vehicle = api.vehicle
+        import traci.constants as tc
+
+        self.tc = tc
+        return self
+
     def load(self, args: list[str]) -> None:
         """Restart the simulation in place with new arguments (cheaper than close+start)."""
         self.api.load(args)
@@ -355,6 +401,28 @@ def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s:
         except OSError:
             pass
     log.info("all %d TraCI clients connected on port %d", num_clients, port)
+
+
+#: The cadence the shipped IIN and policy were trained at [s].
+TRAINED_STEP_S = 0.1
+
+
+def observe_stride(step_length: float, cadence: float = TRAINED_STEP_S) -> int:
+    """SUMO steps per observation so that charsim observes at ``cadence`` [s].
+
+    Raises:
+        SimulationError: ``step_length`` does not divide ``cadence`` (the IIN would read
+            (o, a) pairs at another time step than it was trained on).
+    """
+    ratio = cadence / float(step_length)
+    k = int(round(ratio))
+    if k < 1 or abs(ratio - k) > 1e-6:
+        raise SimulationError(
+            f"SUMO's step length {step_length:g} s does not divide the {cadence:g} s cadence the "
+            f"IIN was trained at ({cadence:g} / {step_length:g} = {ratio:.3g} steps); run SUMO with a "
+            f"--step-length of {cadence:g} s divided by a whole number (0.1, 0.05, 0.02, 0.01 ...)"
+        )
+    return k
 
 
 def _first_line(exc: BaseException) -> str:

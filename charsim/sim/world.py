@@ -419,6 +419,8 @@ class World:
     def _reached_end(self, vid: str) -> bool:
         """Did vehicle ``vid``, now gone, end at its route's end (arrived) rather than being
         removed mid-route by another client? Alone, every reported arrival is one."""
+        if not self._cosim:
+            return True
         agent = self.agents.get(vid)
         if agent is not None:
             total = agent.route.start[-1] + agent.route.length[-1]
