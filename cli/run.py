@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from charsim import schema
-from charsim.cli.common import console, errors_to_exit, interrupted
+from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 
 
 def resolve_config(config: str | None):  # noqa: ANN201
@@ -108,24 +108,26 @@ def register(app: typer.Typer) -> None:
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
+        on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
         session = build_session(cfg)
         sim = cfg.sim
         if sim.num_clients > 1:
             console.print(f"co-simulation: SUMO on port {sim.traci_port} waits up to "
                           f"{sim.client_timeout:g} s for {sim.num_clients - 1} other TraCI "
                           f"client(s); charsim is order {sim.order}", highlight=False)
-        # records stream into OUT.partial/ as the run goes; moved to OUT when complete
-        session.record_to(out_dir, overwrite=overwrite)
         live_view = session.hooks.get("inference") is not None
         try:
+            # records stream into OUT.partial/ as the run goes; moved to OUT when complete
+            session.record_to(out_dir, overwrite=overwrite)
             with session:  # SUMO is stopped on every way out (a timeout, Ctrl-C, SIGTERM...)
                 _loop(session, quiet, live_view)
                 # done: leave SUMO (a co-simulation's lockstep) before writing anything, so
                 # the other clients never wait for charsim's files
                 session.leave()
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM (cli.common.interruptible)
-            where = f"stopped at step {session.index} of {session.total_steps}; SUMO stopped"
-            if session.index == 0:
+            done = session.world.step_count  # what summary.json will say
+            where = f"stopped at step {done} of {session.total_steps}; SUMO stopped"
+            if done == 0:
                 session.abandon()
                 raise interrupted(f"{where}; nothing was written to '{out_dir}'") from None
             kept = session.save(complete=False)
