@@ -67,6 +67,7 @@ class SessionWorker:
         self._anchor_sim = 0.0
         self._last_status = 0.0
         self._rate: deque[tuple[float, int]] = deque(maxlen=64)
+        self._final: tuple[dict[str, Any], dict[str, Any], dict[str, Any]] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -87,6 +88,8 @@ class SessionWorker:
         """Write the run directory (the same files as ``charsim run``); idempotent."""
         if self.done or self.session is None:
             return
+        # what the API may still ask once SUMO is left (save leaves it first)
+        self._final = (self.status(), self.frame(), self.vehicles())
         self.session.save()
         self.done = True
 
@@ -99,6 +102,8 @@ class SessionWorker:
 
     # ------------------------------------------------------------------ reporting
     def status(self) -> dict[str, Any]:
+        if self.done and self._final is not None:
+            return {**self._final[0], "running": False}
         s = self.session
         w = s.world
         c = w.counts
@@ -122,6 +127,8 @@ class SessionWorker:
 
     def frame(self) -> dict[str, Any]:
         """Every vehicle now with its live estimate, and the last step's events."""
+        if self.done and self._final is not None:
+            return self._final[1]
         snap = self.session.world.snapshot()
         vehicles = []
         for i, vid in enumerate(snap.ids):
@@ -139,6 +146,8 @@ class SessionWorker:
                 "wall_time": time.time()}
 
     def vehicles(self) -> dict[str, Any]:
+        if self.done and self._final is not None:
+            return self._final[2]
         w = self.session.world
         snap = w.snapshot()
         out = []

@@ -18,6 +18,8 @@ Typical loop (what :class:`charsim.session.Session` and the envs do)::
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
 from dataclasses import dataclass, field
@@ -206,6 +208,9 @@ class World:
         self.watched_step: WatchedStep | None = None
         self._act_ids: list[str] = []
         self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
+        # co-simulation: other clients may remove vehicles mid-route; SUMO reports those
+        # as arrived too, so the world tells them apart by where the vehicle last was
+        self._cosim = self.cfg.sim.num_clients > 1
 
     def _sumo_args(self) -> list[str]:
         s = self.cfg.sim
@@ -238,14 +243,24 @@ class World:
             cmd = [sumo_command(self.cfg.sim.gui), *args]
             if self.cfg.sim.gui:
                 cmd += ["--start", "--quit-on-end"]
-            self.conn = Connection(self.cfg.sim.backend, cmd, port=self.cfg.sim.traci_port,
-                                   num_clients=self.cfg.sim.num_clients)
+            s = self.cfg.sim
+            self.conn = Connection(s.backend, cmd, port=s.traci_port, num_clients=s.num_clients,
+                                   order=s.order, client_timeout=s.client_timeout)
         self._setup_routes()
         return self
 
     def close(self) -> None:
+        """Stop SUMO (on every path; in a co-simulation too, see :meth:`leave`)."""
         if self.conn is not None:
             self.conn.close()
+            self.conn = None
+
+    def leave(self) -> None:
+        """End normally: leave SUMO's lockstep without waiting for the other clients of a
+        co-simulation (SUMO runs on with them); alone, the same as :meth:`close`. The
+        world's records and counts stay readable."""
+        if self.conn is not None:
+            self.conn.leave()
             self.conn = None
 
     def __enter__(self) -> World:
@@ -439,7 +454,15 @@ class World:
         self._insert_demand()
         self._drive()
         try:
-            api.simulationStep()
+            if self._cosim:
+                # traci prints "Error! Vehicle ... is not known" on stdout for a subscribed
+                # vehicle another client removed
+                with contextlib.redirect_stdout(io.StringIO()) as said:
+                    api.simulationStep()
+                if said.getvalue():
+                    log.debug("traci: %s", said.getvalue().strip())
+            else:
+                api.simulationStep()
         except self._sumo_errors as exc:
             raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
         self._obs_cache = None
@@ -451,7 +474,7 @@ class World:
             self.counts.inserted += 1
             rec = self.records.get(vid)
             if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
-                rec = VehicleRecord(vid, False, str(api.vehicle.getRouteID(vid)), kind="external",
+                rec = VehicleRecord(vid, False, _route_of(api, vid), kind="external",
                                     order=self._n_inserted)
                 self._n_inserted += 1
                 self.records[vid] = rec
@@ -485,7 +508,7 @@ class World:
                 except self._sumo_errors:
                     pass
         for vid in api.simulation.getArrivedIDList():
-            self._end(vid, "arrived")
+            self._end(vid, "arrived" if self._reached_end(vid) else "removed")
         if self._unwatched and self.step_count % OPT_IN_EVERY == 0:
             for vid in [v for v in self._unwatched if self._opted_in(v)]:
                 self._start_watching(vid, self.records[vid])
@@ -541,6 +564,23 @@ class World:
         self._watched[vid] = w
         self._observation.subscribe(self.api.vehicle, vid)
 
+    def _reached_end(self, vid: str) -> bool:
+        """Did vehicle ``vid``, now gone, end at its route's end (arrived) rather than being
+        removed mid-route by another client? Alone, every reported arrival is one."""
+        if not self._cosim:
+            return True
+        reach = (self._vmax + 1.0) * self.decision_dt + 2.0  # [m] one decision's travel
+        agent = self.agents.get(vid)
+        if agent is not None:
+            total = agent.route.start[-1] + agent.route.length[-1]
+            return agent.route_pos >= total - reach
+        watched = self._watched.get(vid)
+        if watched is not None:
+            total = watched.route.start[-1] + watched.route.length[-1]
+            return watched.route_pos >= total - reach
+        return True  # not followed: SUMO's word
+
+
     def _end(self, vid: str, outcome: Outcome) -> None:
         rec = self.records.get(vid)
         if rec is None or rec.outcome != "running":
@@ -559,6 +599,9 @@ class World:
         elif outcome == "teleport":
             self.counts.teleports += 1
             self.counts.teleports_controlled += ctrl
+        elif outcome == "removed":
+            self.counts.removed += 1
+            self.counts.removed_controlled += ctrl
         self._watched.pop(vid, None)
         self._unwatched.discard(vid)
         if ctrl:
@@ -724,6 +767,13 @@ class World:
         except self._sumo_errors:
             log.debug("vehicle %s left before parameter %s was set", vid, key)
 
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int]) -> None:
+        """Colour a vehicle in SUMO (what sumo-gui draws) [RGBA, 0..255 each]."""
+        try:
+            self.api.vehicle.setColor(vid, tuple(int(c) for c in rgba))
+        except self._sumo_errors:
+            log.debug("vehicle %s left before its colour was set", vid)
+
     def snapshot(self) -> WorldSnapshot:
         """Every vehicle in the network now and what ended in the last SUMO step.
 
@@ -835,3 +885,11 @@ def ring_spans(edges: tuple[str, ...], ring_of: dict[str, int], starts: list[flo
         entry.append(starts[first])
         exit_.append(starts[last + 1] if last + 1 < n else total)
     return tuple(entry), tuple(exit_)
+
+
+def _route_of(api: object, vid: str) -> str:
+    """Route id of a vehicle another client added ("" if SUMO no longer knows it)."""
+    try:
+        return str(api.vehicle.getRouteID(vid))  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 - a vehicle gone again at once
+        return ""
