@@ -594,7 +594,9 @@ def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
         c.close(delete=False)
         kids = _descendants(srv.proc.pid)
         srv.proc.send_signal(signal.SIGTERM)
-        assert srv.proc.wait(90) in (0, -signal.SIGTERM), srv.log.read_text()
+        # uvicorn (or, on this backend, Ray's driver) may see the signal first: it ends
+        # cleanly (0), by the signal, or as charsim's interrupt (130/143)
+        assert srv.proc.wait(90) in (0, -signal.SIGTERM, 130, 143), srv.log.read_text()
         d = srv.runs / a["id"]
         assert not (d / "INCOMPLETE").exists()
         assert json.loads((d / "summary.json").read_text())["steps"] == 120
