@@ -332,7 +332,7 @@ def test_subscribed_variable_ids_are_traci_constants() -> None:
 
 
 def test_ring_features_refer_to_the_current_or_next_roundabout() -> None:
-    from charsim.sim.world import ring_spans
+    from charsim.sim.observation import ring_spans
 
     # in, ring A (2 edges), link, ring B (1 edge), out; each edge 10 m
     edges = ("in", "a1", "a2", "link", "b1", "out")

@@ -294,3 +294,46 @@ class ObservationBuilder:
 
 def _second(t: tuple[str, float]) -> float:
     return t[1]
+
+
+def ring_spans(edges: tuple[str, ...], ring_of: dict[str, int], starts: list[float],
+               total: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per route edge, where the roundabout it is on or heads for next starts and ends.
+
+    A route's passage through one roundabout is its edges from the first to the last edge
+    of that roundabout's ring (before another roundabout's edge). Edge ``i`` refers to the
+    first passage that ends at or after ``i`` (past the last one: the last one).
+
+    Args:
+        edges: the route's edges.
+        ring_of: ring edge -> roundabout index.
+        starts: start offset of each edge along the route [m].
+        total: route length [m].
+
+    Returns:
+        (entry position, exit position) per edge [m]: the start of the passage's first
+        edge and of the edge after its last (``total`` at the route's end); (0, ``total``)
+        on a route through no roundabout.
+    """
+    spans: list[list[int]] = []  # [roundabout, first edge, last edge]
+    for i, e in enumerate(edges):
+        k = ring_of.get(e)
+        if k is None:
+            continue
+        if spans and spans[-1][0] == k:
+            spans[-1][2] = i
+        else:
+            spans.append([k, i, i])
+    n = len(edges)
+    if not spans:
+        return (0.0,) * n, (total,) * n
+    entry: list[float] = []
+    exit_: list[float] = []
+    s = 0
+    for i in range(n):
+        while s < len(spans) - 1 and spans[s][2] < i:
+            s += 1
+        _, first, last = spans[s]
+        entry.append(starts[first])
+        exit_.append(starts[last + 1] if last + 1 < n else total)
+    return tuple(entry), tuple(exit_)

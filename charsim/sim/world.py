@@ -21,8 +21,6 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import math
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +35,17 @@ from charsim.rewards import (
     total_reward,
 )
 from charsim.sim.backend import Connection, exception_types, sumo_command
-from charsim.sim.observation import ObservationBuilder, RouteGeom
+from charsim.sim.observation import ObservationBuilder, RouteGeom, ring_spans
+from charsim.sim.vehicles import (
+    OBSERVE_PARAM,
+    OPT_IN_EVERY,
+    Agent,
+    Watched,
+    WatchedStep,
+    WorldSnapshot,
+    lane_changes,
+    route_of,
+)
 from charsim.types import (
     CharacterParams,
     Observation,
@@ -54,102 +62,6 @@ CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
 _SPEED_VAR = 0x40  # traci.constants.VAR_SPEED, a subscribed value
 _FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
-
-
-@dataclass
-class _Agent:
-    """State the world keeps per controlled vehicle."""
-
-    vid: str
-    route: RouteGeom
-    params: CharacterParams
-    weights: np.ndarray  # reward weights: expected character or momentary c_t
-    momentary: np.ndarray  # c_t (= expected character in ``expected`` mode)
-    next_resample: float = math.inf
-    present: bool = False
-    accel_cmd: float = 0.0
-    speed: float = 0.0
-    prev_accel: float = 0.0
-    last_edge: str = ""
-    last_lane: int = 0
-    last_lanes: int = 1
-    last_offset: float = 0.0
-    action: list[float] = field(default_factory=lambda: [0.0] * spaces.ACTION_DIM)  # held
-    safe_mode: bool = False  # SUMO speed mode 31 (checks on) rather than 0
-    dist_to_entry: float = 0.0  # [m] along the route to the ring (0 inside)
-    internal: bool = False  # on a junction's internal lane
-    route_pos: float = 0.0
-    outcome: Outcome = "running"
-
-
-@dataclass(frozen=True)
-class WorldSnapshot:
-    """Every vehicle in the network at one moment (see :meth:`World.snapshot`).
-
-    Per-vehicle lists are aligned with ``ids``: ``kind`` (controlled | background |
-    external), ``x``, ``y`` [m], ``angle`` [deg, SUMO's: 0 = north, clockwise], ``speed``
-    [m/s], ``lane`` and ``edge`` ids. ``events``: (vehicle id, ``arrived`` | ``collision`` |
-    ``teleport``) of the last SUMO step.
-    """
-
-    step: int
-    time: float  # [s]
-    ids: list[str]
-    kind: list[str]
-    x: list[float]
-    y: list[float]
-    angle: list[float]
-    speed: list[float]
-    lane: list[str]
-    edge: list[str]
-    events: list[tuple[str, str]]
-
-
-@dataclass
-class _Watched:
-    """State the world keeps per observed vehicle it does not drive (background, external)."""
-
-    vid: str
-    route: RouteGeom
-    kind: VehicleKind
-    params: None = None  # no character to hand a policy
-    momentary: None = None
-    speed: float = 0.0  # [m/s]
-    last_edge: str = ""
-    last_lane: int = 0
-    last_lanes: int = 1
-    last_offset: float = 0.0
-    dist_to_entry: float = 0.0  # [m]
-    internal: bool = False
-    route_pos: float = 0.0  # [m]
-
-
-@dataclass(frozen=True)
-class WatchedStep:
-    """One step of the observed vehicles charsim does not drive (see :meth:`World.watch`).
-
-    Attributes:
-        observation: their o_t, built exactly as for controlled vehicles (its
-            ``policy_character`` is zeros: they have no known character).
-        actions: what each did over the step, (n, ACTION_DIM), scaled as the action space:
-            realised acceleration a / accel_max (a >= 0) or a / decel_max (a < 0) of the
-            ``charsim_rl`` vType, and the lane change +1 left / -1 right / 0.
-        done: (n,) bool, the vehicle left the network during the step.
-        kinds: ``background`` (inserted by charsim, SUMO-driven) or ``external`` (a vehicle
-            charsim did not insert: another client's, a route file's), per row.
-    """
-
-    observation: Observation
-    actions: np.ndarray
-    done: np.ndarray
-    kinds: list[VehicleKind]
-
-
-OBSERVE_PARAM = "charsim.observe"
-"""A vehicle with SUMO parameter ``charsim.observe=1`` (set by any client) is observed even
-with ``observer.targets: controlled``."""
-OPT_IN_EVERY = 10
-"""[steps] how often the world looks for vehicles newly opted in with :data:`OBSERVE_PARAM`."""
 
 
 class World:
@@ -192,8 +104,8 @@ class World:
         self._rng_char = seeding.stream(seed, "character")
         self.step_count = 0
         self.time = 0.0
-        self.agents: dict[str, _Agent] = {}
-        self._active: dict[str, _Agent] = {}  # present and running, in departure order
+        self.agents: dict[str, Agent] = {}
+        self._active: dict[str, Agent] = {}  # present and running, in departure order
         self.records: dict[str, VehicleRecord] = {}
         self._ended: list[str] = []  # ended since the last pop_finished (release_finished)
         self._n_inserted = 0
@@ -202,7 +114,7 @@ class World:
         self._n_rl = 0
         self._obs_cache: Observation | None = None
         self._subs: dict[str, dict[int, object]] | None = None
-        self._watched: dict[str, _Watched] = {}  # observed, not driven: present, in departure order
+        self._watched: dict[str, Watched] = {}  # observed, not driven: present, in departure order
         self._unwatched: set[str] = set()  # not driven, not observed, present (opt-in candidates)
         self._watched_cache: Observation | None = None
         self.watched_step: WatchedStep | None = None
@@ -382,14 +294,14 @@ class World:
         self._n_inserted += 1
         return vid
 
-    def _new_agent(self, vid: str, route_id: str, ch: CharacterParams) -> _Agent:
+    def _new_agent(self, vid: str, route_id: str, ch: CharacterParams) -> Agent:
         expected = np.asarray(self.space.expected_character(ch.mu, ch.sigma), dtype=float)
-        agent = _Agent(vid, self.routes[route_id], ch, weights=expected, momentary=expected.copy())
+        agent = Agent(vid, self.routes[route_id], ch, weights=expected, momentary=expected.copy())
         if self.cfg.character.mode == "sampled":
             self._resample(agent)
         return agent
 
-    def _resample(self, agent: _Agent) -> None:
+    def _resample(self, agent: Agent) -> None:
         c = self.space.sample_character(self._rng_char, agent.params.mu, agent.params.sigma)
         agent.momentary = np.asarray(c, dtype=float).reshape(-1)
         agent.weights = agent.momentary
@@ -474,7 +386,7 @@ class World:
             self.counts.inserted += 1
             rec = self.records.get(vid)
             if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
-                rec = VehicleRecord(vid, False, _route_of(api, vid), kind="external",
+                rec = VehicleRecord(vid, False, route_of(api, vid), kind="external",
                                     order=self._n_inserted)
                 self._n_inserted += 1
                 self.records[vid] = rec
@@ -559,7 +471,7 @@ class World:
                 geom = self._route_geom(f"~{len(self._other_routes)}:{rec.route}", edges)
                 self._other_routes[edges] = geom
         kind = rec.kind if rec.kind is not None else "background"
-        w = _Watched(vid, geom, kind)
+        w = Watched(vid, geom, kind)
         w.speed = float(self.api.vehicle.getSpeed(vid))
         self._watched[vid] = w
         self._observation.subscribe(self.api.vehicle, vid)
@@ -638,7 +550,7 @@ class World:
             return np.where(here, ob.raw[key][jj], prev.raw[key]) if len(ob) else prev.raw[key]
 
         speed = now("speed")
-        lane_change = _lane_changes(agents, start_lane, here)
+        lane_change = lane_changes(agents, start_lane, here)
         outcomes: list[Outcome] = [a.outcome for a in agents]
         dt = k * self.dt
         accel = (speed - prev.raw["speed"]) / dt
@@ -677,7 +589,7 @@ class World:
         return np.stack([spaces.encode_accel(accel, self._accel_max, self._decel_max),
                          lane_change.astype(np.float32)], axis=1).astype(np.float32)
 
-    def _watched_step(self, prev: Observation, agents: list[_Watched],
+    def _watched_step(self, prev: Observation, agents: list[Watched],
                       start_lane: list[tuple[str, int]], dt: float) -> WatchedStep:
         ob = self.observe_watched()
         row = {vid: i for i, vid in enumerate(ob.ids)}
@@ -686,7 +598,7 @@ class World:
         v0 = prev.raw["speed"]
         speed = np.where(here, ob.raw["speed"][np.where(here, j, 0)], v0) if len(ob) else v0
         accel = (speed - v0) / dt
-        actions = self._realised_actions(accel, _lane_changes(agents, start_lane, here))
+        actions = self._realised_actions(accel, lane_changes(agents, start_lane, here))
         return WatchedStep(prev, actions, ~here, [a.kind for a in agents])
     def pop_finished(self) -> list[VehicleRecord]:
         """Records of the vehicles that ended since the last call (with
@@ -831,65 +743,3 @@ class World:
                 if rec.depart_time is None:
                     self.counts.pending += 1
         return self.counts
-
-
-def _lane_changes(agents: list, start_lane: list[tuple[str, int]], here: np.ndarray) -> np.ndarray:
-    """+1 / -1 per vehicle that moved one lane left / right on the same edge, else 0."""
-    out = np.zeros(len(agents), dtype=np.int8)
-    for i in np.flatnonzero(here):
-        a = agents[i]
-        edge0, lane0 = start_lane[i]
-        if a.last_edge == edge0 and a.last_lane != lane0:
-            out[i] = 1 if a.last_lane > lane0 else -1
-    return out
-
-
-def ring_spans(edges: tuple[str, ...], ring_of: dict[str, int], starts: list[float],
-               total: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Per route edge, where the roundabout it is on or heads for next starts and ends.
-
-    A route's passage through one roundabout is its edges from the first to the last edge
-    of that roundabout's ring (before another roundabout's edge). Edge ``i`` refers to the
-    first passage that ends at or after ``i`` (past the last one: the last one).
-
-    Args:
-        edges: the route's edges.
-        ring_of: ring edge -> roundabout index.
-        starts: start offset of each edge along the route [m].
-        total: route length [m].
-
-    Returns:
-        (entry position, exit position) per edge [m]: the start of the passage's first
-        edge and of the edge after its last (``total`` at the route's end); (0, ``total``)
-        on a route through no roundabout.
-    """
-    spans: list[list[int]] = []  # [roundabout, first edge, last edge]
-    for i, e in enumerate(edges):
-        k = ring_of.get(e)
-        if k is None:
-            continue
-        if spans and spans[-1][0] == k:
-            spans[-1][2] = i
-        else:
-            spans.append([k, i, i])
-    n = len(edges)
-    if not spans:
-        return (0.0,) * n, (total,) * n
-    entry: list[float] = []
-    exit_: list[float] = []
-    s = 0
-    for i in range(n):
-        while s < len(spans) - 1 and spans[s][2] < i:
-            s += 1
-        _, first, last = spans[s]
-        entry.append(starts[first])
-        exit_.append(starts[last + 1] if last + 1 < n else total)
-    return tuple(entry), tuple(exit_)
-
-
-def _route_of(api: object, vid: str) -> str:
-    """Route id of a vehicle another client added ("" if SUMO no longer knows it)."""
-    try:
-        return str(api.vehicle.getRouteID(vid))  # type: ignore[attr-defined]
-    except Exception:  # noqa: BLE001 - a vehicle gone again at once
-        return ""
