@@ -139,7 +139,9 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
         out, err = proc.communicate(timeout=30)
         assert time.monotonic() - t0 < 15
         assert out.strip() == "interrupted 0"
-        assert "Traceback" not in err  # interrupted workers exit quietly
+        # interrupted workers exit quietly; one still starting up (on a loaded machine) may
+        # show the KeyboardInterrupt Python raises before its handler is installed
+        assert "Traceback" not in err or err.strip().endswith("KeyboardInterrupt"), err
         assert proc.returncode == 0
         deadline = time.monotonic() + 10.0
         while _session_pids(sid) and time.monotonic() < deadline:

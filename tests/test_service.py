@@ -159,8 +159,9 @@ def test_session_lifecycle_step_vehicles_stream_delete(server: Server) -> None:
             if v["kind"] == "controlled":
                 assert len(v["character"]["c_mu"]) == 3
                 assert all(0.0 <= x <= 1.0 for x in v["character"]["c_mu"])
-            else:
-                assert v["character"] is None and v["estimate"] is None
+            else:  # no true character; an estimate once observed (observer.targets: all)
+                assert v["character"] is None
+                assert v["estimate"] is None or len(v["estimate"]["c_mu"]) == 3
             assert v["lane"].startswith(v["edge"]) and v["speed"] >= 0
         est = [v["estimate"] for v in vehicles if v["estimate"]]
         assert est and all(1 <= e["steps"] <= 100 for e in est)

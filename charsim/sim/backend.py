@@ -379,22 +379,16 @@ def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s:
         step = f"asking for client order {order}"
         api.setOrder(int(order))
         api.simulation.getTime()
-    except te.TraCIException as exc:  # SUMO answered with an error: the order is taken
+    except Exception as exc:
+        # SUMO answered with an error (the order is taken): a TraCIException, matched by name
+        # since traci's exception classes can be loaded twice (traci and libsumo's traci)
+        if type(exc).__name__ != "TraCIException" and not isinstance(exc, te.TraCIException):
+            if not isinstance(exc, (te.FatalTraCIError, OSError)) \
+                    and type(exc).__name__ != "FatalTraCIError":
+                raise
+            _lost(exc, proc, t0, timeout_s, port, others, num_clients, step)
         raise SimulationError(f"TraCI client order {order} on port {port} is refused by SUMO "
                               f"({_first_line(exc)}); give charsim another --order") from None
-    except (te.FatalTraCIError, OSError) as exc:
-        code = proc.poll() if proc is not None else None
-        if code is None and time.monotonic() - t0 >= timeout_s - 0.05:
-            raise SimulationError(
-                f"waited {timeout_s:g} s on port {port} for {others} other TraCI client(s) "
-                f"(--num-clients {num_clients}); none came: start them with "
-                f"traci.init(port={port}) and setOrder, or raise sim.client_timeout"
-            ) from None
-        how = f"exited with code {code}" if code is not None else "closed the connection"
-        hint = "; is the order taken by another client? give charsim another --order" \
-            if step.startswith("asking") else ""
-        raise SimulationError(f"SUMO on port {port} {how} while {step} "
-                              f"({_first_line(exc)}){hint}") from None
     finally:
         try:
             sock.settimeout(None)
@@ -405,6 +399,24 @@ def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s:
 
 #: The cadence the shipped IIN and policy were trained at [s].
 TRAINED_STEP_S = 0.1
+
+
+
+def _lost(exc: BaseException, proc: Any, t0: float, timeout_s: float, port: int, others: int,
+          num_clients: int, step: str) -> None:
+    """Raise the SimulationError for a connection lost while joining the lockstep."""
+    code = proc.poll() if proc is not None else None
+    if code is None and time.monotonic() - t0 >= timeout_s - 0.05:
+        raise SimulationError(
+            f"waited {timeout_s:g} s on port {port} for {others} other TraCI client(s) "
+            f"(--num-clients {num_clients}); none came: start them with "
+            f"traci.init(port={port}) and setOrder, or raise sim.client_timeout"
+        ) from None
+    how = f"exited with code {code}" if code is not None else "closed the connection"
+    hint = "; is the order taken by another client? give charsim another --order" \
+        if step.startswith("asking") else ""
+    raise SimulationError(f"SUMO on port {port} {how} while {step} "
+                          f"({_first_line(exc)}){hint}") from None
 
 
 def observe_stride(step_length: float, cadence: float = TRAINED_STEP_S) -> int:
