@@ -54,8 +54,9 @@ def finish(proc: subprocess.Popen[bytes], timeout: float = 90.0) -> tuple[int, s
     return proc.returncode, out.decode(), err.decode()
 
 
-def children(pid: int) -> list[int]:
-    """Live (non-zombie) child processes of ``pid``, from /proc."""
+def proc_stats() -> list[tuple[int, list[str]]]:
+    """(pid, the /proc/PID/stat fields after the command name) of every process: state,
+    ppid, pgrp, session, ... (the name may hold spaces: split after its ')')."""
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -64,10 +65,18 @@ def children(pid: int) -> list[int]:
             stat = (d / "stat").read_text()
         except OSError:
             continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append(int(d.name))
+        out.append((int(d.name), stat[stat.rindex(")") + 2:].split()))
     return out
+
+
+def children(pid: int) -> list[int]:
+    """Live (non-zombie) child processes of ``pid``, from /proc."""
+    return [p for p, f in proc_stats() if int(f[1]) == pid and f[0] != "Z"]
+
+
+def session_pids(sid: int) -> set[int]:
+    """Pids of the live (not zombie) processes in session ``sid``."""
+    return {p for p, f in proc_stats() if f[0] != "Z" and int(f[3]) == sid}
 
 
 def alive(pid: int) -> bool:

@@ -10,28 +10,11 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from charsim import parallel
-
-
-def _session_pids(sid: int) -> set[int]:
-    """Pids of the live (not zombie) processes in session ``sid``."""
-    out = set()
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-        except OSError:
-            continue
-        # pid (comm) state ppid pgrp session ...; comm may hold spaces: split after ')'
-        fields = stat[stat.rindex(")") + 2:].split()
-        if fields[0] != "Z" and int(fields[3]) == sid:
-            out.add(int(d.name))
-    return out
+from tests.procs import session_pids as _session_pids
 
 
 @pytest.mark.parametrize("workers", [1, 2])
