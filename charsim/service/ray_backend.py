@@ -53,13 +53,13 @@ class _SessionActor:
             return cmd
 
     def _loop(self) -> None:
-        from charsim.service.worker import _reason
+        from charsim.service.worker import failure_reason
 
         w = self.worker
         try:
             w.start()
         except Exception as exc:  # noqa: BLE001 - the session's failure reason
-            self.out.put(("failed", _reason(exc)))
+            self.out.put(("failed", failure_reason(exc)))
             self.alive = False
             if w.session is not None:
                 w.session.close()
@@ -78,7 +78,7 @@ class _SessionActor:
                     if cmd is not None:
                         running = w.handle(cmd)
         except Exception as exc:  # noqa: BLE001
-            self.out.put(("failed", _reason(exc)))
+            self.out.put(("failed", failure_reason(exc)))
             if w.session is not None:
                 w.session.close()
         self.alive = False

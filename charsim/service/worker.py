@@ -319,7 +319,7 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
         worker.start()
     except Exception as exc:  # anything that stops the session starting is its failure reason
         log.debug("session start failed", exc_info=True)
-        _send_quietly(conn, ("failed", _reason(exc)))
+        _send_quietly(conn, ("failed", failure_reason(exc)))
         if worker.session is not None:
             worker.session.close()
         return
@@ -337,12 +337,12 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
         worker.close()
     except Exception as exc:  # a simulation error: the session fails with its reason
         log.debug("session failed", exc_info=True)
-        _send_quietly(conn, ("failed", _reason(exc)))
+        _send_quietly(conn, ("failed", failure_reason(exc)))
         if worker.session is not None:
             worker.session.close()
 
 
-def _reason(exc: BaseException) -> str:
+def failure_reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
