@@ -179,7 +179,8 @@ def test_session_lifecycle_step_vehicles_stream_delete(server: Server) -> None:
         with_est = [f for f in frames if any(v["c_mu_hat"] for v in f["vehicles"])]
         assert len(with_est) >= 100
         v = next(v for f in with_est for v in f["vehicles"] if v["c_mu_hat"])
-        assert len(v["c_mu_hat"]) == 3 and v["steps_seen"] >= 1 and v["kind"] == "controlled"
+        assert len(v["c_mu_hat"]) == 3 and v["steps_seen"] >= 1
+        assert v["kind"] in ("controlled", "background", "external")  # every vehicle is read
         assert all(f["dropped"] == 0 for f in frames)
         assert c.state()["state"] == "finished"
         with pytest.raises(ServiceError) as err:
