@@ -7,7 +7,7 @@
         c.step(100)                                 # lockstep: 100 simulation steps
         for v in c.vehicles():
             if v["estimate"]:
-                seen[v["id"]] = (v["character"]["c_mu"], v["estimate"]["c_mu"])
+                seen[v["id"]] = (v["kind"], v["estimate"]["c_mu"])  # every observed vehicle
         for frame in c.stream(limit=50):            # the next 50 frames
             ...
     # leaving the block deletes the sessions this client created
