@@ -210,12 +210,12 @@ def _vehicle_table(session, title: str, rows: int = LIVE_ROWS, final: bool = Fal
         t.add_column(f"ĉ{j + 1}", justify="right")
     t.add_column("acc", justify="right")
     t.add_column("prior", justify="right")
-    est = live.final_frame()
+    est = live.final_frame(finished=final)  # live view: no re-read of left vehicles
     if est.empty:
         return t
     if not final:
         est = est[est.vehicle_id.isin(set(live.online.active))]
-    acc = live.accuracy_frame(w)
+    acc = live.accuracy_frame(w, finished=final)
     if not acc.empty:
         est = est.merge(acc[["vehicle_id", *schema.mu_cols(n), "accuracy", "prior_accuracy"]],
                         on="vehicle_id", how="left")

@@ -289,12 +289,14 @@ class LiveInference:
         return {c: np.array(v, dtype=object if c in ("vehicle_id", "kind", "outcome") else
                             (np.int64 if c == "steps" else float)) for c, v in cols.items()}
 
-    def final_frame(self) -> pd.DataFrame:
+    def final_frame(self, finished: bool = True) -> pd.DataFrame:
         """Per observed vehicle (every kind), those that left first: ``vehicle_id``,
-        ``kind``, ``steps`` seen and the final estimate (c_mu_hat_*, c_sigma_hat_*)."""
+        ``kind``, ``steps`` seen and the final estimate (c_mu_hat_*, c_sigma_hat_*);
+        ``finished=False``: only those still driving (no read of the streamed rows)."""
         n = self.net.n
         keep = ["vehicle_id", "kind", "steps", *schema.mu_hat_cols(n), *schema.sigma_hat_cols(n)]
-        rows = self._finished.frame()[keep].to_dict("records") if self._finished.rows else []
+        rows = (self._finished.frame()[keep].to_dict("records")
+                if finished and self._finished.rows else [])
         for vid, est in self.online.estimates().items():
             row: dict[str, Any] = {"vehicle_id": vid, "kind": self.kinds.get(vid, "controlled"),
                                    "steps": est.steps}
