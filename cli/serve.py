@@ -25,6 +25,32 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The service's bound (not yet listening) TCP socket.
+
+    Created with ``IPPROTO_TCP`` explicitly: asyncio sets ``TCP_NODELAY`` only on sockets
+    whose ``proto`` says TCP, and accepted sockets inherit it from this one. With proto 0,
+    every keep-alive HTTP response (headers and body written apart) waited ~40 ms for the
+    client's delayed ACK (Nagle's algorithm): 44 ms per request instead of ~3 ms.
+
+    Raises:
+        OSError: the address cannot be bound.
+    """
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM,
+                         socket.IPPROTO_TCP)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # A fixed send buffer (accepted connections inherit it) instead of Linux's autotuning
+        # to megabytes: a stalled stream subscriber then fills its bounded queue within
+        # about a hundred frames and the service drops (and counts) the stale ones.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
+        sock.bind((host.strip("[]"), port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def register(app: typer.Typer) -> None:
     @app.command("serve")
     @errors_to_exit
@@ -75,16 +101,9 @@ def register(app: typer.Typer) -> None:
         settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
                                    runs_dir=str(runs_dir), backend=backend, address=address)
         app_ = create_app(settings)
-        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        # A fixed send buffer (accepted connections inherit it) instead of Linux's autotuning
-        # to megabytes: a stalled stream subscriber then fills its bounded queue within
-        # about a hundred frames and the service drops (and counts) the stale ones.
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         try:
-            sock.bind((host.strip("[]"), port))
+            sock = listen_socket(host, port)
         except OSError as exc:
-            sock.close()
             raise ConfigError(f"cannot bind {host}:{port}: {exc.strerror}") from None
         bound = sock.getsockname()[1]
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
