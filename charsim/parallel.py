@@ -49,7 +49,33 @@ GRACE_S = 5.0
 ORPHAN_GRACE_S = 2.0
 """How long a worker whose parent died may take to finish its ``finally`` blocks [s]."""
 
-__all__ = ["GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session", "watch_parent"]
+__all__ = ["GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session",
+           "threads_limited", "watch_parent"]
+
+
+@contextlib.contextmanager
+def threads_limited(n: int = 1) -> Iterator[None]:
+    """Run torch (if loaded) and NumPy's BLAS / OpenMP on ``n`` threads inside the block,
+    and restore their thread counts after it.
+
+    A simulation loop multiplies small matrices every step (one row per vehicle); BLAS
+    threads that spin-wait for such work only compete with SUMO and with other processes.
+    Parallelism in charsim is processes (:func:`imap`), one simulation each.
+    """
+    import sys
+
+    from threadpoolctl import threadpool_limits
+
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(n)
+    try:
+        with threadpool_limits(limits=n):
+            yield
+    finally:
+        if torch is not None and before is not None:
+            torch.set_num_threads(before)
 
 
 def watch_parent(parent_pid: int, poll_s: float = PARENT_POLL_S,

@@ -16,6 +16,7 @@ The loop knows nothing of what watches it. Hooks (``session.add_hook(hook)``) se
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import time
@@ -31,6 +32,7 @@ from charsim import io, schema, spaces
 from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
+from charsim.parallel import threads_limited
 from charsim.records import CHUNK_STEPS, RecordTable
 from charsim.sim.world import WatchedStep, World
 from charsim.types import Observation, Transition, VehicleRecord
@@ -72,11 +74,19 @@ class Session:
         record: keep per-step rows for :meth:`steps_frame` / :meth:`save` and the rows of
             :meth:`vehicles_frame`; ``False`` keeps only what :meth:`summary` needs.
         hooks: hooks to attach, by name (see :meth:`add_hook`).
+        threads: threads of torch and of NumPy's BLAS while the session runs (from
+            :meth:`start` to :meth:`close`; ``None`` leaves them alone). Default 1: a step's
+            matrices are small (one row per vehicle), and more threads only spin against
+            SUMO and other processes (the online IIN ran 4.5x slower with OpenBLAS's
+            default threads on a loaded 2-core machine).
     """
 
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
-                 record: bool = True, hooks: dict[str, Hook] | None = None) -> None:
+                 record: bool = True, hooks: dict[str, Hook] | None = None,
+                 threads: int | None = 1) -> None:
         self.cfg = cfg
+        self.threads = threads
+        self._threads_cm: contextlib.AbstractContextManager[None] | None = None
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
         self.world = World(cfg, controller_drives=self.controller.drives)
@@ -116,6 +126,9 @@ class Session:
 
     def start(self) -> Session:
         if not self._started:
+            if self.threads is not None and self._threads_cm is None:
+                self._threads_cm = threads_limited(self.threads)
+                self._threads_cm.__enter__()
             self.controller.reset(self.cfg.sim.seed)
             for hook in self.hooks.values():
                 reset = getattr(hook, "reset", None)
@@ -127,7 +140,12 @@ class Session:
 
     def close(self) -> None:
         """Stop SUMO (every exit path; a co-simulation's SUMO too)."""
-        self.world.close()
+        try:
+            self.world.close()
+        finally:
+            cm, self._threads_cm = self._threads_cm, None
+            if cm is not None:
+                cm.__exit__(None, None, None)
 
     def leave(self) -> None:
         """End the simulation normally: leave SUMO (in a co-simulation: its lockstep, without

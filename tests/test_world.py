@@ -378,3 +378,26 @@ def test_a_town_route_meets_each_roundabout_in_turn(tmp_path, world_factory) -> 
     assert on_link[0] > 100.0 and np.all(np.diff(on_link) <= 1e-6) and len(on_link) > 20
     assert np.all(entry[ring > 0] == 0.0)
     assert exit_[link].max() > entry[link].max()  # and its exit lies beyond its entry
+
+
+def test_a_session_runs_on_one_numeric_thread_and_restores_them() -> None:
+    import threadpoolctl
+    import torch
+
+    def blas() -> set[int]:
+        return {p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"}
+
+    torch.set_num_threads(2)
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        seen: list[tuple[int, set[int]]] = []
+        cfg = make_cfg(sim={"steps": 20, "seed": 1}, demand={"density": 300},
+                       control={"controller": "random"})
+        with Session(cfg) as s:
+            s.add_hook(lambda sess, st: seen.append((torch.get_num_threads(), blas())))
+            s.run()
+        assert seen and all(t == 1 and b == {1} for t, b in seen)
+        assert torch.get_num_threads() == 2 and blas() == {2}
+        with Session(cfg, threads=None) as s:  # None leaves them alone
+            s.add_hook(lambda sess, st: seen.append((torch.get_num_threads(), blas())))
+            s.step()
+        assert seen[-1] == (2, {2})
