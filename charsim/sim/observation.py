@@ -98,6 +98,9 @@ class ObservationBuilder:
         self.lane_speed: dict[str, float] = {}
         self.edge_lanes: dict[str, int] = {}
         self.offset_cache: dict[tuple[str, str], float] = {}
+        # lane id -> (index, lanes of its edge, speed limit [m/s], side-neighbour slots,
+        # edge); index -1 for an internal (junction) lane: (-1, 0, speed limit, (), edge)
+        self._lanes: dict[str, tuple[int, int, float, tuple[tuple[int, int], ...], str]] = {}
         gr = spaces.GAP_RANGE
         # libsumo takes a subscription's parameters as plain values, traci as (format, value)
         self._sub_params: dict[int, Any] = (
@@ -115,6 +118,18 @@ class ObservationBuilder:
             n = int(api.edge.getLaneNumber(edge))
             self.edge_lanes[edge] = n
         return vmax, n
+
+    def _lane(self, api: Any, lane_id: str, edge: str
+              ) -> tuple[int, int, float, tuple[tuple[int, int], ...], str]:
+        """The cached facts of a lane :meth:`build` reads (filled on the first visit)."""
+        vmax, lanes = self.lane_info(api, lane_id, edge)
+        if edge[:1] == ":":
+            info: tuple[int, int, float, tuple[tuple[int, int], ...], str] = (-1, 0, vmax, (), edge)
+        else:
+            idx = int(lane_id[lane_id.rindex("_") + 1:])
+            info = (idx, lanes, vmax, _NEIGH_SLOTS[(idx > 0) + 2 * (idx < lanes - 1)], edge)
+        self._lanes[lane_id] = info
+        return info
 
     def route_offset(self, api: Any, vid: str, lane_id: str, rid: str) -> float:
         """Lanes to move (+ left) so the route can be followed without a forced change later.
@@ -180,38 +195,38 @@ class ObservationBuilder:
         get_neigh = veh.getNeighbors
         gr = spaces.GAP_RANGE
         nan = math.nan
-        lane_speed, edge_lanes, offsets = self.lane_speed, self.edge_lanes, self.offset_cache
-        speeds: dict[str, float] = {vid: r[_SPEED] for vid, r in subs.items()}
+        lanes_of, offsets = self._lanes, self.offset_cache
+        missed: dict[str, float] = {}  # speeds of neighbours nobody subscribed, read once
         agents = list(active.values())
         ids = list(active)
         n = len(ids)
-        rows: list[list[float]] = []
+        flat: list[float] = []
         for agent in agents:
             vid = agent.vid
             g = agent.route
             r = subs.get(vid)
             if r is None:
                 r = self._read(veh, vid)
-                speeds[vid] = r[_SPEED]
+                missed[vid] = r[_SPEED]
             v = r[_SPEED]
-            road = r[_ROAD]
             lane_id = r[_LANE]
             lane_pos = r[_POS]
-            if road[:1] == ":":
+            info = lanes_of.get(lane_id)
+            if info is None:
+                info = self._lane(api, lane_id, r[_ROAD])
+            if info[0] < 0:  # an internal lane (a junction): the last normal lane's values
                 ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
                 pos = g.start[ridx] + g.length[ridx] + lane_pos
                 in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
-                vmax = lane_speed.get(lane_id) or self.lane_info(api, lane_id, road)[0]
+                vmax = info[2]
                 lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
+                slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
+                agent.internal = True
             else:
+                lane_idx, lanes, vmax, slots, road = info
                 ridx = g.index.get(road, 0)
                 pos = g.start[ridx] + lane_pos
                 in_ring = g.ring_mask[ridx]
-                vmax = lane_speed.get(lane_id)
-                lanes = edge_lanes.get(road)
-                if vmax is None or lanes is None:
-                    vmax, lanes = self.lane_info(api, lane_id, road)
-                lane_idx = int(lane_id[lane_id.rindex("_") + 1:])
                 offset = offsets.get((lane_id, g.rid))
                 if offset is None:
                     offset = self.route_offset(api, vid, lane_id, g.rid)
@@ -219,35 +234,39 @@ class ObservationBuilder:
                 agent.last_lane = lane_idx
                 agent.last_lanes = lanes
                 agent.last_offset = offset
+                agent.internal = False
             agent.speed = v
             agent.route_pos = pos
-            agent.dist_to_entry = g.entry_at[ridx] - pos
-            agent.internal = road[:1] == ":"
+            entry = g.entry_at[ridx] - pos
+            agent.dist_to_entry = entry
             # raw row: 10 own values, then (gap, speed) of the six neighbours
-            row = [v, r[_ACC], lane_idx, lanes, g.exit_at[ridx] - pos, g.entry_at[ridx] - pos,
+            row = [v, r[_ACC], lane_idx, lanes, g.exit_at[ridx] - pos, entry,
                    in_ring, offset, vmax, pos,
                    nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
             res = r[_LEADER]
             if res and res[0]:
                 nid = res[0]
-                s = speeds.get(nid)
+                rr = subs.get(nid)
                 row[10] = res[1]
-                row[11] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
+                row[11] = rr[_SPEED] if rr is not None else (
+                    missed[nid] if nid in missed else missed.setdefault(nid, get_speed(nid)))
             res = r[_FOLLOWER]
             if res and res[0]:
                 nid = res[0]
-                s = speeds.get(nid)
+                rr = subs.get(nid)
                 row[12] = res[1]
-                row[13] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            for k, mode in _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]:
+                row[13] = rr[_SPEED] if rr is not None else (
+                    missed[nid] if nid in missed else missed.setdefault(nid, get_speed(nid)))
+            for k, mode in slots:
                 neigh = get_neigh(vid, mode)
                 if neigh:
                     nid, dist = min(neigh, key=_second) if len(neigh) > 1 else neigh[0]
-                    s = speeds.get(nid)
+                    rr = subs.get(nid)
                     row[k] = dist
-                    row[k + 1] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
-            rows.append(row)
-        a = np.array(rows, dtype=float).reshape(n, 22)
+                    row[k + 1] = rr[_SPEED] if rr is not None else (
+                        missed[nid] if nid in missed else missed.setdefault(nid, get_speed(nid)))
+            flat += row
+        a = np.array(flat, dtype=float).reshape(n, 22)
         v_a, acc_a, lane_a, lanes_a = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
         ring_a = a[:, 6]
         gaps = a[:, 10::2]
