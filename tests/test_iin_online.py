@@ -300,3 +300,28 @@ def test_policy_input_specs_are_checked() -> None:
         IINSpec(**{**ok, "policy_layers": (12, 16, 2)})
     with pytest.raises(ModelError, match="6 values each"):
         IINSpec(**{**ok, "policy_anchors": ((0.5,) * 3,)})
+
+
+@pytest.mark.parametrize("arch,window,readout", [("lstm", None, "mean"), ("ff", 3, "mean"),
+                                                 ("lstm", None, "last")])
+def test_estimate_arrays_equal_estimate_per_vehicle(arch: str, window: int | None, readout: str) -> None:
+    # the live view's one gather gives every vehicle the numbers estimate() gives it:
+    # live ones (several step counts), a finished one (its final estimate), unseen ones
+    ts = pairs_from_frame(make_frame([9, 9, 9], seed=4))
+    online = OnlineIIN(tiny_net(arch=arch, seed=4, readout=readout), window=window, capacity=2)
+    x = ts.x
+    for t in range(6):
+        ids = ["a", "b"] if t < 2 else ["a", "b", "c"]
+        online.update(ids, x[[0, 1, 2][: len(ids)]] + 0.01 * t)
+    online.finish(["b"])
+    ids = ["c", "zz", "a", "b", "never"]
+    mu, sigma, steps = online.estimate_arrays(ids)
+    assert mu.shape == sigma.shape == (5, N_CHAR) and steps.tolist() == [4, 0, 6, 6, 0]
+    for i, vid in enumerate(ids):
+        est = online.estimate(vid)
+        if est is None:
+            assert np.isnan(mu[i]).all() and np.isnan(sigma[i]).all()
+        else:
+            np.testing.assert_array_equal(mu[i], est.mu)
+            np.testing.assert_array_equal(sigma[i], est.sigma)
+            assert steps[i] == est.steps

@@ -201,6 +201,42 @@ class OnlineIIN:
         avg = self.sums[s] / d
         return Estimate(avg[: self.n].copy(), avg[self.n:].copy(), cnt)
 
+    def estimate_arrays(self, ids: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The estimates of ``ids`` at once, as arrays: ``mu``, ``sigma`` (n, N) and
+        ``steps`` (n,) — the same numbers as :meth:`estimate`, a row of NaN (and 0 steps)
+        where :meth:`estimate` gives ``None``. One gather for a live view's every frame."""
+        m = len(ids)
+        out = np.full((m, 2 * self.n), np.nan)
+        steps = np.zeros(m, dtype=np.int64)
+        slot = self._slot
+        rows: list[int] = []
+        where: list[int] = []
+        for i, vid in enumerate(ids):
+            s = slot.get(vid)
+            if s is not None:
+                rows.append(s)
+                where.append(i)
+            else:
+                est = self.final.get(vid)
+                if est is not None:
+                    out[i, : self.n] = est.mu
+                    out[i, self.n:] = est.sigma
+                    steps[i] = est.steps
+        if rows:
+            r = np.asarray(rows, dtype=np.int64)
+            w = np.asarray(where, dtype=np.int64)
+            cnt = self.counts[r]
+            if self.last:
+                d = np.ones(len(r))
+            elif self.window:
+                d = np.minimum(cnt, self.window).astype(float)
+            else:
+                d = cnt.astype(float)
+            seen = cnt > 0
+            out[w[seen]] = self.sums[r[seen]] / d[seen, None]
+            steps[w[seen]] = cnt[seen]
+        return out[:, : self.n], out[:, self.n:], steps
+
     def finish(self, ids: list[str], keep: bool = True) -> dict[str, Estimate]:
         """Vehicles that left: free their slots; returns their final estimates (kept in
         :attr:`final` too unless ``keep=False``, which holds nothing for them)."""

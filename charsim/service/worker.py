@@ -30,6 +30,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 log = logging.getLogger(__name__)
 
 Emit = Callable[[tuple], None]
@@ -126,21 +128,36 @@ class SessionWorker:
         return live.online.estimate(vid) if live is not None else None
 
     def frame(self) -> dict[str, Any]:
-        """Every vehicle now with its live estimate, and the last step's events."""
+        """Every vehicle now with its live estimate, and the last step's events.
+
+        Built column-wise (one gather of the estimates, NumPy rounding): it is built every
+        step a stream subscriber listens, on the worker's own clock.
+        """
         if self.done and self._final is not None:
             return self._final[1]
         snap = self.session.world.snapshot()
-        vehicles = []
-        for i, vid in enumerate(snap.ids):
-            kind = snap.kind[i]
-            est = self._estimate(vid)  # every observed vehicle (observer.targets)
-            vehicles.append({
-                "id": vid, "kind": kind, "x": _r(snap.x[i], 2), "y": _r(snap.y[i], 2),
-                "angle": _r(snap.angle[i], 1), "speed": _r(snap.speed[i], 3), "lane": snap.lane[i],
-                "c_mu_hat": [_r(v) for v in est.mu] if est is not None else None,
-                "c_sigma_hat": [_r(v) for v in est.sigma] if est is not None else None,
-                "steps_seen": int(est.steps) if est is not None else 0,
-            })
+        ids = snap.ids
+        live = self.session.hooks.get("inference")
+        n = len(ids)
+        if live is not None and n:
+            mu, sigma, seen = live.online.estimate_arrays(ids)
+            has = (seen > 0).tolist()
+            mus = np.round(mu, 4).tolist()
+            sigmas = np.round(sigma, 4).tolist()
+            seen_l = seen.tolist()
+        else:
+            has, mus, sigmas, seen_l = [False] * n, [None] * n, [None] * n, [0] * n
+        xs = np.round(np.asarray(snap.x, dtype=float), 2).tolist()
+        ys = np.round(np.asarray(snap.y, dtype=float), 2).tolist()
+        angles = np.round(np.asarray(snap.angle, dtype=float), 1).tolist()
+        speeds = np.round(np.asarray(snap.speed, dtype=float), 3).tolist()
+        vehicles = [
+            {"id": vid, "kind": kind, "x": x, "y": y, "angle": ang, "speed": sp, "lane": lane,
+             "c_mu_hat": m if h else None, "c_sigma_hat": sg if h else None,
+             "steps_seen": k if h else 0}
+            for vid, kind, x, y, ang, sp, lane, h, m, sg, k in zip(
+                ids, snap.kind, xs, ys, angles, speeds, snap.lane, has, mus, sigmas, seen_l)
+        ]
         events = [{"vehicle_id": v, "event": e} for v, e in snap.events]
         return {"step": snap.step, "time": _r(snap.time), "vehicles": vehicles, "events": events,
                 "wall_time": time.time()}

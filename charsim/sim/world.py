@@ -61,6 +61,7 @@ log = logging.getLogger(__name__)
 CONTROLLED_TYPE = "charsim_rl"
 BACKGROUND_TYPE = "background"
 _SPEED_VAR = 0x40  # traci.constants.VAR_SPEED, a subscribed value
+_ROAD_VAR, _LANE_VAR = 0x50, 0x51  # VAR_ROAD_ID, VAR_LANE_ID, subscribed too
 _FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
 
 
@@ -704,15 +705,25 @@ class World:
         lane: list[str] = []
         edge: list[str] = []
         agents = self.agents
+        # speed, lane and edge of every observed vehicle are in this step's subscription
+        # results already (read once per step); position and angle are not subscribed
+        subs = self._bulk()
+        get_pos, get_angle = veh.getPosition, veh.getAngle
         for vid in ids:
             kinds.append("controlled" if vid in agents else self.kind_of(vid))
-            px, py = veh.getPosition(vid)
+            px, py = get_pos(vid)
             x.append(px)
             y.append(py)
-            angle.append(veh.getAngle(vid))
-            speed.append(veh.getSpeed(vid))
-            lane.append(veh.getLaneID(vid))
-            edge.append(veh.getRoadID(vid))
+            angle.append(get_angle(vid))
+            r = subs.get(vid)
+            if r is not None:
+                speed.append(r[_SPEED_VAR])
+                lane.append(r[_LANE_VAR])
+                edge.append(r[_ROAD_VAR])
+            else:
+                speed.append(veh.getSpeed(vid))
+                lane.append(veh.getLaneID(vid))
+                edge.append(veh.getRoadID(vid))
         events: list[tuple[str, str]] = []
         if self.step_count:
             sim = api.simulation
