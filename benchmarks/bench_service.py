@@ -44,20 +44,32 @@ def _cfg(total: int) -> dict[str, Any]:
     return cfg.model_dump(mode="json")
 
 
-def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
-    from charsim.config import build_config
-    from charsim.session import Session
+# Sessions get this many steps more than are timed: the timed steps never include the
+# session's end (the run directory's final save, figures included), which the in-process
+# baseline does not do either.
+SPARE_STEPS = 100
 
-    s = Session(build_config(_cfg(total)))
+
+def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
+    import tempfile
+
+    from charsim.config import build_config
+    from charsim.pipeline import build_session
+
+    # the very session a service worker runs: live inference on, records streamed to a
+    # run directory (charsim/service/worker.py), so the ratio is the service's own cost
+    steps = total - warmup
+    s = build_session(build_config(_cfg(total + SPARE_STEPS), source="session"))
+    tmp = tempfile.TemporaryDirectory()
+    s.record_to(Path(tmp.name) / "run", overwrite=True, in_place=True)
     with s:
         for _ in range(warmup):
             s.step()
         t = time.perf_counter()
-        n = 0
-        while not s.finished:
+        for _ in range(steps):
             s.step()
-            n += 1
-        q.put(n / (time.perf_counter() - t))
+        q.put(steps / (time.perf_counter() - t))
+    tmp.cleanup()
 
 
 def bench_inproc(total: int, warmup: int) -> float:
@@ -101,7 +113,7 @@ def bench_service(url: str, total: int, warmup: int, n: int) -> tuple[float, lis
     from charsim.client import Client
 
     c = Client(url)
-    c.create("default", overrides={**OVERRIDES, "sim.steps": total})
+    c.create("default", overrides={**OVERRIDES, "sim.steps": total + SPARE_STEPS})
     c.step(warmup)
     lat: list[float] = []
     done = threading.Event()
@@ -164,10 +176,13 @@ def bench_infer(url: str, vehicles: int = 100, messages: int = 200) -> tuple[flo
     net = load_iin(shipped_iin_path("lstm"))
     online = OnlineIIN(net)
     dec = np.ones(vehicles, dtype=bool) if net.spec.uses_decisions else None
-    t = time.perf_counter()
-    for m in range(messages):
-        online.update(ids, np.concatenate([o[m], a[m]], axis=1).astype(np.float32), dec)
-    local = messages / (time.perf_counter() - t)
+    from charsim.parallel import threads_limited
+
+    with threads_limited(1):  # as the service runs it (one BLAS thread)
+        t = time.perf_counter()
+        for m in range(messages):
+            online.update(ids, np.concatenate([o[m], a[m]], axis=1).astype(np.float32), dec)
+        local = messages / (time.perf_counter() - t)
     with Client(url) as c, c.infer_stream() as s:
         s.push(0, [{"id": v, "o": o[0, i], "a": a[0, i]} for i, v in enumerate(ids)])
         t = time.perf_counter()
@@ -205,6 +220,10 @@ def main() -> None:
                 "latency_ms_p50": float(np.percentile(lat, 50)),
                 "latency_ms_p99": float(np.percentile(lat, 99)), "frames": len(lat),
             })
+            res["goals"] = [{
+                "goal": "lockstep session through the service (10 steps/request, a subscriber "
+                        "on) <= 1.3x the same Session in-process",
+                "ratio": res["overhead_n10"], "limit": 1.3, "met": bool(res["overhead_n10"] <= 1.3)}]
             res["scaling"] = bench_scaling(url, args.max_sessions, args.scaling_seconds)
             local, remote = bench_infer(url)
             res.update({"infer_inproc_updates_per_s": local, "infer_stream_updates_per_s": remote,

@@ -6,8 +6,15 @@ RL-controlled vehicles. Cases:
 
 - ``raw``   : the same demand inserted, SUMO drives everyone, only ``simulationStep()``
 - ``world5``: the same with one decision every 0.5 s (action held over 5 steps)
+- ``world_reads`` (traci): ``world`` with nothing subscribed, every value read by a call
+  of its own (how the world read SUMO before its bulk reads), the baseline of the
+  subscription speed-up
 - ``world`` : observe every controlled vehicle + apply its action (IDM on the
               observation, capped by SUMO's safe speed so nobody crashes) + rewards, every step
+
+The world step is observe + act + rewards: the controller's own decision (the policy's
+stand-in) is timed apart and left out of the world's seconds (column ``ctrl ms``; the
+full pipeline with the policy and the IIN is ``bench_scale.py``'s).
 
 Prints a table and writes JSON (``--json FILE``). The goal of the core issue: world
 overhead <= 3x raw SUMO (ratio of seconds per step, libsumo).
@@ -20,12 +27,15 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import queue
 import sys
 import time
 
 
 def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None:
+    label = kind
     # kind: raw | world (decide every 0.1 s step) | world5 (decide every 0.5 s, action held)
+    # | world_reads (world, nothing subscribed: the per-vehicle reads of before, traci)
     from charsim.config import build_config
     from charsim.controllers import IdmController
     from charsim.sim.world import World
@@ -41,6 +51,13 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
     ctrl = IdmController(T=1.0, s0=2.5)
     ctrl.reset(1)
     w = World(cfg, controller_drives=(kind != "raw"))
+    if kind == "world_reads":
+        # the world as it read SUMO before subscriptions: nothing subscribed, so every
+        # vehicle's values come by single calls (ObservationBuilder._read, the fallback)
+        from charsim.sim.observation import ObservationBuilder
+
+        ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
+        kind = "world"
     w.start()
     w.run_to(warmup)
     # time spent inside SUMO's own step, to split each case into SUMO and world overhead
@@ -61,6 +78,7 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         api.simulationStep = timed_step
     n_ctrl = 0
     n_veh = 0
+    ctrl_s = 0.0
     t0 = time.perf_counter()
     if kind == "raw":
         for _ in range(steps):
@@ -70,13 +88,17 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
     else:
         for _ in range(steps // w.repeat):
             ob = w.observe()
-            w.act(ob.ids, ctrl.act(ob))
+            tc = time.perf_counter()
+            u = ctrl.act(ob)  # the controller is the policy's stand-in, not the world: timed apart
+            ctrl_s += time.perf_counter() - tc
+            w.act(ob.ids, u)
             w.advance()
             n_veh += w.vehicle_count() * w.repeat
             n_ctrl += len(ob) * w.repeat
     dt = time.perf_counter() - t0
     w.close()
-    q.put({"kind": kind, "backend": backend, "steps": steps, "seconds": dt, "sumo_seconds": sumo_s[0],
+    q.put({"kind": label, "backend": backend, "steps": steps, "seconds": dt - ctrl_s,
+           "controller_seconds": ctrl_s, "sumo_seconds": sumo_s[0],
            "steps_per_s": steps / dt, "mean_vehicles": n_veh / steps,
            "mean_controlled": n_ctrl / steps})
 
@@ -89,7 +111,13 @@ def run_case(kind: str, backend: str, steps: int, warmup: int, repeat: int = 1) 
         q: mp.Queue = ctx.Queue()
         p = ctx.Process(target=_case, args=(kind, backend, steps, warmup, q))
         p.start()
-        res = q.get(timeout=1800)
+        while True:
+            try:
+                res = q.get(timeout=5)
+                break
+            except queue.Empty:
+                if not p.is_alive():
+                    raise RuntimeError(f"case {kind}/{backend} crashed (exit code {p.exitcode})") from None
         p.join()
         if best is None or res["seconds"] < best["seconds"]:
             best = res
@@ -105,8 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="best of N runs per case (libsumo)")
     ap.add_argument("--json", type=str, default=None)
     args = ap.parse_args(argv)
+    cases = [(b, k) for b in ("libsumo", "traci") for k in ("raw", "world", "world5")]
+    cases.append(("traci", "world_reads"))
     results = [run_case(k, b, args.steps, args.warmup, args.repeat if b == "libsumo" else 1)
-               for b in ("libsumo", "traci") for k in ("raw", "world", "world5")]
+               for b, k in cases]
     by = {(r["backend"], r["kind"]): r for r in results}
     ratios = {
         "world_over_raw_libsumo": by[("libsumo", "raw")]["steps_per_s"] / by[("libsumo", "world")]["steps_per_s"],
@@ -114,16 +144,20 @@ def main(argv: list[str] | None = None) -> int:
         "world_over_raw_traci": by[("traci", "raw")]["steps_per_s"] / by[("traci", "world")]["steps_per_s"],
         "traci_over_libsumo_world": by[("libsumo", "world")]["steps_per_s"] / by[("traci", "world")]["steps_per_s"],
         "traci_over_libsumo_raw": by[("libsumo", "raw")]["steps_per_s"] / by[("traci", "raw")]["steps_per_s"],
+        # the traci world step with subscriptions over the same world reading every vehicle
+        # by single calls (what it did before the bulk reads)
+        "traci_subscriptions_speedup": by[("traci", "world")]["steps_per_s"]
+        / by[("traci", "world_reads")]["steps_per_s"],
     }
     for r in results:
         r["total_over_sumo_step"] = r["seconds"] / r["sumo_seconds"]
         ratios[f"{r['kind']}_total_over_own_sumo_step_{r['backend']}"] = r["total_over_sumo_step"]
     print(f"{'backend':8} {'case':7} {'steps/s':>9} {'ms/step':>8} {'SUMO ms':>8} {'total/SUMO':>10} "
-          f"{'vehicles':>9} {'controlled':>10}")
+          f"{'ctrl ms':>8} {'vehicles':>9} {'controlled':>10}")
     for r in results:
         print(f"{r['backend']:8} {r['kind']:7} {r['steps_per_s']:9.1f} {1000 / r['steps_per_s']:8.3f} "
               f"{1000 * r['sumo_seconds'] / r['steps']:8.3f} {r['total_over_sumo_step']:10.2f} "
-              f"{r['mean_vehicles']:9.1f} {r['mean_controlled']:10.1f}")
+              f"{1000 * r.get('controller_seconds', 0.0) / r['steps']:8.3f} {r['mean_vehicles']:9.1f} {r['mean_controlled']:10.1f}")
     print()
     for k, v in ratios.items():
         print(f"{k:28} {v:6.2f}x")
@@ -132,10 +166,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ngoal world/raw (libsumo) <= 3x: {'met' if goal else 'NOT met'} (separate raw run); "
           f"{'met' if in_run else 'NOT met'} (world step / its own SUMO step, same traffic)")
     # issue 24: the world step within 2x its own SUMO step at 0.1 s decisions, 1.3x at 0.5 s
-    goals = {"world<=2x_own_sumo_step_libsumo": ratios["world_total_over_own_sumo_step_libsumo"] <= 2.0,
-             "world5<=1.3x_own_sumo_step_libsumo": ratios["world5_total_over_own_sumo_step_libsumo"] <= 1.3}
-    for name, ok in goals.items():
-        print(f"goal {name}: {'met' if ok else 'NOT met'}")
+    rows = [
+        ("world step <= 2x its own SUMO step, 0.1 s decisions (libsumo)",
+         ratios["world_total_over_own_sumo_step_libsumo"], 2.0, "le"),
+        ("world step <= 1.3x its own SUMO step, 0.5 s decisions (libsumo)",
+         ratios["world5_total_over_own_sumo_step_libsumo"], 1.3, "le"),
+        ("traci world step with subscriptions >= 3x faster than by single calls",
+         ratios["traci_subscriptions_speedup"], 3.0, "ge"),
+        ("world step <= 3x a separate raw SUMO run (libsumo; the core issue's goal)",
+         ratios["world_over_raw_libsumo"], 3.0, "le"),
+    ]
+    goals = [{"goal": g, "ratio": r, "limit": lim,
+              "met": bool(r <= lim if how == "le" else r >= lim)} for g, r, lim, how in rows]
+    for g in goals:
+        print(f"goal {g['goal']}: {'met' if g['met'] else 'NOT met'} ({g['ratio']:.2f}x)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"results": results, "ratios": ratios, "goal_met": goal,

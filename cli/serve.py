@@ -122,6 +122,11 @@ def register(app: typer.Typer) -> None:
                                 ws_per_message_deflate=False, timeout_graceful_shutdown=5,
                                 lifespan="on")
         server = uvicorn.Server(config)
+        # the API process's own numeric work (the inference endpoints) is small batches
+        # per message: one BLAS thread, as in the session workers (Session(threads=1))
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1)
         try:
             server.run(sockets=[sock])
         except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled, after shutdown
