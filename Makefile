@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-iin paper-noise
+.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-iin paper-noise sumo-drivers
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -77,6 +77,11 @@ paper-noise: $(STAMP)
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_lstm.train.yaml --noise 0.1 --epochs 40 --out runs/models/iin_lstm_noise0.1 --overwrite
 	$(VENV)/bin/charsim train iin --data $(IIN_DATA)/train.parquet --config charsim/models/iin_ff.train.yaml --noise 0.1 --out runs/models/iin_ff_noise0.1 --overwrite
 	$(VENV)/bin/charsim eval paper --table1-only --noise 0.1 --held-out $(IIN_DATA)/held.parquet --lstm runs/models/iin_lstm_noise0.1 --ff runs/models/iin_ff_noise0.1 --out reports/paper_noise0.1 --overwrite
+
+# What SUMO's own drivers (the background Krauss types, IDM, ACC) read as, 50 vehicles per
+# type (10-25 min on 2 cores, by how busy they are): reports/sumo_drivers/REPORT.md
+sumo-drivers: $(STAMP)
+	$(VENV)/bin/charsim eval drivers --out reports/sumo_drivers --workers 2 --overwrite
 
 # Every speed and memory goal (world step, online IIN, scale curve, memory, service) from
 # one run, as met / not met with ratios; benchmarks are not tests (BENCH_OPTS=--quick).

@@ -211,6 +211,92 @@ def iin(
         write_json(out, rep)
 
 
+
+@app.command("drivers")
+@errors_to_exit
+def drivers(
+    out: Path | None = typer.Option(None, "--out", "-o", help="Report directory (new or empty) [default: runs/drivers-<timestamp>]."),
+    vehicles: int = typer.Option(50, "--vehicles", "-n", help="Vehicles per driver type [veh], >= 1."),
+    seed: int = typer.Option(1, "--seed", help="Root seed of every run (same arrivals and routes for every type), >= 0."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Driver types simulated in parallel [processes], >= 1."),
+    types: str | None = typer.Option(None, "--types", help="Comma list of driver types or models (krauss, idm, acc) [default: all]."),
+    config: str | None = typer.Option(None, "--config", "-c", help="Base scenario YAML or shipped name [default: default]."),
+    density: float | None = typer.Option(None, "--density", help="Arrivals per entry [veh/h per entry], > 0 [default: the scenario's]."),
+    iin_: Path | None = typer.Option(None, "--iin", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
+    min_steps: int = typer.Option(100, "--min-steps", help="Shortest observation of a counted vehicle [steps], >= 1."),
+    max_steps: int = typer.Option(6000, "--max-steps", help="Longest run per driver type [steps], >= 1."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out (only once the new report is complete)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, only the result."),
+) -> None:
+    """What SUMO's own drivers read as: ĉ per driver type (Krauss, IDM, ACC), no policy.
+
+    One run per driver type, every vehicle a SUMO driver of that type, inferred by the
+    online IIN; writes OUT/REPORT.md, drivers.png, types.csv, vehicles.csv, summary.json.
+    """
+    import math
+    from datetime import datetime
+
+    from charsim.cli.run import resolve_config
+    from charsim.config import override
+    from charsim.evaluation.drivers import driver_types, drivers_report
+    from charsim.io import check_out_dir
+
+    checks = {"--vehicles": (vehicles, "an integer >= 1", vehicles >= 1),
+              "--seed": (seed, "an integer >= 0", seed >= 0),
+              "--workers": (workers, "an integer >= 1", workers >= 1),
+              "--min-steps": (min_steps, "an integer >= 1", min_steps >= 1),
+              "--max-steps": (max_steps, "an integer >= 1", max_steps >= 1),
+              "--density": (density, "a finite number > 0",
+                            density is None or (math.isfinite(density) and density > 0))}
+    for opt, (v, valid, ok) in checks.items():  # name the option, before any work starts
+        if not ok:
+            raise ValueError(f"{opt} {v}; need {valid}")
+    cfg = resolve_config(config or "default")
+    cfg = override(cfg, **{"sim.seed": seed, "demand.density": density,
+                           "inference.model": str(iin_) if iin_ is not None else None})
+    chosen = driver_types(types.split(",") if types is not None else None, cfg.vtypes)
+    out_dir = out or Path("runs") / datetime.now().strftime("drivers-%Y%m%d-%H%M%S")
+    check_out_dir(out_dir, overwrite)
+    on_interrupt(f"workers and SUMO stopped; nothing was written to '{out_dir}'")
+    progress = Progress(TextColumn("[bold]eval drivers[/]"), BarColumn(),
+                        TextColumn("{task.completed}/{task.total} driver types"),
+                        TextColumn("{task.fields[info]}", markup=False), TimeElapsedColumn(),
+                        TimeRemainingColumn(), console=console, disable=quiet)
+    command = " ".join(["charsim eval drivers", f"--out {out_dir}", f"--vehicles {vehicles}",
+                        f"--seed {seed}", f"--workers {workers}"] + [f"{o} {v}" for o, v in (
+        ("--types", types), ("--config", config), ("--density", density), ("--iin", iin_),
+        ("--min-steps", min_steps if min_steps != 100 else None),
+        ("--max-steps", max_steps if max_steps != 6000 else None)) if v is not None])
+    with progress:
+        task = progress.add_task("drivers", total=len(chosen), info="")
+        summ = drivers_report(out_dir, cfg, chosen, vehicles=vehicles, min_steps=min_steps,
+                              max_steps=max_steps, workers=workers, overwrite=overwrite,
+                              command=command,
+                              progress=lambda k, n, name: progress.update(task, completed=k, info=name))
+    t = Table(title=f"what SUMO's drivers read as — {summ['vehicles_min_per_type']}+ vehicles per type, seed {summ['seed']}")
+    for c in ("type", "model", "speedFactor", "tau [s]", "veh", "ĉ1 mean ± std", "ĉ2 mean ± std", "ĉ3 mean ± std"):
+        t.add_column(c, justify="left" if c in ("type", "model") else "right")
+    for r in summ["types"]:
+        cells = [escape(r["driver_type"]), r["family"], f"{r['speed_factor']:g}", f"{r['tau']:g}", str(r["vehicles"])]
+        for j in (1, 2, 3):
+            m, sd = r[f"c_mu_hat_{j}_mean"], r[f"c_mu_hat_{j}_std"]
+            cells.append(f"{m:.3f} ± {sd:.3f}" if sd is not None else f"{m:.3f}")
+        t.add_row(*cells)
+    console.print(t)
+
+    def tau(v: float | None) -> str:
+        return "-" if v is None else f"{v:+.3f}"
+
+    console.print(f"Kendall tau-b over {len(summ['types'])} types: mean ĉ1 vs speedFactor "
+                  f"{tau(summ['tau_c1_speed_factor'])} ({_ok(summ['goal_c1_met'])} >= {summ['goal_tau']:g}), "
+                  f"mean ĉ2 vs tau {tau(summ['tau_c2_tau'])} ({_ok(summ['goal_c2_met'])} >= {summ['goal_tau']:g})",
+                  highlight=False)
+    if summ["types_short"]:
+        console.print(f"warning: fewer than {vehicles} vehicles within {max_steps} steps for "
+                      f"{', '.join(summ['types_short'])}; raise --max-steps", highlight=False)
+    console.print(f"report in [bold]{escape(str(out_dir))}[/] (REPORT.md, drivers.png, types.csv, "
+                  f"vehicles.csv, summary.json), {summ['wall_time_s'] / 60:.1f} min")
+
 def _int_list(text: str, opt: str, low: int = 0) -> list[int]:
     try:
         vals = [int(s) for s in text.split(",") if s.strip()]

@@ -6,6 +6,7 @@
 - :mod:`~charsim.evaluation.iin`: the IIN's measured bar (``charsim eval iin``).
 - :mod:`~charsim.evaluation.sweep`: sweeps over traffic densities (``charsim eval densities``).
 - :mod:`~charsim.evaluation.paper`: the paper reproduction (``charsim eval paper``).
+- :mod:`~charsim.evaluation.drivers`: what SUMO's own drivers read as (``charsim eval drivers``).
 
 Nothing below this package imports it; the CLI (and the service) on top do.
 """
