@@ -218,7 +218,8 @@ def test_run_selects_first_arrivals_by_departure_and_is_deterministic() -> None:
     from charsim.cli.run import resolve_config
 
     cfg = resolve_config("default")
-    fast, slow = driver_types(["bg_aggressive", "bg_timid"])
+    slow, fast = driver_types(["bg_aggressive", "bg_timid"])  # in the list's order
+    assert (slow.name, fast.name) == ("bg_timid", "bg_aggressive")
     res = {}
     for d in (fast, slow):
         res[d.name] = run_driver_type(DriverJob(d, cfg, vehicles=6, min_steps=100,

@@ -141,12 +141,14 @@ def _commands(tmp: Path, out: Path) -> dict[str, list[str]]:  # keys: WRITERS
         "eval policy": ["eval", "policy", "--seeds", "5", "--steps", "5", "--out", str(out / "r.json")],
         "eval iin": ["eval", "iin", "--data", str(data), "--n", "2", "--out", str(out / "r.json")],
         "eval paper": ["eval", "paper", "--quick", "--out", str(out / "paper")],
+        "eval drivers": ["eval", "drivers", "--vehicles", "1", "--types", "bg_timid",
+                         "--out", str(out / "drivers"), "--quiet"],
         "net build": ["net", "build", "--out", str(out / "n.net.xml")],
     }
 
 
 WRITERS = ["run", "infer", "data generate", "train iin", "train policy", "eval policy", "eval iin",
-           "eval paper", "net build"]
+           "eval paper", "eval drivers", "net build"]
 
 
 @pytest.mark.parametrize("cmd", WRITERS)
