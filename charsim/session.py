@@ -32,6 +32,7 @@ from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
 from charsim.records import CHUNK_STEPS, RecordTable
+from charsim.sim.backend import Connection
 from charsim.sim.world import WatchedStep, World
 from charsim.types import Observation, Transition, VehicleRecord
 
@@ -72,14 +73,19 @@ class Session:
         record: keep per-step rows for :meth:`steps_frame` / :meth:`save` and the rows of
             :meth:`vehicles_frame`; ``False`` keeps only what :meth:`summary` needs.
         hooks: hooks to attach, by name (see :meth:`add_hook`).
+        connection: run on this connection to a SUMO someone else started
+            (:meth:`Connection.attach <charsim.sim.backend.Connection.attach>`) instead of
+            starting one; ``stride`` SUMO steps make one session step.
     """
 
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
-                 record: bool = True, hooks: dict[str, Hook] | None = None) -> None:
+                 record: bool = True, hooks: dict[str, Hook] | None = None,
+                 connection: Connection | None = None, stride: int = 1) -> None:
         self.cfg = cfg
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
-        self.world = World(cfg, controller_drives=self.controller.drives)
+        self.world = World(cfg, controller_drives=self.controller.drives, connection=connection,
+                           stride=stride)
         # vehicles that ended leave the world after each step; their vehicles.parquet rows
         # go to _done (streamed with the other records after record_to)
         self.world.release_finished = True

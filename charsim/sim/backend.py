@@ -43,7 +43,12 @@ class Connection:
         tc: the TraCI constants module.
         backend: ``"libsumo"`` or ``"traci"``.
         port: the TraCI port (``None`` for libsumo).
+        attached: joined a SUMO someone else started (:meth:`attach`); never stopped here.
     """
+
+    attached = False
+    #: How long closing an attached connection may wait for SUMO's answer [s].
+    CLOSE_TIMEOUT_S = 5.0
 
     def __init__(self, backend: str, cmd: list[str], port: int | None = None,
                  num_clients: int = 1, order: int = 1, client_timeout: float = 60.0) -> None:
@@ -113,6 +118,7 @@ class Connection:
         self.backend = "traci"
         self.port = int(port)
         self.num_clients = 2  # at least: someone else runs SUMO; leave() never stops it
+        self.attached = True
         self._closed = False
         _label_counter[0] += 1
         self.label = f"charsim-attach-{_label_counter[0]}"
@@ -155,6 +161,9 @@ class Connection:
         To end a co-simulation normally, :meth:`leave` first."""
         if self._closed:
             return
+        if self.attached:  # someone else's SUMO: only our connection ends
+            self.leave()
+            return
         self._closed = True
         proc = getattr(self.api, "_process", None) if self.backend == "traci" else None
         try:
@@ -186,9 +195,17 @@ class Connection:
             return
         self._closed = True
         try:
+            sock = getattr(self.api, "_socket", None)
+            if sock is not None:  # an interrupted exchange must not leave us waiting for SUMO
+                sock.settimeout(self.CLOSE_TIMEOUT_S)
             self.api.close(wait=False)
         except Exception as exc:
             log.debug("leaving the co-simulation: %s", exc)
+            try:
+                if sock is not None:
+                    sock.close()
+            except OSError:
+                pass
         log.info("left the co-simulation on port %s; SUMO runs on for the other clients",
                  self.port)
 

@@ -73,11 +73,21 @@ class World:
             controller): the world observes them and reports their realised actions.
     """
 
-    def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True) -> None:
+    def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True,
+                 connection: Connection | None = None, stride: int = 1) -> None:
         from charsim.network import default_net, inspect_net, shipped_file
 
         self.cfg = cfg
         self.controller_drives = controller_drives
+        self._adopted = connection
+        """A connection to a SUMO someone else runs (:meth:`Connection.attach`): the world
+        uses it instead of starting SUMO, adds no routes or vTypes to it and adopts the
+        vehicles already driving there."""
+        self.attached = connection is not None
+        self.stride = int(stride)
+        """SUMO steps per world step (attach: SUMO's step length divides the world's)."""
+        if self.stride < 1:
+            raise ConfigError(f"stride {stride} is not valid; valid: a whole number >= 1")
         net_path = Path(cfg.net) if cfg.net else default_net()
         self.net_info = inspect_net(net_path, allow_uturn=cfg.demand.allow_uturn)
         self.net_path = Path(self.net_info.path)
@@ -143,6 +153,16 @@ class World:
 
     def start(self, seed: int | None = None) -> World:
         """Start SUMO (or reload it in place with a new seed if already running)."""
+        if self.attached:
+            if self.conn is None:
+                if self._adopted is None or self._adopted.closed:
+                    raise SimulationError("the attached SUMO connection is closed; attach again")
+                self.conn = self._adopted
+                self.time = float(self.api.simulation.getTime())
+                self._setup_routes()
+                for vid in self.api.vehicle.getIDList():  # driving before charsim came
+                    self._departed(vid)
+            return self
         if seed is not None:
             self._reset_state(seed)
         args = self._sumo_args()
@@ -199,21 +219,27 @@ class World:
         self._other_routes: dict[tuple[str, ...], RouteGeom] = {}
         self._ring_of = {e: k for k, rb in enumerate(info.roundabouts) for e in rb.edges
                          if e in info.ring_edges}
+        if self.attached:  # someone else's SUMO: its vehicles bring their own routes
+            routes = []
         for i, r in enumerate(routes):
             rid = f"r{i}_{r.entry}_{r.exit}"
             api.route.add(rid, list(r.edges))
             self.routes[rid] = self._route_geom(rid, tuple(r.edges))
             self.routes_by_entry.setdefault(r.entry, []).append(rid)
         self.entries = sorted(self.routes_by_entry)
-        try:
-            self._accel_max = float(api.vehicletype.getAccel(CONTROLLED_TYPE))
-            self._decel_max = float(api.vehicletype.getDecel(CONTROLLED_TYPE))
-            self._min_gap = float(api.vehicletype.getMinGap(CONTROLLED_TYPE))
-            self._vmax = float(api.vehicletype.getMaxSpeed(CONTROLLED_TYPE))
-        except self._sumo_errors:
-            raise ConfigError(
-                f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
-            ) from None
+        if self.attached:  # the scale of the actions the IIN learnt: charsim's vType, from its file
+            self._accel_max, self._decel_max, self._min_gap, self._vmax = \
+                controlled_vtype(self.vtypes_path)
+        else:
+            try:
+                self._accel_max = float(api.vehicletype.getAccel(CONTROLLED_TYPE))
+                self._decel_max = float(api.vehicletype.getDecel(CONTROLLED_TYPE))
+                self._min_gap = float(api.vehicletype.getMinGap(CONTROLLED_TYPE))
+                self._vmax = float(api.vehicletype.getMaxSpeed(CONTROLLED_TYPE))
+            except self._sumo_errors:
+                raise ConfigError(
+                    f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
+                ) from None
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
                                                self.cfg.character.mode == "sampled", self.space.n,
                                                backend=self.cfg.sim.backend)
@@ -362,9 +388,25 @@ class World:
             veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
 
     def _sim_step(self) -> None:
-        api = self.api
         self._insert_demand()
         self._drive()
+        for _ in range(self.stride):  # attach: SUMO steps per world step
+            self._sumo_step()
+        self._obs_cache = None
+        self._watched_cache = None
+        self._subs = None
+        self.step_count += 1
+        if self._unwatched and self.step_count % OPT_IN_EVERY == 0:
+            for vid in [v for v in self._unwatched if self._opted_in(v)]:
+                self._start_watching(vid, self.records[vid])
+        if self.cfg.character.mode == "sampled":
+            for agent in self._active.values():
+                if self.time >= agent.next_resample:
+                    self._resample(agent)
+
+    def _sumo_step(self) -> None:
+        """One SUMO step and what happened in it: departures, collisions, teleports, ends."""
+        api = self.api
         try:
             if self._cosim:
                 # traci prints "Error! Vehicle ... is not known" on stdout for a subscribed
@@ -377,37 +419,10 @@ class World:
                 api.simulationStep()
         except self._sumo_errors as exc:
             raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
-        self._obs_cache = None
-        self._watched_cache = None
         self._subs = None
-        self.step_count += 1
         self.time = float(api.simulation.getTime())
         for vid in api.simulation.getDepartedIDList():
-            self.counts.inserted += 1
-            rec = self.records.get(vid)
-            if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
-                rec = VehicleRecord(vid, False, route_of(api, vid), kind="external",
-                                    order=self._n_inserted)
-                self._n_inserted += 1
-                self.records[vid] = rec
-            rec.depart_time = self.time
-            agent = self.agents.get(vid)
-            if agent is None:
-                if self._watch is not None:
-                    if self._watch == "all" or self._opted_in(vid):
-                        self._start_watching(vid, rec)
-                    else:
-                        self._unwatched.add(vid)
-            else:
-                self.counts.inserted_controlled += 1
-                agent.present = True
-                self._active[vid] = agent
-                if self.controller_drives:
-                    agent.safe_mode = self.cfg.control.guard != "none"
-                    api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
-                api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
-                agent.speed = api.vehicle.getSpeed(vid)
-                self._observation.subscribe(api.vehicle, vid)
+            self._departed(vid)
         for col in api.simulation.getCollisions():
             for vid in (col.collider, col.victim):
                 self._end(vid, "collision")
@@ -421,13 +436,35 @@ class World:
                     pass
         for vid in api.simulation.getArrivedIDList():
             self._end(vid, "arrived" if self._reached_end(vid) else "removed")
-        if self._unwatched and self.step_count % OPT_IN_EVERY == 0:
-            for vid in [v for v in self._unwatched if self._opted_in(v)]:
-                self._start_watching(vid, self.records[vid])
-        if self.cfg.character.mode == "sampled":
-            for agent in self._active.values():
-                if self.time >= agent.next_resample:
-                    self._resample(agent)
+
+    def _departed(self, vid: str) -> None:
+        """A vehicle entered the network: count and record it, and observe it as asked."""
+        api = self.api
+        self.counts.inserted += 1
+        rec = self.records.get(vid)
+        if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
+            rec = VehicleRecord(vid, False, route_of(api, vid), kind="external",
+                                order=self._n_inserted)
+            self._n_inserted += 1
+            self.records[vid] = rec
+        rec.depart_time = self.time
+        agent = self.agents.get(vid)
+        if agent is None:
+            if self._watch is not None:
+                if self._watch == "all" or self._opted_in(vid):
+                    self._start_watching(vid, rec)
+                else:
+                    self._unwatched.add(vid)
+        else:
+            self.counts.inserted_controlled += 1
+            agent.present = True
+            self._active[vid] = agent
+            if self.controller_drives:
+                agent.safe_mode = self.cfg.control.guard != "none"
+                api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
+            api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
+            agent.speed = api.vehicle.getSpeed(vid)
+            self._observation.subscribe(api.vehicle, vid)
 
     # ------------------------------------------------------------------ vehicles not driven
     def watch(self, targets: str) -> None:
@@ -743,3 +780,24 @@ class World:
                 if rec.depart_time is None:
                     self.counts.pending += 1
         return self.counts
+
+
+def controlled_vtype(path: Path) -> tuple[float, float, float, float]:
+    """accel, decel [m/s^2], minGap [m] and maxSpeed [m/s] of vType ``charsim_rl`` in a
+    vtypes file (SUMO's defaults for attributes it leaves out), read without SUMO.
+
+    Raises:
+        ConfigError: the file cannot be read or defines no ``charsim_rl``.
+    """
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as exc:
+        raise ConfigError(f"vtypes file '{path}' cannot be read: {exc}") from None
+    for vt in root.iter("vType"):
+        if vt.get("id") == CONTROLLED_TYPE:
+            # SUMO's passenger defaults: accel 2.6, decel 4.5, minGap 2.5, maxSpeed 55.55
+            return (float(vt.get("accel", 2.6)), float(vt.get("decel", 4.5)),
+                    float(vt.get("minGap", 2.5)), float(vt.get("maxSpeed", 55.55)))
+    raise ConfigError(f"vtypes file '{path}' does not define vType '{CONTROLLED_TYPE}'")
