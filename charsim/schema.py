@@ -13,6 +13,8 @@ Tables (see also ``docs/formats.md``):
   (:func:`read_metadata`).
 - **estimates** (``estimates.parquet`` of a run, ``charsim infer``): ``step``, ``time``,
   ``vehicle_id``, :func:`mu_hat_cols`, :func:`sigma_hat_cols` (a run's: and ``kind``).
+- **tracks** (``tracks.parquet`` of a run; one row per observed vehicle and step, every
+  kind): :data:`TRACK_COLUMNS`; ``charsim export --format interaction`` reads it.
 - **vehicles** (``vehicles.parquet``): :data:`VEHICLE_COLUMNS`, the true character
   (:func:`mu_cols`, :func:`sigma_cols`) of controlled vehicles and, with inference, the
   final estimate and ``steps_observed`` of every observed vehicle, ``accuracy`` and
@@ -48,6 +50,18 @@ RAW_COLUMNS = ("speed", "accel", "lane", "gap_leader", "time_gap_leader", "in_ri
 
 KEY_COLUMNS = ("step", "time", "vehicle_id")
 """The key of a per-step row: step index, simulation time at its start [s], SUMO id."""
+
+TRACK_COLUMNS = ("step", "time", "vehicle_id", "kind", "x", "y", "angle", "speed", "length",
+                 "width")
+"""Columns of ``tracks.parquet`` (a run's pose of every observed vehicle per step): the key,
+``kind``, the front bumper ``x``, ``y`` [m] in the network's coordinates, ``angle`` [deg,
+SUMO's: 0 = north, clockwise], ``speed`` [m/s], ``length``, ``width`` [m]."""
+
+INTERACTION_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy",
+                       "psi_rad", "length", "width")
+"""Columns of the INTERACTION dataset's CSV layout (``charsim export --format interaction``,
+``charsim replay --tracks``): the vehicle's centre ``x``, ``y`` [m], ``vx``, ``vy`` [m/s],
+heading ``psi_rad`` [rad, 0 = east, counter-clockwise], ``length``, ``width`` [m]."""
 
 VEHICLE_COLUMNS = ("vehicle_id", "controlled", "kind", "route", "depart_time", "end_time",
                    "outcome", "return")

@@ -195,6 +195,8 @@ class Session:
         self._wall += time.perf_counter() - t0
         step = SessionStep(self._index, w.time, ob, tr, decided, w.watched_step)
         self._index += 1
+        if self.record:
+            self._record_tracks(step)
         if len(ob):
             self._speed_sum += float(ob.raw["speed"].sum())
             self._speed_n += len(ob)
@@ -224,6 +226,7 @@ class Session:
         world records and agents, returns, vehicles that acted, and each hook's own
         ``live_state()``."""
         out = {"world.records": len(self.world.records), "world.agents": len(self.world.agents),
+               "world.dims": len(self.world.dims),
                "session.return": len(self._return), "session.acted": len(self._acted)}
         for name, hook in self.hooks.items():
             fn = getattr(hook, "live_state", None)
@@ -345,6 +348,26 @@ class Session:
         row["reward"] = tr.reward
         self.table("steps").append(row)
 
+    def _record_tracks(self, st: SessionStep) -> None:
+        """The pose of every observed vehicle at the step's start (``tracks.parquet``)."""
+        parts = [(st.observation, ["controlled"] * len(st.observation))]
+        if st.watched is not None:
+            parts.append((st.watched.observation, list(st.watched.kinds)))
+        dims = self.world.dims
+        for ob, kinds in parts:
+            n = len(ob)
+            if not n:
+                continue
+            lw = np.array([dims.get(v, (np.nan, np.nan)) for v in ob.ids], dtype=float).reshape(n, 2)
+            self.table("tracks", columns=list(schema.TRACK_COLUMNS)).append({
+                "step": np.full(n, st.index, dtype=np.int64),
+                "time": np.full(n, st.time - self.world.dt, dtype=np.float64),
+                "vehicle_id": np.array(ob.ids, dtype=object),
+                "kind": np.array(kinds, dtype=object),
+                "x": ob.raw["x"], "y": ob.raw["y"], "angle": ob.raw["angle"],
+                "speed": ob.raw["speed"], "length": lw[:, 0], "width": lw[:, 1],
+            })
+
     def steps_frame(self) -> pd.DataFrame:
         """Per-step records of every controlled vehicle (one row per vehicle and step)."""
         return self.table("steps").frame()
@@ -465,6 +488,7 @@ class Session:
                 if extra is not None and not extra.empty:
                     vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
             self.table("steps")  # every run has its steps table, if empty
+            self.table("tracks", columns=list(schema.TRACK_COLUMNS))
 
         def fill(d: Path) -> None:
             (d / "config.yaml").write_text(self.cfg.to_yaml())

@@ -93,13 +93,15 @@ def _root(
 
 
 def _mount() -> None:
-    from charsim.cli import data, evaluate, infer, net, run, serve, train
+    from charsim.cli import attach, data, evaluate, infer, net, run, serve, tracks, train
 
     app.add_typer(net.app, name="net", help="Build and check SUMO networks.")
     app.add_typer(train.app, name="train", help="Train models: the universal policy and the IIN.")
     app.add_typer(data.app, name="data", help="Generate trajectory datasets.")
     app.add_typer(evaluate.app, name="eval", help="Evaluate: the policy and IIN bars, the paper reproduction, density sweeps.")
     run.register(app)
+    attach.register(app)
+    tracks.register(app)
     infer.register(app)
     serve.register(app)
 

@@ -37,8 +37,9 @@ def register(app: typer.Typer) -> None:
         """Join someone else's SUMO (sumo-gui, another co-simulation) as one more TraCI
         client: drive nothing, observe and infer every vehicle there every 0.1 s, publish
         the estimates as vehicle parameters charsim.c_mu.<j>, and write the run directory
-        (estimates.parquet, vehicles.parquet, summary.json, estimates.png) when leaving: at
-        --steps, when SUMO ends, or on Ctrl-C / SIGTERM. The other SUMO is never stopped.
+        (estimates.parquet, vehicles.parquet, tracks.parquet, summary.json, estimates.png)
+        when leaving: at --steps, when SUMO has no vehicles left (running or pending) or
+        closes the connection, or on Ctrl-C / SIGTERM. The other SUMO is never stopped.
         """
         from charsim.errors import ConfigError, SimulationLost
         from charsim.io import check_out_dir
@@ -74,6 +75,8 @@ def register(app: typer.Typer) -> None:
                     ended = "sumo"  # SUMO ended the simulation (or died): leave, keep what was read
                 except KeyboardInterrupt:
                     ended = interrupt_signal_name()
+                if session.world.sumo_empty:
+                    ended = "empty"
                 session.leave()  # before writing: the other clients never wait for charsim's files
         except BaseException:
             session.abandon()
@@ -88,10 +91,11 @@ def register(app: typer.Typer) -> None:
         s = session.summary()
         by = (s.get("inference") or {}).get("by_kind") or {}
         seen = ", ".join(f"{e['vehicles']} {k}" for k, e in by.items() if e["vehicles"])
-        why = {"steps": f"after {s['steps']} steps", "sumo": "SUMO ended"}.get(ended, ended)
+        why = {"steps": f"after {s['steps']} steps", "sumo": "SUMO closed the connection",
+               "empty": "SUMO has no vehicles left"}.get(ended, ended)
         done = (f"left SUMO on {host}:{port} ({why}) at t={session.world.time:.1f} s; inferred "
                 f"{seen or 'no vehicle'}; results in {out_dir}")
-        if ended in ("steps", "sumo"):
+        if ended in ("steps", "sumo", "empty"):
             console.print(done, highlight=False)
             return
         raise interrupted(done)

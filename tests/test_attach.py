@@ -26,7 +26,8 @@ from tests.test_cosim import LOAD_S, assert_no_sumo, error_lines, free_port, sum
 DRIVER = Path(__file__).with_name("attach_driver.py")
 
 
-def own_sumo(tmp_path: Path, port: int, step_length: float, end: float | None = None) -> subprocess.Popen:
+def own_sumo(tmp_path: Path, port: int, step_length: float,
+             flow_end: float = 200.0) -> subprocess.Popen:
     """``sumo --num-clients 2`` on the shipped net with its own vType and route file."""
     from charsim.network import default_net, inspect_net
     from charsim.sim.backend import sumo_command
@@ -39,14 +40,12 @@ def own_sumo(tmp_path: Path, port: int, step_length: float, end: float | None = 
   <vType id="quick" accel="3.0" decel="5.0" sigma="0.1" length="4.0" maxSpeed="20" tau="0.8"/>
   <route id="own_route" edges="{' '.join(r0.edges)}"/>
   <route id="other_route" edges="{' '.join(r1.edges)}"/>
-  <flow id="own" type="mine" route="own_route" begin="0" end="200" period="3"/>
-  <flow id="fast" type="quick" route="other_route" begin="1" end="200" period="4"/>
+  <flow id="own" type="mine" route="own_route" begin="0" end="{flow_end}" period="3"/>
+  <flow id="fast" type="quick" route="other_route" begin="1" end="{flow_end}" period="4"/>
 </routes>""")
     cmd = [sumo_command(), "-n", str(default_net()), "-r", str(routes),
            "--step-length", f"{step_length}", "--remote-port", str(port), "--num-clients", "2",
            "--no-step-log", "true", "--no-warnings", "true"]
-    if end is not None:
-        cmd += ["--end", f"{end}"]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
 
@@ -115,26 +114,28 @@ def test_attach_reads_every_vehicle_of_a_foreign_sumo(tmp_path: Path) -> None:
     assert_no_sumo(port)
 
 
-def test_attach_leaves_when_sumo_ends(tmp_path: Path) -> None:
-    """No --steps: charsim runs until SUMO reaches its --end, then writes the directory."""
+def test_attach_leaves_when_sumo_has_no_vehicles_left(tmp_path: Path) -> None:
+    """No --steps: charsim runs until SUMO's traffic is over (its flows end at 20 s and
+    every vehicle has left: getMinExpectedNumber() == 0), then writes the directory."""
     port = free_port()
     log = tmp_path / "driver.json"
-    sumo = own_sumo(tmp_path, port, 0.1, end=40.0)
-    drv = driver(port, 0, log)
+    sumo = own_sumo(tmp_path, port, 0.1, flow_end=20.0)
+    drv = driver(port, 1500, log)
     out = tmp_path / "run"
     try:
         rc, o, e = finish(spawn(attach_args(port, out)), timeout=LOAD_S)
         assert rc == 0, (o, e)
-        assert drv.wait(timeout=60) == 0, drv.communicate()[1].decode()
-        sumo.wait(timeout=30)
+        assert "SUMO has no vehicles left" in o, o
+        assert drv.wait(timeout=120) == 0, drv.communicate()[1].decode()
+        assert sumo.wait(timeout=30) == 0
     finally:
         stop(drv, sumo)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["attach"]["ended"] == "sumo" and summary["attach"]["stride"] == 1
+    assert summary["attach"]["ended"] == "empty" and summary["attach"]["stride"] == 1
     assert summary["complete"] is True
-    assert 300 <= summary["steps"] <= 400  # SUMO ended at 40 s; charsim came some time after 0
-    est = pd.read_parquet(out / "estimates.parquet")
-    assert len(est) > 0 and set(est.kind) == {"external"}
+    veh = pd.read_parquet(out / "vehicles.parquet")
+    assert len(veh) >= 5 and (veh.outcome == "arrived").all()  # every one drove to its end
+    assert summary["steps"] < 1500  # it left before the driver ended
     assert_no_sumo(port)
 
 

@@ -28,7 +28,7 @@ from charsim.controllers import CONTROLLERS
 from charsim.errors import CharsimError
 
 RUN_FILES = {"config.yaml", "steps.parquet", "vehicles.parquet", "summary.json",
-             "estimates.parquet", "estimates.png"}  # the shipped scenarios run the online IIN
+             "estimates.parquet", "estimates.png", "tracks.parquet"}  # the shipped scenarios run the online IIN
 STEP_COLUMNS = (
     ["step", "time", "vehicle_id"]
     + [f"c_mu_{j}" for j in (1, 2, 3)]

@@ -312,7 +312,8 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
 
     ref = np.load(Path(__file__).parent / "data" / "observations_d800.npz")
     got = reference_run(backend)
-    assert sorted(got) == sorted(ref.files)
+    # the pose (raw_x, raw_y, raw_angle, recorded in tracks.parquet) came after the reference
+    assert set(ref.files) <= set(got) and set(got) - set(ref.files) == {"raw_x", "raw_y", "raw_angle"}
     assert len(ref["ids"]) > 3000  # ~13 controlled vehicles over 300 steps
     np.testing.assert_array_equal(got["ids"], ref["ids"])
     np.testing.assert_array_equal(got["step"], ref["step"])
@@ -329,6 +330,7 @@ def test_subscribed_variable_ids_are_traci_constants() -> None:
     assert (o._SPEED, o._ACC, o._ROAD, o._LANE, o._POS, o._RIDX, o._LEADER, o._FOLLOWER) == (
         tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ROAD_ID, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION,
         tc.VAR_ROUTE_INDEX, tc.VAR_LEADER, tc.VAR_FOLLOWER)
+    assert (o._XY, o._ANGLE) == (tc.VAR_POSITION, tc.VAR_ANGLE)
 
 
 def test_ring_features_refer_to_the_current_or_next_roundabout() -> None:

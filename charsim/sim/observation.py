@@ -28,7 +28,8 @@ __all__ = ["ObservationBuilder", "ObservedAgent", "RouteGeom"]
 
 # TraCI variable ids (traci.constants) of the subscribed values
 _SPEED, _ROAD, _LANE, _POS, _LEADER, _RIDX, _ACC, _FOLLOWER = 0x40, 0x50, 0x51, 0x56, 0x68, 0x69, 0x72, 0x78
-_SUB_VARS = (_SPEED, _ACC, _ROAD, _LANE, _POS, _RIDX, _LEADER, _FOLLOWER)
+_XY, _ANGLE = 0x42, 0x43  # the pose, recorded (tracks.parquet), not observed
+_SUB_VARS = (_SPEED, _ACC, _ROAD, _LANE, _POS, _RIDX, _LEADER, _FOLLOWER, _XY, _ANGLE)
 _SUB_END = float(2**31 - 1)  # [s] subscriptions last until the vehicle leaves
 # getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
 # (index of the gap in observe()'s raw row, getNeighbors mode) for left leader/follower and
@@ -75,6 +76,7 @@ class ObservedAgent(Protocol):
     last_lane: int
     last_lanes: int
     last_offset: float
+    # min_gap: float (optional) - the vType's minGap [m] of a vehicle charsim does not drive
 
 
 class ObservationBuilder:
@@ -98,6 +100,8 @@ class ObservationBuilder:
         self.lane_speed: dict[str, float] = {}
         self.edge_lanes: dict[str, int] = {}
         self.offset_cache: dict[tuple[str, str], float] = {}
+        self.min_gaps: dict[str, float] = {}
+        """minGap [m] of vehicles in the network (the world fills it at departures)."""
         gr = spaces.GAP_RANGE
         # libsumo takes a subscription's parameters as plain values, traci as (format, value)
         self._sub_params: dict[int, Any] = (
@@ -153,7 +157,8 @@ class ObservationBuilder:
         return {_SPEED: veh.getSpeed(vid), _ACC: veh.getAcceleration(vid), _ROAD: veh.getRoadID(vid),
                 _LANE: veh.getLaneID(vid), _POS: veh.getLanePosition(vid),
                 _RIDX: veh.getRouteIndex(vid), _LEADER: veh.getLeader(vid, gr),
-                _FOLLOWER: veh.getFollower(vid, gr)}
+                _FOLLOWER: veh.getFollower(vid, gr), _XY: veh.getPosition(vid),
+                _ANGLE: veh.getAngle(vid)}
 
     def build(self, api: Any, veh: Any, active: Mapping[str, ObservedAgent],
               subs: Mapping[str, Mapping[int, Any]] | None = None) -> Observation:
@@ -186,6 +191,12 @@ class ObservationBuilder:
         ids = list(active)
         n = len(ids)
         rows: list[list[float]] = []
+        pose: list[tuple[float, float, float]] = []
+        # a vehicle charsim does not drive reads true bumper-to-bumper gaps: SUMO's follower
+        # gaps are net of the follower's minGap (a controlled vehicle's observation keeps
+        # charsim_rl's, as the policy was trained)
+        watched = bool(n) and getattr(agents[0], "min_gap", None) is not None
+        min_gaps, mg0 = self.min_gaps, self.min_gap
         for agent in agents:
             vid = agent.vid
             g = agent.route
@@ -239,6 +250,8 @@ class ObservationBuilder:
                 s = speeds.get(nid)
                 row[12] = res[1]
                 row[13] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
+                if watched:
+                    row[12] += min_gaps.get(nid, mg0) - mg0
             for k, mode in _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]:
                 neigh = get_neigh(vid, mode)
                 if neigh:
@@ -246,13 +259,23 @@ class ObservationBuilder:
                     s = speeds.get(nid)
                     row[k] = dist
                     row[k + 1] = s if s is not None else speeds.setdefault(nid, get_speed(nid))
+                    if watched and not mode & 2:  # a follower: its gap is net of its minGap
+                        row[k] += min_gaps.get(nid, mg0) - mg0
             rows.append(row)
+            xy = r[_XY]
+            pose.append((xy[0], xy[1], r[_ANGLE]))
         a = np.array(rows, dtype=float).reshape(n, 22)
+        p = np.array(pose, dtype=float).reshape(n, 3)
         v_a, acc_a, lane_a, lanes_a = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
         ring_a = a[:, 6]
         gaps = a[:, 10::2]
         nsp = a[:, 11::2]
         bump = gaps + self.min_gap  # bumper-to-bumper [m]; NaN = nobody found
+        if n and getattr(agents[0], "min_gap", None) is not None:
+            # a vehicle charsim does not drive: SUMO's leader gaps are net of its own vType's
+            # minGap, not of charsim_rl's
+            own = np.array([ag.min_gap for ag in agents], dtype=float) - self.min_gap
+            bump[:, 0::2] += own[:, None]
         obs = np.empty((n, spaces.OBS_DIM), dtype=np.float32)
         obs[:, 0] = v_a / spaces.V_REF
         obs[:, 1] = acc_a / spaces.A_REF
@@ -280,6 +303,8 @@ class ObservationBuilder:
             "in_ring": ring_a,
             "v_target": np.minimum(a[:, 8], self.vmax),
             "route_pos": a[:, 9].copy(),
+            # front bumper [m] and heading [deg, SUMO's: 0 = north, clockwise]
+            "x": p[:, 0], "y": p[:, 1], "angle": p[:, 2],
         }
         nchar = self.nchar
         pchar = np.zeros((n, 2 * nchar), dtype=np.float32)

@@ -79,6 +79,7 @@ class Watched:
     dist_to_entry: float = 0.0  # [m]
     internal: bool = False
     route_pos: float = 0.0  # [m]
+    min_gap: float = 2.5  # [m] its vType's minGap (SUMO's leader gaps are net of it)
 
 
 @dataclass(frozen=True)

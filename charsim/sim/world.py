@@ -124,10 +124,15 @@ class World:
         self._n_rl = 0
         self._obs_cache: Observation | None = None
         self._subs: dict[str, dict[int, object]] | None = None
+        self.dims: dict[str, tuple[float, float]] = {}
+        """(length, width) [m] of every observed vehicle (read once, at its departure)."""
         self._watched: dict[str, Watched] = {}  # observed, not driven: present, in departure order
         self._unwatched: set[str] = set()  # not driven, not observed, present (opt-in candidates)
         self._watched_cache: Observation | None = None
         self.watched_step: WatchedStep | None = None
+        self._retired: list[str] = []  # taken out of SUMO by the caller (retire())
+        self._expected = -1  # attach: SUMO's vehicles running + pending after the last step
+        self._seen_traffic = False
         self._act_ids: list[str] = []
         self._act_arr = np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
         # co-simulation: other clients may remove vehicles mid-route; SUMO reports those
@@ -336,8 +341,20 @@ class World:
     # ------------------------------------------------------------------ stepping
     @property
     def finished(self) -> bool:
-        """True once the configured number of steps has run."""
-        return self.step_count >= self.cfg.sim.steps
+        """True once the configured number of steps has run, or (attached to someone
+        else's SUMO) once SUMO has had traffic and has none left running or pending."""
+        return self.step_count >= self.cfg.sim.steps or self.sumo_empty
+
+    @property
+    def sumo_empty(self) -> bool:
+        """Attached: SUMO had vehicles and now has none running or pending (its
+        ``getMinExpectedNumber`` is 0), the end of the usual TraCI loop."""
+        return self.attached and self._seen_traffic and self._expected == 0
+
+    def retire(self, vid: str) -> None:
+        """The caller took vehicle ``vid`` out of SUMO before this step (a replayed track
+        that ended): it ends ``arrived`` with the step, as SUMO's own arrivals do."""
+        self._retired.append(vid)
 
     def act(self, ids: list[str], actions: np.ndarray) -> None:
         """Set the actions of controlled vehicles (normalised, shape (len(ids), 2))."""
@@ -436,11 +453,21 @@ class World:
                     pass
         for vid in api.simulation.getArrivedIDList():
             self._end(vid, "arrived" if self._reached_end(vid) else "removed")
+        for vid in self._retired:
+            self._end(vid, "arrived")
+        self._retired = []
+        if self.attached:
+            self._expected = int(api.simulation.getMinExpectedNumber())
+            self._seen_traffic = self._seen_traffic or self._expected > 0
 
     def _departed(self, vid: str) -> None:
         """A vehicle entered the network: count and record it, and observe it as asked."""
         api = self.api
         self.counts.inserted += 1
+        try:
+            self._observation.min_gaps[vid] = float(api.vehicle.getMinGap(vid))
+        except self._sumo_errors:  # gone again at once
+            pass
         rec = self.records.get(vid)
         if rec is None:  # a vehicle charsim did not insert (another client's, a route file's)
             rec = VehicleRecord(vid, False, route_of(api, vid), kind="external",
@@ -464,7 +491,12 @@ class World:
                 api.vehicle.setSpeedMode(vid, _SAFE if agent.safe_mode else _FREE)
             api.vehicle.setLaneChangeMode(vid, self.cfg.control.lane_change_mode)
             agent.speed = api.vehicle.getSpeed(vid)
+            self._read_dims(vid)
             self._observation.subscribe(api.vehicle, vid)
+
+    def _read_dims(self, vid: str) -> None:
+        veh = self.api.vehicle
+        self.dims[vid] = (float(veh.getLength(vid)), float(veh.getWidth(vid)))
 
     # ------------------------------------------------------------------ vehicles not driven
     def watch(self, targets: str) -> None:
@@ -510,7 +542,9 @@ class World:
         kind = rec.kind if rec.kind is not None else "background"
         w = Watched(vid, geom, kind)
         w.speed = float(self.api.vehicle.getSpeed(vid))
+        w.min_gap = self._observation.min_gaps.get(vid, self._min_gap)
         self._watched[vid] = w
+        self._read_dims(vid)
         self._observation.subscribe(self.api.vehicle, vid)
 
     def _reached_end(self, vid: str) -> bool:
@@ -553,6 +587,7 @@ class World:
             self.counts.removed_controlled += ctrl
         self._watched.pop(vid, None)
         self._unwatched.discard(vid)
+        self._observation.min_gaps.pop(vid, None)
         if ctrl:
             agent = self.agents[vid]
             agent.outcome = outcome
@@ -648,6 +683,7 @@ class World:
         out: list[VehicleRecord] = []
         for vid in self._ended:
             self.agents.pop(vid, None)
+            self.dims.pop(vid, None)
             rec = self.records.pop(vid, None)
             if rec is not None:
                 out.append(rec)
