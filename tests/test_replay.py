@@ -153,3 +153,38 @@ def test_round_trip_run_export_replay(tmp_path: Path) -> None:
     print("round trip |dc_mu| of complete background tracks:", json.dumps(
         {v: round(diffs[v], 4) for v in complete_bg}), f"median {np.median(d):.4f} max {d.max():.4f}")
     assert np.median(d) <= ROUND_TRIP_MEDIAN and d.max() <= ROUND_TRIP_MAX, diffs
+
+
+def test_vehicles_charsim_does_not_drive_read_bumper_to_bumper_gaps() -> None:
+    """SUMO's leader gap is net of the ego's minGap and its follower gap net of the
+    follower's: a watched (background) vehicle's gaps are the true bumper-to-bumper ones,
+    whatever its and its follower's vType (the background types' minGap is 1.5..3 m), so
+    replayed tracks (all of one vType) read the same gaps."""
+    from charsim import spaces
+    from charsim.config import build_config
+    from charsim.sim.world import World
+
+    cfg = build_config({"sim": {"steps": 800, "seed": 3}, "demand": {"density": 900.0},
+                        "control": {"controller": "sumo"}})
+    w = World(cfg, controller_drives=False)
+    w.watch("all")
+    w.start()
+    try:
+        checked_lead = checked_follow = 0
+        for _ in range(700):
+            w.advance(steps=1)
+            ob = w.observe_watched()
+            veh = w.api.vehicle
+            for i, vid in enumerate(ob.ids):
+                lead = veh.getLeader(vid, spaces.GAP_RANGE)
+                if lead and lead[0] and lead[1] + veh.getMinGap(vid) < spaces.GAP_RANGE:
+                    assert ob.raw["gap_leader"][i] == pytest.approx(lead[1] + veh.getMinGap(vid))
+                    checked_lead += veh.getMinGap(vid) != 2.5
+                fol = veh.getFollower(vid, spaces.GAP_RANGE)
+                if fol and fol[0] and fol[1] + veh.getMinGap(fol[0]) < spaces.GAP_RANGE - 1:
+                    want = (fol[1] + veh.getMinGap(fol[0])) / spaces.GAP_RANGE
+                    assert ob.obs[i, 10] == pytest.approx(want, abs=1e-5)
+                    checked_follow += veh.getMinGap(fol[0]) != 2.5
+        assert checked_lead > 50 and checked_follow > 10, (checked_lead, checked_follow)
+    finally:
+        w.close()
