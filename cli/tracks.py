@@ -27,12 +27,11 @@ def register(app: typer.Typer) -> None:
         """
         from charsim.errors import ConfigError
         from charsim.interaction import export_run, write_csv
+        from charsim.io import check_out_file
 
         if format not in FORMATS:
             raise ConfigError(f"format {format!r} is not known; valid: {', '.join(FORMATS)}")
         target = out if out is not None else run_dir / "tracks_interaction.csv"
-        from charsim.io import check_out_file
-
         check_out_file(target, overwrite, suffix=".csv")
         df = export_run(run_dir)
         write_csv(df, target, overwrite=overwrite)
@@ -66,8 +65,8 @@ def register(app: typer.Typer) -> None:
         import pandas as pd
 
         veh = pd.read_parquet(out / "vehicles.parquet")
-        n = len(schema.mu_hat_cols())
-        inferred = int(veh[schema.mu_hat_cols(n)[0]].notna().sum()) if schema.mu_hat_cols(n)[0] in veh else 0
+        first = schema.mu_hat_cols()[0]
+        inferred = int(veh[first].notna().sum()) if first in veh else 0
         console.print(f"replayed {df.track_id.nunique()} tracks over {df.frame_id.nunique()} "
                       f"frames; inferred {inferred}; results in [bold]{escape(str(out))}[/]")
 
