@@ -167,6 +167,30 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
     assert_no_sumo(port)
 
 
+def test_attach_keeps_what_it_read_when_sumo_dies(tmp_path: Path) -> None:
+    """SUMO killed mid-run: charsim's connection breaks; it writes what it read, exit 0."""
+    port = free_port()
+    log = tmp_path / "driver.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = driver(port, 3000, log)
+    out = tmp_path / "run"
+    try:
+        proc = spawn(attach_args(port, out))
+        wait_for(lambda: (out.parent / "run.partial" / "config.yaml").is_file(), LOAD_S,
+                 "charsim attached", proc)
+        time.sleep(3.0)
+        sumo.kill()
+        rc, o, e = finish(proc, timeout=60)
+        assert rc == 0, (o, e)
+        assert "SUMO closed the connection" in o and "Traceback" not in e, (o, e)
+    finally:
+        stop(drv, sumo)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["attach"]["ended"] == "sumo" and summary["steps"] > 0
+    assert len(pd.read_parquet(out / "estimates.parquet")) > 0
+    assert_no_sumo(port)
+
+
 def test_attach_refuses_a_step_that_does_not_divide_the_cadence(tmp_path: Path) -> None:
     port = free_port()
     log = tmp_path / "driver.json"
