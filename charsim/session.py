@@ -34,6 +34,7 @@ from charsim.controllers import Controller, make_controller
 from charsim.errors import ConfigError
 from charsim.parallel import threads_limited
 from charsim.records import CHUNK_STEPS, RecordTable
+from charsim.sim.backend import Connection
 from charsim.sim.world import WatchedStep, World
 from charsim.types import Observation, Transition, VehicleRecord
 
@@ -79,17 +80,22 @@ class Session:
             matrices are small (one row per vehicle), and more threads only spin against
             SUMO and other processes (the online IIN ran 4.5x slower with OpenBLAS's
             default threads on a loaded 2-core machine).
+        connection: run on this connection to a SUMO someone else started
+            (:meth:`Connection.attach <charsim.sim.backend.Connection.attach>`) instead of
+            starting one; ``stride`` SUMO steps make one session step.
     """
 
     def __init__(self, cfg: ScenarioConfig, controller: Controller | None = None,
                  record: bool = True, hooks: dict[str, Hook] | None = None,
-                 threads: int | None = 1) -> None:
+                 threads: int | None = 1, connection: Connection | None = None,
+                 stride: int = 1) -> None:
         self.cfg = cfg
         self.threads = threads
         self._threads_cm: contextlib.AbstractContextManager[None] | None = None
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
-        self.world = World(cfg, controller_drives=self.controller.drives)
+        self.world = World(cfg, controller_drives=self.controller.drives, connection=connection,
+                           stride=stride)
         # vehicles that ended leave the world after each step; their vehicles.parquet rows
         # go to _done (streamed with the other records after record_to)
         self.world.release_finished = True
@@ -207,6 +213,8 @@ class Session:
         self._wall += time.perf_counter() - t0
         step = SessionStep(self._index, w.time, ob, tr, decided, w.watched_step)
         self._index += 1
+        if self.record:
+            self._record_tracks(step)
         if len(ob):
             self._speed_sum += float(ob.raw["speed"].sum())
             self._speed_n += len(ob)
@@ -236,6 +244,7 @@ class Session:
         world records and agents, returns, vehicles that acted, and each hook's own
         ``live_state()``."""
         out = {"world.records": len(self.world.records), "world.agents": len(self.world.agents),
+               "world.dims": len(self.world.dims),
                "session.return": len(self._return), "session.acted": len(self._acted)}
         for name, hook in self.hooks.items():
             fn = getattr(hook, "live_state", None)
@@ -357,6 +366,26 @@ class Session:
         row["reward"] = tr.reward
         self.table("steps").append(row)
 
+    def _record_tracks(self, st: SessionStep) -> None:
+        """The pose of every observed vehicle at the step's start (``tracks.parquet``)."""
+        parts = [(st.observation, ["controlled"] * len(st.observation))]
+        if st.watched is not None:
+            parts.append((st.watched.observation, list(st.watched.kinds)))
+        dims = self.world.dims
+        for ob, kinds in parts:
+            n = len(ob)
+            if not n:
+                continue
+            lw = np.array([dims.get(v, (np.nan, np.nan)) for v in ob.ids], dtype=float).reshape(n, 2)
+            self.table("tracks", columns=list(schema.TRACK_COLUMNS)).append({
+                "step": np.full(n, st.index, dtype=np.int64),
+                "time": np.full(n, st.time - self.world.dt, dtype=np.float64),
+                "vehicle_id": np.array(ob.ids, dtype=object),
+                "kind": np.array(kinds, dtype=object),
+                "x": ob.raw["x"], "y": ob.raw["y"], "angle": ob.raw["angle"],
+                "speed": ob.raw["speed"], "length": lw[:, 0], "width": lw[:, 1],
+            })
+
     def steps_frame(self) -> pd.DataFrame:
         """Per-step records of every controlled vehicle (one row per vehicle and step)."""
         return self.table("steps").frame()
@@ -477,6 +506,7 @@ class Session:
                 if extra is not None and not extra.empty:
                     vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
             self.table("steps")  # every run has its steps table, if empty
+            self.table("tracks", columns=list(schema.TRACK_COLUMNS))
 
         def fill(d: Path) -> None:
             (d / "config.yaml").write_text(self.cfg.to_yaml())
