@@ -14,7 +14,7 @@ Cases (same scenario and seed, each session warmed up the same number of steps f
 
 The goal (issue 21): steps/s overhead <= 1.3x at n = 10. Prints a table; ``--json FILE``.
 
-    python benchmarks/bench_service.py [--steps 300] [--warmup 200] [--max-sessions 4]
+    python benchmarks/bench_service.py [--steps 300] [--warmup 200] [--max-sessions 4] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -197,6 +197,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300, help="timed steps per case")
     ap.add_argument("--warmup", type=int, default=200, help="steps before timing")
     ap.add_argument("--max-sessions", type=int, default=4, help="most sessions in the scaling case")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="service runs per case, alternating with in-process ones (median ratio)")
     ap.add_argument("--scaling-seconds", type=float, default=6.0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -207,16 +209,32 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         proc, url = start_server(args.max_sessions, Path(tmp) / "runs")
         try:
-            base = bench_inproc(total, args.warmup)
-            r1, lat1 = bench_service(url, total, args.warmup, 1)
-            r10, lat10 = bench_service(url, total, args.warmup, 10)
-            base2 = bench_inproc(total, args.warmup)  # again: the machine's speed drifts
-            base = max(base, base2)
-            lat = np.asarray(lat1 + lat10) * 1000.0
+            # in-process and service runs alternate, each ratio taken against the in-process
+            # runs just before and after it (the machine's speed drifts); the median is reported
+            bases = [bench_inproc(total, args.warmup)]
+            pairs1: list[float] = []
+            pairs10: list[float] = []
+            r1s: list[float] = []
+            r10s: list[float] = []
+            lat: list[float] = []
+            for _ in range(args.repeat):
+                r1, lat1 = bench_service(url, total, args.warmup, 1)
+                r10, lat10 = bench_service(url, total, args.warmup, 10)
+                bases.append(bench_inproc(total, args.warmup))
+                base = 0.5 * (bases[-2] + bases[-1])
+                r1s.append(r1)
+                r10s.append(r10)
+                pairs1.append(base / r1)
+                pairs10.append(base / r10)
+                lat += lat1 + lat10
+            base = float(np.median(bases))
+            r1, r10 = float(np.median(r1s)), float(np.median(r10s))
+            lat = list(np.asarray(lat) * 1000.0)
             res.update({
                 "inproc_steps_per_s": base, "service_n1_steps_per_s": r1,
-                "service_n10_steps_per_s": r10, "overhead_n1": base / r1,
-                "overhead_n10": base / r10, "goal_overhead_n10": 1.3,
+                "service_n10_steps_per_s": r10, "overhead_n1": float(np.median(pairs1)),
+                "overhead_n10": float(np.median(pairs10)), "goal_overhead_n10": 1.3,
+                "overhead_n10_runs": pairs10, "overhead_n1_runs": pairs1, "inproc_runs": bases,
                 "latency_ms_p50": float(np.percentile(lat, 50)),
                 "latency_ms_p99": float(np.percentile(lat, 99)), "frames": len(lat),
             })
@@ -239,6 +257,8 @@ def main() -> None:
     print(f"  service, 1 step/request     {r1:8.1f} steps/s   overhead {res['overhead_n1']:.2f}x")
     print(f"  service, 10 steps/request   {r10:8.1f} steps/s   overhead {res['overhead_n10']:.2f}x "
           f"(goal <= 1.3x: {'met' if res['overhead_n10'] <= 1.3 else 'NOT met'})")
+    print("  (medians of " + str(len(res["overhead_n10_runs"])) + " alternating runs; n=10 ratios: "
+          + ", ".join(f"{x:.2f}" for x in res["overhead_n10_runs"]) + ")")
     print(f"  stream latency (worker -> subscriber): p50 {res['latency_ms_p50']:.2f} ms, "
           f"p99 {res['latency_ms_p99']:.2f} ms over {res['frames']} frames")
     print("realtime sessions at once (factor 0): steps/s per session")
