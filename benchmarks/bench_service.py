@@ -66,13 +66,21 @@ def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
         for _ in range(warmup):
             s.step()
         t = time.perf_counter()
+        c = time.process_time()
         for _ in range(steps):
             s.step()
-        q.put(steps / (time.perf_counter() - t))
+        q.put((steps / (time.perf_counter() - t), (time.process_time() - c) / steps))
     tmp.cleanup()
 
 
-def bench_inproc(total: int, warmup: int) -> float:
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_inproc(total: int, warmup: int) -> tuple[float, float]:
+    """Steps/s of the in-process session, and its CPU seconds per step."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_inproc, args=(total, warmup, q))
@@ -108,12 +116,15 @@ def start_server(max_sessions: int, runs: Path) -> tuple[subprocess.Popen, str]:
     raise RuntimeError("charsim serve did not start")
 
 
-def bench_service(url: str, total: int, warmup: int, n: int) -> tuple[float, list[float]]:
-    """Steps/s of a lockstep session stepped ``n`` at a time with a subscriber; latencies [s]."""
+def bench_service(url: str, total: int, warmup: int, n: int,
+                  server_pid: int) -> tuple[float, float, list[float]]:
+    """Steps/s of a lockstep session stepped ``n`` at a time with a subscriber, the CPU
+    seconds per step of its worker and the server together, and frame latencies [s]."""
     from charsim.client import Client
 
     c = Client(url)
-    c.create("default", overrides={**OVERRIDES, "sim.steps": total + SPARE_STEPS})
+    sid = c.create("default", overrides={**OVERRIDES, "sim.steps": total + SPARE_STEPS})["id"]
+    worker_pid = int(c.state(sid)["worker_pid"])
     c.step(warmup)
     lat: list[float] = []
     done = threading.Event()
@@ -126,6 +137,7 @@ def bench_service(url: str, total: int, warmup: int, n: int) -> tuple[float, lis
     threading.Thread(target=sub, daemon=True).start()
     time.sleep(1.0)
     left = total - warmup
+    cpu0 = _cpu_s(worker_pid) + _cpu_s(server_pid)
     t = time.perf_counter()
     steps = 0
     while steps < left:
@@ -133,9 +145,10 @@ def bench_service(url: str, total: int, warmup: int, n: int) -> tuple[float, lis
         c.step(k)
         steps += k
     rate = steps / (time.perf_counter() - t)
+    cpu = (_cpu_s(worker_pid) + _cpu_s(server_pid) - cpu0) / steps
     done.wait(60)
     c.close()
-    return rate, lat
+    return rate, cpu, lat
 
 
 def bench_scaling(url: str, max_k: int, seconds: float) -> list[dict[str, float]]:
@@ -211,21 +224,30 @@ def main() -> None:
         try:
             # in-process and service runs alternate, each ratio taken against the in-process
             # runs just before and after it (the machine's speed drifts); the median is reported
-            bases = [bench_inproc(total, args.warmup)]
+            runs = [bench_inproc(total, args.warmup)]
+            bases = [runs[0][0]]
+            cpus = [runs[0][1]]
             pairs1: list[float] = []
             pairs10: list[float] = []
+            cpu1: list[float] = []
+            cpu10: list[float] = []
             r1s: list[float] = []
             r10s: list[float] = []
             lat: list[float] = []
             for _ in range(args.repeat):
-                r1, lat1 = bench_service(url, total, args.warmup, 1)
-                r10, lat10 = bench_service(url, total, args.warmup, 10)
-                bases.append(bench_inproc(total, args.warmup))
+                r1, c1, lat1 = bench_service(url, total, args.warmup, 1, proc.pid)
+                r10, c10, lat10 = bench_service(url, total, args.warmup, 10, proc.pid)
+                rate, cpu = bench_inproc(total, args.warmup)
+                bases.append(rate)
+                cpus.append(cpu)
                 base = 0.5 * (bases[-2] + bases[-1])
+                cbase = 0.5 * (cpus[-2] + cpus[-1])
                 r1s.append(r1)
                 r10s.append(r10)
                 pairs1.append(base / r1)
                 pairs10.append(base / r10)
+                cpu1.append(c1 / cbase)
+                cpu10.append(c10 / cbase)
                 lat += lat1 + lat10
             base = float(np.median(bases))
             r1, r10 = float(np.median(r1s)), float(np.median(r10s))
@@ -235,13 +257,21 @@ def main() -> None:
                 "service_n10_steps_per_s": r10, "overhead_n1": float(np.median(pairs1)),
                 "overhead_n10": float(np.median(pairs10)), "goal_overhead_n10": 1.3,
                 "overhead_n10_runs": pairs10, "overhead_n1_runs": pairs1, "inproc_runs": bases,
+                # CPU seconds per step of the service's worker + server over the in-process
+                # session's: the cost the service adds, whatever else runs on the machine
+                # (an upper bound of the wall overhead: the server may run on another core)
+                "cpu_overhead_n1": float(np.median(cpu1)), "cpu_overhead_n10": float(np.median(cpu10)),
+                "cpu_overhead_n10_runs": cpu10, "inproc_cpu_ms_per_step": 1e3 * float(np.median(cpus)),
                 "latency_ms_p50": float(np.percentile(lat, 50)),
                 "latency_ms_p99": float(np.percentile(lat, 99)), "frames": len(lat),
             })
-            res["goals"] = [{
-                "goal": "lockstep session through the service (10 steps/request, a subscriber "
-                        "on) <= 1.3x the same Session in-process",
-                "ratio": res["overhead_n10"], "limit": 1.3, "met": bool(res["overhead_n10"] <= 1.3)}]
+            res["goals"] = [
+                {"goal": "lockstep session through the service (10 steps/request, a subscriber "
+                         "on) <= 1.3x the same Session in-process: steps/s (wall clock)",
+                 "ratio": res["overhead_n10"], "limit": 1.3, "met": bool(res["overhead_n10"] <= 1.3)},
+                {"goal": "the same, CPU seconds per step (worker + server) over in-process",
+                 "ratio": res["cpu_overhead_n10"], "limit": 1.3,
+                 "met": bool(res["cpu_overhead_n10"] <= 1.3)}]
             res["scaling"] = bench_scaling(url, args.max_sessions, args.scaling_seconds)
             local, remote = bench_infer(url)
             res.update({"infer_inproc_updates_per_s": local, "infer_stream_updates_per_s": remote,
@@ -259,6 +289,10 @@ def main() -> None:
           f"(goal <= 1.3x: {'met' if res['overhead_n10'] <= 1.3 else 'NOT met'})")
     print("  (medians of " + str(len(res["overhead_n10_runs"])) + " alternating runs; n=10 ratios: "
           + ", ".join(f"{x:.2f}" for x in res["overhead_n10_runs"]) + ")")
+    print(f"  CPU per step, worker + server over in-process ({res['inproc_cpu_ms_per_step']:.2f} ms): "
+          f"n=1 {res['cpu_overhead_n1']:.2f}x, n=10 {res['cpu_overhead_n10']:.2f}x "
+          f"(goal <= 1.3x: {'met' if res['cpu_overhead_n10'] <= 1.3 else 'NOT met'}; runs: "
+          + ", ".join(f"{x:.2f}" for x in res["cpu_overhead_n10_runs"]) + ")")
     print(f"  stream latency (worker -> subscriber): p50 {res['latency_ms_p50']:.2f} ms, "
           f"p99 {res['latency_ms_p99']:.2f} ms over {res['frames']} frames")
     print("realtime sessions at once (factor 0): steps/s per session")
