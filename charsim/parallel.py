@@ -20,6 +20,11 @@ Every child has an owner (DESIGN rule 13):
   ``finally`` survives) interrupts itself and exits within about a second; once every
   worker is gone, multiprocessing's resource tracker (which only waits for its pipe to
   close) exits too.
+- A map that nobody closed (the generator held by a global, or by a traceback, when the
+  program ends) is stopped the same way at interpreter exit, before concurrent.futures'
+  own exit hook, which would otherwise wait for every running job to finish.
+- A worker that dies on its own (killed for memory, say) fails the map with
+  ``BrokenProcessPool``, even when it died in the middle of sending a result.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 from charsim.errors import ConfigError
@@ -48,8 +54,10 @@ GRACE_S = 5.0
 """How long an interrupted worker may take to finish its ``finally`` blocks [s]."""
 ORPHAN_GRACE_S = 2.0
 """How long a worker whose parent died may take to finish its ``finally`` blocks [s]."""
+DEAD_WORKER_POLL_S = 1.0
+"""How often :func:`imap` checks, while no job finishes, that no worker has died [s]."""
 
-__all__ = ["GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session", "watch_parent"]
+__all__ = ["DEAD_WORKER_POLL_S", "GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session", "watch_parent"]
 
 
 def watch_parent(parent_pid: int, poll_s: float = PARENT_POLL_S,
@@ -100,10 +108,14 @@ def _run_job(fn: Callable[[J], R], job: J) -> R:
 
 
 def _stop_workers(ex: ProcessPoolExecutor, grace_s: float) -> None:
-    """Cancel queued jobs and interrupt the running ones; every worker is gone afterwards."""
-    # ``_processes`` is the executor's own table of its workers (CPython 3.8+); the public
-    # API has no way to interrupt a running job.
+    """Cancel queued jobs and interrupt the running ones; every worker is gone afterwards,
+    and so is the executor's manager thread (joined with a bound). Safe to call twice."""
+    # ``_processes``, ``_executor_manager_thread`` and ``_result_queue`` are the executor's
+    # own (CPython 3.9+); the public API can neither interrupt a running job nor shut down
+    # a pool whose manager thread is blocked (below). shutdown() drops them: read them first.
     procs = list((getattr(ex, "_processes", None) or {}).values())
+    manager: threading.Thread | None = getattr(ex, "_executor_manager_thread", None)
+    results = getattr(ex, "_result_queue", None)
     ex.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         if p.is_alive():
@@ -119,7 +131,62 @@ def _stop_workers(ex: ProcessPoolExecutor, grace_s: float) -> None:
         if p.is_alive():
             p.kill()
             p.join(1.0)
-    ex.shutdown(wait=True)
+    # A worker that ended while sending a result (an idle worker exits at once on SIGINT;
+    # terminate() and kill() above) leaves half a message on the result pipe, and the
+    # manager thread blocks reading the rest of it. It never sees EOF, because this process
+    # holds the pipe's write end too; joining it (in shutdown(wait=True), or at exit in
+    # concurrent.futures' hook) then hangs for ever. No worker is left to write: close our
+    # write end, so that read ends (EOFError, which the thread takes for a broken pool).
+    if results is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            results._writer.close()
+    if manager is not None and manager.is_alive():
+        manager.join(grace_s)
+        if manager.is_alive():
+            log.warning("the process pool's manager thread did not stop within %.0f s", grace_s)
+    _live.discard(ex)
+
+
+_live: set[ProcessPoolExecutor] = set()
+"""The pools of :func:`imap` generators that have neither finished nor been closed."""
+
+
+def _stop_live_pools() -> None:
+    """At interpreter exit: stop the pools of maps that nobody closed.
+
+    A generator held by a global (or by a saved traceback) is closed only when the
+    interpreter tears its module down, long after concurrent.futures' exit hook has joined
+    the pool's manager thread, which waits for every running job (minutes, for a
+    simulation) -- the Ctrl-C'd program would hang that long.
+    """
+    for ex in list(_live):
+        log.warning("a parallel map was not closed before exit; stopping its workers")
+        _stop_workers(ex, ORPHAN_GRACE_S)
+
+
+# threading's exit hooks (the one concurrent.futures uses) run before the interpreter
+# joins its threads, last registered first: registered after concurrent.futures.process
+# (imported above, for BrokenProcessPool) registered its own, this one runs before it.
+# The atexit module would run too late, after those joins.
+_register_exit = getattr(threading, "_register_atexit", None)
+if _register_exit is not None:
+    _register_exit(_stop_live_pools)
+
+
+def _check_workers(ex: ProcessPoolExecutor) -> None:
+    """Raise if a worker has died while its pool runs (the executor's own check cannot
+    report it when the worker died in the middle of sending a result: see
+    :func:`_stop_workers`).
+
+    Raises:
+        BrokenProcessPool: naming the worker and its exit code.
+    """
+    for p in list((getattr(ex, "_processes", None) or {}).values()):
+        code = p.exitcode
+        if code is not None:
+            how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
+            raise BrokenProcessPool(f"worker process {p.pid} {how} while its pool was running "
+                                    "(killed for memory?)")
 
 
 def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool = False,
@@ -156,6 +223,7 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     ctx = multiprocessing.get_context("spawn")
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(os.getpid(),))
+    _live.add(ex)
     pending: dict[Future[R], int] = {}
     ready: dict[int, R] = {}
     submitted = yielded = finished = 0
@@ -166,7 +234,9 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
                 submitted += 1
             nxt = yielded if ordered else next(iter(ready), None)
             if nxt is None or nxt not in ready:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                done, _ = wait(pending, timeout=DEAD_WORKER_POLL_S, return_when=FIRST_COMPLETED)
+                if not done:
+                    _check_workers(ex)
                 for fut in done:
                     k = pending.pop(fut)
                     ready[k] = fut.result()  # re-raises a worker's error here
@@ -180,6 +250,7 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     except BaseException:  # an error, Ctrl-C or the caller closing the generator
         _stop_workers(ex, grace_s)
         raise
+    _live.discard(ex)
     ex.shutdown(wait=True)
 
 

@@ -6,10 +6,13 @@ import contextlib
 import math
 import multiprocessing
 import os
+import re
 import signal
+import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -96,16 +99,22 @@ def test_pool_helper_and_metrics_do_not_import_the_simulator() -> None:
     assert proc.stdout.strip() == "[]", proc.stderr
 
 
+ROOT = Path(__file__).resolve().parents[1]
+
+# The signal can land while print() is still returning (the test reads "ready" as soon as
+# it is written): inside the try either way. Then the generator is suspended, not closed;
+# close() stops its pool, as contextlib.closing() does in every caller in charsim.
 INTERRUPTED = """
 import multiprocessing, signal, sys, time
 signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with SIGINT ignored
 from charsim import parallel
 it = parallel.imap(time.sleep, [0, 120, 120], 2)
 next(it)
-print("ready", flush=True)
 try:
+    print("ready", flush=True)
     next(it)
 except KeyboardInterrupt:
+    it.close()
     print("interrupted", len(multiprocessing.active_children()), flush=True)
 """
 
@@ -119,19 +128,107 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
         assert proc.stdout.readline().strip() == "ready"
         t0 = time.monotonic()
         os.kill(proc.pid, signal.SIGINT)  # the parent alone, as `kill -INT` does
-        try:
-            out, err = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            # Seen in 2 of 3 full-suite runs on 2026-12-16, never alone (6/6 passed): the
-            # parent does not return from the pool's shutdown after Ctrl-C. A known open
-            # defect (issue 23), reported rather than hidden: the finally below reaps it.
-            pytest.xfail("known intermittent hang of parallel.imap's Ctrl-C shutdown")
+        out, err = proc.communicate(timeout=30)
         assert time.monotonic() - t0 < 15
         assert out.strip() == "interrupted 0"
         # interrupted workers exit quietly; one still starting up (on a loaded machine) may
         # show the KeyboardInterrupt Python raises before its handler is installed
         assert "Traceback" not in err or err.strip().endswith("KeyboardInterrupt"), err
         assert proc.returncode == 0
+        deadline = time.monotonic() + 10.0
+        while _session_pids(sid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _session_pids(sid) == set()
+    finally:
+        for pid in _session_pids(sid):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+# The map's generator is held by a global and never closed: the program ends with an
+# exception raised outside it (a Ctrl-C between two next() calls does the same).
+UNCLOSED = """
+import time
+from charsim import parallel
+it = parallel.imap(time.sleep, [0, 120, 120], 2)
+next(it)
+print("ready", flush=True)
+raise SystemExit(3)
+"""
+
+
+def test_a_map_nobody_closed_does_not_hold_up_the_exit() -> None:
+    """Without the exit hook, concurrent.futures' own joins the pool's manager thread,
+    which waits for both 120 s jobs: the program hangs for two minutes after its end."""
+    proc = subprocess.Popen([sys.executable, "-c", UNCLOSED], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sid = proc.pid
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "ready"
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        assert time.monotonic() - t0 < 15
+        assert proc.returncode == 3, err
+        deadline = time.monotonic() + 10.0
+        while _session_pids(sid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _session_pids(sid) == set()
+    finally:
+        for pid in _session_pids(sid):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def die_mid_result(job: int) -> None:
+    """Job 0: write the start of a result message onto the pool's result pipe (a header
+    promising 1 MiB, then 7 bytes) and die, as a worker killed while sending a large
+    result does. Any other job sleeps for two minutes."""
+    if job:
+        time.sleep(120)
+        return
+    frame = sys._getframe()
+    while "result_queue" not in frame.f_locals:  # concurrent.futures' _process_worker
+        assert frame.f_back is not None
+        frame = frame.f_back
+    os.write(frame.f_locals["result_queue"]._writer.fileno(), struct.pack("!i", 1 << 20) + b"partial")
+    os._exit(1)
+
+
+MID_RESULT = """
+import time
+from concurrent.futures.process import BrokenProcessPool
+from charsim import parallel
+from tests.test_parallel import die_mid_result
+t0 = time.monotonic()
+try:
+    list(parallel.imap(die_mid_result, [0, 1], 2))
+except BrokenProcessPool as exc:
+    print(f"broken after {time.monotonic() - t0:.1f} s: {exc}", flush=True)
+"""
+
+
+def test_a_worker_dying_mid_result_fails_the_map_instead_of_hanging() -> None:
+    """The executor's manager thread blocks reading the rest of the half-sent message and
+    never reports the dead worker: without imap's own check the map waits for ever, and
+    without closing the pipe's write end the exit then hangs joining that thread."""
+    proc = subprocess.Popen([sys.executable, "-c", MID_RESULT], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            cwd=ROOT)
+    sid = proc.pid
+    try:
+        out, err = proc.communicate(timeout=90)
+        assert proc.returncode == 0, err
+        m = re.fullmatch(r"broken after ([\d.]+) s: worker process \d+ exited with code 1 "
+                         r"while its pool was running \(killed for memory\?\)", out.strip())
+        assert m, (out, err)
+        assert float(m.group(1)) < 30  # spawning two workers on a loaded machine included
         deadline = time.monotonic() + 10.0
         while _session_pids(sid) and time.monotonic() < deadline:
             time.sleep(0.1)
