@@ -197,6 +197,8 @@ def _check_out(out: Path, overwrite: bool) -> None:
             raise ConfigError(f"output file '{p}' already exists; "
                               "choose another --out or pass --overwrite")
     io._check_parent(out, create=False, probe=True)  # written to: a full disk fails here
+    for p in (out, sidecar_path(out)):  # the temporary files of a run that was killed
+        io.clean_staging(out.parent if str(out.parent) else Path("."), p.name)
 
 
 def _densities(density: float | Sequence[float] | None, cfg: ScenarioConfig,

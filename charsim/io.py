@@ -2,12 +2,20 @@
 
 Files are written to a temporary name in the target directory and renamed into
 place; a run directory is assembled under a temporary name and renamed at the end.
+
+Temporary names are hidden and carry the writer's pid: ``.<name>.charsim-<pid>.<random>``.
+A process killed outright (SIGKILL, a power cut) leaves them behind; the next command
+that writes the same output removes those of writers that are gone
+(:func:`clean_staging`, called by every check and writer below), as git removes a
+stale temporary object and leaves a live ``index.lock`` alone.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -18,6 +26,62 @@ from typing import Any
 import pandas as pd
 
 from charsim.errors import OutputError
+
+log = logging.getLogger(__name__)
+
+_STAGING = re.compile(r"^\.(?P<name>.+)\.charsim-(?P<pid>\d+)\.")
+"""A temporary name of this module: ``.<name>.charsim-<pid>.<random>[suffix]``."""
+
+
+def staging_prefix(name: str) -> str:
+    """The prefix of this process's temporary names for output ``name``."""
+    return f".{name}.charsim-{os.getpid()}."
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def clean_staging(directory: str | Path, name: str | None = None) -> list[Path]:
+    """Remove the temporary files and directories that killed writers left in ``directory``.
+
+    Only names of this module's form (see the module docstring) whose pid is not a live
+    process are removed (a reused pid keeps them, the safe way round); with ``name``, only
+    those of output ``name``. Nothing else is touched. Errors are logged, not raised.
+
+    Returns:
+        What was removed.
+    """
+    directory = Path(directory)
+    try:
+        entries = list(directory.iterdir())
+    except OSError:
+        return []
+    removed = []
+    for p in entries:
+        m = _STAGING.match(p.name)
+        if m is None or (name is not None and m["name"] != name):
+            continue
+        pid = int(m["pid"])
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        except OSError as exc:
+            log.warning("cannot remove '%s', left by a killed run: %s", p, exc.strerror or exc)
+            continue
+        log.info("removed '%s', left by a killed run (pid %d)", p, pid)
+        removed.append(p)
+    return removed
 
 
 def _umask() -> int:
@@ -40,8 +104,9 @@ def _probe(directory: Path) -> None:
     Raises:
         OutputError: the file cannot be created or written (with the OS reason).
     """
+    clean_staging(directory, "probe")
     try:
-        fd, name = tempfile.mkstemp(prefix=".charsim-probe-", dir=directory)
+        fd, name = tempfile.mkstemp(prefix=staging_prefix("probe"), dir=directory)
     except OSError as exc:
         raise OutputError(f"cannot write into '{directory}': {exc.strerror or exc}") from None
     try:
@@ -101,6 +166,7 @@ def check_out_file(out: str | Path, overwrite: bool = False, suffix: str | None 
     if out.exists() and not overwrite:
         raise OutputError(f"output '{out}' already exists; choose another --out or pass --overwrite")
     _check_parent(out, create=False, probe=True)
+    clean_staging(out.parent if str(out.parent) else Path("."), out.name)
     return out
 
 
@@ -109,7 +175,9 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` on success."""
     path = Path(path)
     _check_parent(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=path.parent)
+    clean_staging(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(prefix=staging_prefix(path.name), suffix=suffix or ".tmp",
+                               dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -164,6 +232,9 @@ def check_out_dir(out: str | Path, overwrite: bool = False) -> Path:
         raise OutputError(f"output directory '{out}' already exists and is not empty; "
                           "choose another --out or pass --overwrite")
     _check_parent(out, create=False, probe=True)
+    clean_staging(out.parent if str(out.parent) else Path("."), out.name)
+    if out.is_dir():
+        clean_staging(out)  # a run's own files, written atomically inside it
     return out
 
 
@@ -190,7 +261,7 @@ def replace_dir(src: str | Path, out: str | Path, overwrite: bool = False) -> Pa
     _publish_mode(src, directory=True)
     old = None
     if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+        old = Path(tempfile.mkdtemp(prefix=staging_prefix(out.name) + "old.", dir=out.parent))
         os.replace(out, old / out.name)
     os.replace(src, out)
     if old is not None:
@@ -209,7 +280,7 @@ def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """
     out = check_out_dir(out, overwrite)
     _check_parent(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=staging_prefix(out.name), dir=out.parent))
     try:
         yield tmp
         replace_dir(tmp, out, overwrite)

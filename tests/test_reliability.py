@@ -141,12 +141,14 @@ def _commands(tmp: Path, out: Path) -> dict[str, list[str]]:  # keys: WRITERS
         "eval policy": ["eval", "policy", "--seeds", "5", "--steps", "5", "--out", str(out / "r.json")],
         "eval iin": ["eval", "iin", "--data", str(data), "--n", "2", "--out", str(out / "r.json")],
         "eval paper": ["eval", "paper", "--quick", "--out", str(out / "paper")],
+        "eval densities": ["eval", "densities", "--densities", "300", "--seeds", "1", "--steps", "5",
+                           "--out", str(out / "sweep"), "-q"],
         "net build": ["net", "build", "--out", str(out / "n.net.xml")],
     }
 
 
 WRITERS = ["run", "infer", "data generate", "train iin", "train policy", "eval policy", "eval iin",
-           "eval paper", "net build"]
+           "eval paper", "eval densities", "net build"]
 
 
 @pytest.mark.parametrize("cmd", WRITERS)
@@ -205,13 +207,12 @@ def small_fs(tmp_path: Path) -> Iterator[Callable[[str], Path]]:
 
 
 def _fill(mnt: Path) -> None:
-    with open(mnt / "filler", "wb") as f:
-        try:
+    try:
+        with open(mnt / "filler", "wb", buffering=0) as f:  # unbuffered: no failing close
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
-        except OSError:
-            pass
+    except OSError:
+        pass
 
 
 def test_every_writing_command_on_a_full_disk_fails_before_working(
@@ -222,6 +223,19 @@ def test_every_writing_command_on_a_full_disk_fails_before_working(
         line = one_error(invoke(*args))
         assert "No space left on device" in line and str(mnt) in line, (cmd, line)
         assert sorted(p.name for p in mnt.iterdir()) == ["filler"], cmd
+
+
+def test_eval_checkpoints_on_a_full_disk_fails_before_working(
+        tmp_path: Path, small_fs: Callable[[str], Path]) -> None:
+    """``eval checkpoints RUN`` writes into RUN (selection.json, policy_selected.zip)."""
+    mnt = small_fs("256k")
+    run = mnt / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "step_00000100.zip").write_bytes(b"not read before the check")
+    _fill(mnt)
+    line = one_error(invoke("eval", "checkpoints", str(run), "--seeds", "1", "--steps", "5"))
+    assert "No space left on device" in line and str(run) in line, line
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoints"]
 
 
 def test_disk_full_while_saving_a_run_leaves_nothing(tmp_path: Path,
@@ -357,3 +371,48 @@ def test_sweep_lock_is_removed_when_the_sweep_ends(tmp_path: Path) -> None:
     with _locked(tmp_path):  # and the next sweep takes it again
         pass
     assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------- staging litter
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_clean_staging_removes_only_what_dead_writers_left(tmp_path: Path) -> None:
+    from charsim.io import clean_staging, staging_prefix
+
+    dead = _dead_pid()
+    (tmp_path / f".d.parquet.charsim-{dead}.ab12.parquet").write_text("half a dataset")
+    (tmp_path / f".run.charsim-{dead}.cd34").mkdir()
+    (tmp_path / f".run.charsim-{dead}.cd34" / "steps.parquet").write_text("x")
+    (tmp_path / f".run.charsim-{dead}.old.ef56").mkdir()
+    (tmp_path / f".d.parquet.charsim-{os.getppid()}.gh78.parquet").write_text("a live writer's")
+    (tmp_path / (staging_prefix("d.parquet") + "ij90.parquet")).write_text("our own")
+    (tmp_path / ".hidden-but-not-ours").write_text("user file")
+    (tmp_path / "d.parquet").write_text("the output")
+    removed = clean_staging(tmp_path, "run")
+    assert sorted(p.name for p in removed) == [f".run.charsim-{dead}.cd34", f".run.charsim-{dead}.old.ef56"]
+    removed = clean_staging(tmp_path)
+    assert [p.name for p in removed] == [f".d.parquet.charsim-{dead}.ab12.parquet"]
+    assert sorted(tree(tmp_path)) == sorted([
+        f".d.parquet.charsim-{os.getppid()}.gh78.parquet", staging_prefix("d.parquet") + "ij90.parquet",
+        ".hidden-but-not-ours", "d.parquet"])
+
+
+def test_output_checks_clean_a_killed_writers_litter_at_start(tmp_path: Path) -> None:
+    dead = _dead_pid()
+    (tmp_path / f".est.parquet.charsim-{dead}.ab12.parquet").write_text("half")
+    (tmp_path / f".other.parquet.charsim-{dead}.ab12.parquet").write_text("another output's")
+    check_out_file(tmp_path / "est.parquet")
+    assert tree(tmp_path) == {f".other.parquet.charsim-{dead}.ab12.parquet"}
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / f".iin.pt.charsim-{dead}.x.pt").write_text("half a model")
+    (run / "train.yaml").write_text("x")
+    (tmp_path / f".run.charsim-{dead}.old.y").mkdir()
+    check_out_dir(run, overwrite=True)
+    assert sorted(tree(tmp_path)) == [f".other.parquet.charsim-{dead}.ab12.parquet", "run",
+                                      "run/train.yaml"]

@@ -409,7 +409,10 @@ def _check_built(spec: RoundaboutSpec, net: sumolib.net.Net,
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    from charsim.io import clean_staging, staging_prefix
+
+    clean_staging(dst.parent, dst.name)  # what a killed build left
+    fd, tmp_name = tempfile.mkstemp(prefix=staging_prefix(dst.name), suffix=".tmp", dir=dst.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:

@@ -197,7 +197,7 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
     import torch
     from stable_baselines3 import SAC
 
-    from charsim.io import check_out_dir, write_json, write_text
+    from charsim.io import check_out_dir, clean_staging, write_json, write_text
     from charsim.policy.vecenv import SlotReplayBuffer, SlotVecEnv
 
     out = Path(out)
@@ -205,6 +205,8 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
         ck = out / "checkpoints" / "latest.zip"
         if not ck.is_file():
             raise ModelError(f"cannot resume: no checkpoint at '{ck}'")
+        for d in (out, out / "checkpoints"):  # a checkpoint a killed run was writing
+            clean_staging(d)
         tcfg = load_train_config(out / "train.yaml", steps=steps)
     else:
         if tcfg is None:
