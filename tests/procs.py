@@ -35,11 +35,14 @@ def ignore_sigint() -> None:
 
 
 def spawn(args: Sequence[str], preexec: Callable[[], None] = default_signals,
-          cwd: Path | None = None) -> subprocess.Popen[bytes]:
-    """``python -m charsim ARGS`` with unbuffered output and default signal dispositions."""
+          cwd: Path | None = None, new_session: bool = False) -> subprocess.Popen[bytes]:
+    """``python -m charsim ARGS`` with unbuffered output and default signal dispositions;
+    with ``new_session`` in a session of its own (its pid is the session id: every process
+    it starts can be found with :func:`session_pids`)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
     return subprocess.Popen([sys.executable, "-m", "charsim", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env, cwd=cwd, preexec_fn=preexec)
+                            stderr=subprocess.PIPE, env=env, cwd=cwd, preexec_fn=preexec,
+                            start_new_session=new_session)
 
 
 def finish(proc: subprocess.Popen[bytes], timeout: float = 90.0) -> tuple[int, str, str]:
@@ -130,3 +133,37 @@ def pairs_frame(n_traj: int = 30, length: int = 40, seed: int = 0) -> pd.DataFra
     for j in range(spaces.ACTION_DIM):
         d[f"act_{j}"] = act[:, j]
     return pd.DataFrame(d)
+
+
+def kill_when(proc: subprocess.Popen[bytes], pred: Callable[[], object], timeout: float,
+              what: str) -> None:
+    """SIGKILL ``proc`` the moment ``pred`` holds (polled every millisecond), as a power
+    cut or the OOM killer would; fail if ``proc`` ends first or ``timeout`` passes."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if proc.poll() is not None:
+            code, out, err = finish(proc)
+            raise AssertionError(f"process ended (exit {code}) before {what}:\n{out[-1500:]}\n{err[-1500:]}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.communicate()
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.001)
+    proc.kill()
+    proc.communicate()
+
+
+def reaped(sid: int, timeout: float = 15.0) -> set[int]:
+    """Wait until session ``sid`` has no live process; what is still left after ``timeout``
+    (then killed, so that a failing test leaves nothing either)."""
+    deadline = time.monotonic() + timeout
+    left = session_pids(sid)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = session_pids(sid)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    return left

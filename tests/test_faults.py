@@ -6,6 +6,12 @@ mid-run, and checks what a user sees and what is left: the exit code (130 SIGINT
 SIGTERM, 2 for a failure), one line on stderr, no process left behind (SUMO included),
 and on disk either the complete output, a resumable checkpoint, or nothing at all (no
 staging litter). Budgets are tiny: the whole file runs in about a minute on 2 cores.
+
+SIGKILL, which no handler sees, is sent while each writing command saves its output
+(polled for every millisecond: the moment its temporary file appears). Then: no process
+of its session is left (workers, resource tracker, SUMO), the output is complete or
+absent (a run's ``OUT.partial`` marked INCOMPLETE, every file in it readable), and the
+next start of the same command removes the litter and finishes as an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -20,7 +26,17 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.procs import alive, children, finish, ignore_sigint, pairs_frame, spawn, wait_for
+from tests.procs import (
+    alive,
+    children,
+    finish,
+    ignore_sigint,
+    kill_when,
+    pairs_frame,
+    reaped,
+    spawn,
+    wait_for,
+)
 
 pytestmark = pytest.mark.slow  # real processes and signals, ~30 s each
 
@@ -246,3 +262,188 @@ def test_eval_densities_sigint_keeps_finished_cells_and_the_rerun_resumes(tmp_pa
     assert res.exit_code == 0, res.output
     assert f"skipped {len(kept)} already finished" in res.output
     assert len(list((out / "cells").glob("*.json"))) == 3 and _hidden(out) == []
+
+
+# ---------------------------------------------------------------------------- SIGKILL while saving
+
+def _staging(d: Path, name: str) -> list[str]:
+    """The temporary entries (charsim.io's names) of output ``name`` in ``d``."""
+    try:
+        return [n for n in os.listdir(d) if n.startswith(f".{name}.charsim-")]
+    except OSError:
+        return []
+
+
+def _rerun(args: list[str], timeout: float = 240.0) -> str:
+    proc = spawn(args)
+    code, stdout, err = finish(proc, timeout=timeout)
+    assert code == 0, (stdout, err)
+    return stdout
+
+
+def test_run_sigkill_during_save_keeps_a_readable_partial_and_the_rerun_replaces_it(
+        tmp_path: Path) -> None:
+    import pandas as pd
+
+    out = tmp_path / "run"
+    partial = tmp_path / "run.partial"
+    args = ["run", "--steps", "600", "--out", str(out), "--quiet"]  # one 500-step chunk streams
+    proc = spawn(args, new_session=True)
+
+    def saving() -> bool:  # the merged tables (written last, atomically) are on their way
+        try:
+            names = os.listdir(partial)
+        except OSError:
+            return out.exists()
+        return any(n.startswith(".") or n in ("steps.parquet", "vehicles.parquet") for n in names)
+
+    kill_when(proc, saving, 180, "run's save")
+    assert reaped(proc.pid) == set()
+    if out.exists():  # the kill came after the final rename: complete
+        assert json.loads((out / "summary.json").read_text())["complete"] is True
+        assert not partial.exists() and not (out / "INCOMPLETE").exists()
+    else:
+        assert (partial / "INCOMPLETE").read_text().startswith(f"pid {proc.pid}\n")
+        # whatever reached its name is readable: the chunks streamed so far, the tables
+        # merged before the kill; the steps up to the last chunk are there, one way or other
+        files = [p for p in partial.rglob("*.parquet") if not p.name.startswith(".")]
+        rows = {p: len(pd.read_parquet(p)) for p in files}
+        steps = [p for p in files if p.name == "steps.parquet" or p.parent.name == "steps.parts"]
+        assert steps and sum(rows[p] for p in steps) > 0, sorted(partial.rglob("*"))
+    _rerun(args)
+    assert json.loads((out / "summary.json").read_text())["complete"] is True
+    assert len(pd.read_parquet(out / "steps.parquet")) > 0
+    assert not partial.exists() and _hidden(tmp_path) == []
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_data_generate_sigkill_while_writing_leaves_no_dataset_and_the_rerun_cleans_up(
+        tmp_path: Path, workers: int) -> None:
+    import pandas as pd
+
+    out = tmp_path / "d.parquet"
+    args = ["data", "generate", "--episodes", "6", "--seed", "1", "--episode-s", "20",
+            "--workers", str(workers), "--out", str(out), "--quiet"]
+    proc = spawn(args, new_session=True)
+
+    def written() -> bool:  # an episode is in the temporary file (beyond parquet's 4-byte magic)
+        return any((tmp_path / n).stat().st_size > 4 for n in _staging(tmp_path, out.name))
+
+    kill_when(proc, written, 180, "the first episode written")
+    assert reaped(proc.pid) == set(), "a worker or the resource tracker outlived its parent"
+    assert not out.exists() and not (tmp_path / "d.parquet.json").exists()
+    assert len(_staging(tmp_path, out.name)) == 1  # what the next start must clean
+    _rerun(args)
+    assert _hidden(tmp_path) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.parquet", "d.parquet.json"]
+    meta = json.loads((tmp_path / "d.parquet.json").read_text())
+    assert meta["summary"]["episodes"] == 6 and len(pd.read_parquet(out)) == meta["summary"]["rows"]
+
+
+def test_train_iin_sigkill_while_saving_the_model_and_the_rerun_cleans_up(tmp_path: Path) -> None:
+    from charsim.iin.model import load_iin
+
+    data = tmp_path / "d.parquet"
+    pairs_frame(n_traj=40, length=60).to_parquet(data)
+    cfg = tmp_path / "iin.yaml"
+    # a wide LSTM, so that saving it takes milliseconds; tiny epochs, so it saves often
+    cfg.write_text("hidden: 256\nbatch: 8\nbatches_per_epoch: 2\nval_windows: 16\n")
+    out = tmp_path / "iin"
+    args = ["train", "iin", "--data", str(data), "--config", str(cfg), "--out", str(out),
+            "--epochs", "20", "--length", "20"]
+    proc = spawn(args, new_session=True)
+    kill_when(proc, lambda: _staging(out, "iin.pt"), 180, "a model save")
+    assert reaped(proc.pid) == set()
+    assert not (out / "training.json").exists()
+    if (out / "iin.pt").exists():  # an earlier best epoch, complete (saved atomically)
+        assert load_iin(out).spec.hidden == 256
+    assert len(_staging(out, "iin.pt")) == 1
+    _rerun([*args, "--overwrite"])
+    assert json.loads((out / "training.json").read_text())["interrupted"] is False
+    assert load_iin(out).spec.hidden == 256
+    assert _hidden(tmp_path) == []
+
+
+def test_infer_sigkill_while_writing_leaves_no_output_and_the_rerun_cleans_up(
+        tmp_path: Path) -> None:
+    import pandas as pd
+
+    data = tmp_path / "d.parquet"
+    pairs_frame(n_traj=200, length=100).to_parquet(data)
+    out = tmp_path / "est.parquet"
+    args = ["infer", "--data", str(data), "--out", str(out)]
+    proc = spawn(args, new_session=True)
+    kill_when(proc, lambda: _staging(tmp_path, out.name), 180, "infer's write")
+    assert reaped(proc.pid) == set()
+    assert not out.exists() and len(_staging(tmp_path, out.name)) == 1
+    _rerun(args)
+    assert len(pd.read_parquet(out)) == 200 * 100
+    assert _hidden(tmp_path) == []
+
+
+def test_eval_densities_sigkill_during_the_report_and_the_rerun_resumes_to_the_same_result(
+        tmp_path: Path) -> None:
+    import pandas as pd
+    import torch
+
+    from charsim.evaluation.sweep.store import WALL_COLUMNS
+    from charsim.iin.model import IINNet, IINSpec, save_iin
+
+    torch.manual_seed(0)
+    iin = tmp_path / "iin"
+    save_iin(IINNet(IINSpec(hidden=16)), iin)
+
+    def args(out: Path) -> list[str]:
+        return ["eval", "densities", "--densities", "300,600", "--seeds", "1", "--steps", "100",
+                "--iin", str(iin), "--out", str(out), "--workers", "2", "-q"]
+
+    out = tmp_path / "sweep"
+    proc = spawn(args(out), new_session=True)
+    report = ("results.parquet", "results.csv", "quantiles.parquet", "vehicles.parquet")
+
+    def reporting() -> bool:
+        try:
+            names = os.listdir(out)
+        except OSError:
+            return False
+        return any(n.lstrip(".").startswith(report) for n in names)
+
+    kill_when(proc, reporting, 240, "the sweep's report")
+    assert reaped(proc.pid) == set(), "a worker or the resource tracker outlived its parent"
+    assert sorted(p.stem for p in (out / "cells").glob("*.json")) != []
+    stdout = _rerun(args(out))
+    assert "skipped 2 already finished" in stdout, stdout
+    assert _hidden(out) == []  # the dead run's lock and temporary files are gone
+    ref = tmp_path / "ref"
+    _rerun(args(ref))
+    got, want = (pd.read_parquet(d / "results.parquet").drop(columns=list(WALL_COLUMNS), errors="ignore")
+                 for d in (out, ref))
+    pd.testing.assert_frame_equal(got, want)
+
+
+def test_train_policy_sigkill_while_checkpointing_and_resume_finishes(tmp_path: Path) -> None:
+    from stable_baselines3 import SAC
+
+    from tests.test_policy import tiny
+
+    cfgfile = tmp_path / "train.yaml"
+    cfgfile.write_text(yaml.safe_dump(tiny(steps=600).model_dump(mode="json")))
+    out = tmp_path / "run"
+    ck = out / "checkpoints"
+    proc = spawn(["train", "policy", "--config", str(cfgfile), "--out", str(out)], new_session=True)
+
+    def checkpointing() -> bool:  # a second checkpoint on its way: the first one is complete
+        return bool(list(ck.glob("step_*.zip"))) and bool(
+            _staging(ck, "latest.zip") or _staging(ck, "replay_buffer.pkl") or [
+                n for n in os.listdir(ck) if n.startswith(".step_")])
+
+    kill_when(proc, checkpointing, 300, "the second checkpoint")
+    assert reaped(proc.pid) == set(), "SUMO or a worker outlived its parent"
+    assert not (out / "policy.zip").exists()
+    assert [n for n in os.listdir(ck) if n.startswith(".")] != []  # the litter the resume cleans
+    SAC.load(ck / "latest.zip", device="cpu")  # the last complete checkpoint loads
+    stdout = _rerun(["train", "policy", "--resume", str(out)], timeout=300)
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["interrupted"] is False and summary["steps"] == 600, stdout
+    assert (out / "policy.zip").is_file()
+    assert [n for d in (out, ck) for n in os.listdir(d) if n.startswith(".")] == []
