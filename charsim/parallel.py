@@ -24,7 +24,7 @@ Every child has an owner (DESIGN rule 13):
   program ends) is stopped the same way at interpreter exit, before concurrent.futures'
   own exit hook, which would otherwise wait for every running job to finish.
 - A worker that dies on its own (killed for memory, say) fails the map with
-  ``BrokenProcessPool``, even when it died in the middle of sending a result.
+  :class:`WorkerDied` naming it, even when it died in the middle of sending a result.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
-from charsim.errors import ConfigError
+from charsim.errors import ConfigError, SimulationError
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,12 @@ ORPHAN_GRACE_S = 2.0
 DEAD_WORKER_POLL_S = 1.0
 """How often :func:`imap` checks, while no job finishes, that no worker has died [s]."""
 
-__all__ = ["DEAD_WORKER_POLL_S", "GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "imap", "ray_imap", "ray_session", "watch_parent"]
+__all__ = ["DEAD_WORKER_POLL_S", "GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "WorkerDied", "imap", "ray_imap", "ray_session", "watch_parent"]
+
+
+class WorkerDied(SimulationError, BrokenProcessPool):
+    """A worker process of :func:`imap` died while its jobs ran (killed for memory, say):
+    the CLI's one ``error:`` line, and still the ``BrokenProcessPool`` of concurrent.futures."""
 
 
 def watch_parent(parent_pid: int, poll_s: float = PARENT_POLL_S,
@@ -173,20 +178,28 @@ if _register_exit is not None:
     _register_exit(_stop_live_pools)
 
 
-def _check_workers(ex: ProcessPoolExecutor) -> None:
+def _check_workers(ex: ProcessPoolExecutor, wait_s: float = 0.0) -> None:
     """Raise if a worker has died while its pool runs (the executor's own check cannot
     report it when the worker died in the middle of sending a result: see
-    :func:`_stop_workers`).
+    :func:`_stop_workers`). With ``wait_s``, wait that long [s] for one to be reaped (a
+    dying process closes its pipes a moment before it can be waited for).
 
     Raises:
-        BrokenProcessPool: naming the worker and its exit code.
+        WorkerDied: naming the worker and how it ended.
     """
-    for p in list((getattr(ex, "_processes", None) or {}).values()):
-        code = p.exitcode
-        if code is not None:
-            how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
-            raise BrokenProcessPool(f"worker process {p.pid} {how} while its pool was running "
-                                    "(killed for memory?)")
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    deadline = time.monotonic() + wait_s
+    dead = [p for p in procs if p.exitcode is not None]
+    while not dead and time.monotonic() < deadline:
+        time.sleep(0.01)
+        dead = [p for p in procs if p.exitcode is not None]
+    if not dead:
+        return
+    # the executor terminates (SIGTERM) the others once it sees one die: name the first
+    p = sorted(dead, key=lambda p: p.exitcode == -signal.SIGTERM)[0]
+    code = p.exitcode
+    how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
+    raise WorkerDied(f"worker process {p.pid} {how} while running a job (killed for memory?)")
 
 
 def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool = False,
@@ -239,7 +252,11 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
                     _check_workers(ex)
                 for fut in done:
                     k = pending.pop(fut)
-                    ready[k] = fut.result()  # re-raises a worker's error here
+                    try:
+                        ready[k] = fut.result()  # re-raises a worker's error here
+                    except BrokenProcessPool:
+                        _check_workers(ex, wait_s=1.0)  # names the worker that died
+                        raise
                     finished += 1
                     if on_done is not None:
                         on_done(finished)

@@ -148,6 +148,23 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
             proc.wait()
 
 
+def kill_own_worker(job: int) -> int:
+    """Job 1 SIGKILLs its worker (as the OOM killer would); the others return at once."""
+    if job == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return job
+
+
+def test_a_killed_worker_fails_the_map_with_one_error_naming_it() -> None:
+    from charsim.errors import SimulationError
+
+    with pytest.raises(parallel.WorkerDied, match=r"^worker process \d+ was killed by signal 9 "
+                                                  r"while running a job \(killed for memory\?\)$") as exc:
+        list(parallel.imap(kill_own_worker, [0, 1, 2], 2))
+    assert isinstance(exc.value, SimulationError)  # the CLI prints one error line, exit 2
+    assert multiprocessing.active_children() == []
+
+
 # The map's generator is held by a global and never closed: the program ends with an
 # exception raised outside it (a Ctrl-C between two next() calls does the same).
 UNCLOSED = """
@@ -226,7 +243,7 @@ def test_a_worker_dying_mid_result_fails_the_map_instead_of_hanging() -> None:
         out, err = proc.communicate(timeout=90)
         assert proc.returncode == 0, err
         m = re.fullmatch(r"broken after ([\d.]+) s: worker process \d+ exited with code 1 "
-                         r"while its pool was running \(killed for memory\?\)", out.strip())
+                         r"while running a job \(killed for memory\?\)", out.strip())
         assert m, (out, err)
         assert float(m.group(1)) < 30  # spawning two workers on a loaded machine included
         deadline = time.monotonic() + 10.0
