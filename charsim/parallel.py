@@ -57,7 +57,8 @@ ORPHAN_GRACE_S = 2.0
 DEAD_WORKER_POLL_S = 1.0
 """How often :func:`imap` checks, while no job finishes, that no worker has died [s]."""
 
-__all__ = ["DEAD_WORKER_POLL_S", "GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "WorkerDied", "imap", "ray_imap", "ray_session", "watch_parent"]
+__all__ = ["DEAD_WORKER_POLL_S", "GRACE_S", "ORPHAN_GRACE_S", "PARENT_POLL_S", "WorkerDied", "imap",
+           "ray_imap", "ray_session", "watch_parent"]
 
 
 class WorkerDied(SimulationError, BrokenProcessPool):

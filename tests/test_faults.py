@@ -447,3 +447,21 @@ def test_train_policy_sigkill_while_checkpointing_and_resume_finishes(tmp_path: 
     assert summary["interrupted"] is False and summary["steps"] == 600, stdout
     assert (out / "policy.zip").is_file()
     assert [n for d in (out, ck) for n in os.listdir(d) if n.startswith(".")] == []
+
+
+def test_run_traci_sigkill_mid_run_leaves_no_sumo_and_the_rerun_replaces_the_partial(
+        tmp_path: Path) -> None:
+    """No handler runs: SUMO ends because its TraCI client's socket closed."""
+    out = tmp_path / "run"
+    args = ["run", "-c", "traci", "--steps", "600", "--out", str(out), "--quiet"]
+    proc = spawn(args, new_session=True)
+    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    assert isinstance(sumo, list) and len(sumo) == 1
+    time.sleep(2.0)
+    proc.kill()
+    proc.communicate()
+    assert reaped(proc.pid) == set(), "sumo outlived its killed client"
+    assert not out.exists()
+    _rerun(args)
+    assert json.loads((out / "summary.json").read_text())["complete"] is True
+    assert not (tmp_path / "run.partial").exists() and _hidden(tmp_path) == []
