@@ -10,15 +10,17 @@ Protocol (plain tuples, pickled over a pipe):
 
 - commands in: ``("step", req, n)``, ``("run", req)``, ``("pause", req)``,
   ``("vehicles", req)``, ``("network", req)``, ``("close", req)``, ``("subscribers", n)``;
-- messages out: ``("ready", info)``, ``("status", status)``, ``("frame", frame)``,
+- messages out: ``("ready", info)``, ``("status", status)``, ``("frame", json_text, step)``,
   ``("reply", req, ok, payload)``, ``("finished", status)``, ``("closed", status)``,
   ``("failed", reason)``.
 
-Frames are JSON-ready dicts (:class:`~charsim.service.models.Frame` without ``dropped``).
+Stream frames are JSON text, encoded once in the worker (:class:`~charsim.service.models.Frame`
+without ``dropped``, which the server appends per subscriber); replies carry JSON-ready dicts.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -196,7 +198,9 @@ class SessionWorker:
         self.session.step()
         fr = self.frame() if frame or self.subscribers else None
         if fr is not None and self.subscribers:
-            self.emit(("frame", fr))
+            # encoded here, once: the server forwards the text to every subscriber as it is
+            # (pickling a str costs nothing; the nested dict cost the server ~2 ms a frame)
+            self.emit(("frame", json.dumps(fr, separators=(",", ":")), fr["step"]))
         now = time.perf_counter()
         if now - self._last_status >= STATUS_INTERVAL:
             self._last_status = now
