@@ -135,17 +135,27 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
         # show the KeyboardInterrupt Python raises before its handler is installed
         assert "Traceback" not in err or err.strip().endswith("KeyboardInterrupt"), err
         assert proc.returncode == 0
-        deadline = time.monotonic() + 10.0
-        while _session_pids(sid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert _session_pids(sid) == set()
+        _assert_reaped(sid)
     finally:
-        for pid in _session_pids(sid):
-            with contextlib.suppress(OSError):
-                os.kill(pid, signal.SIGKILL)
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _kill_session(sid, proc)
+
+
+def _assert_reaped(sid: int, within_s: float = 10.0) -> None:
+    """Every process of session ``sid`` (workers, resource tracker) is gone within ``within_s``."""
+    deadline = time.monotonic() + within_s
+    while _session_pids(sid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _session_pids(sid) == set()
+
+
+def _kill_session(sid: int, proc: subprocess.Popen) -> None:
+    """Clean up after a failed test: SIGKILL what is left of session ``sid`` and ``proc``."""
+    for pid in _session_pids(sid):
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def kill_own_worker(job: int) -> int:
@@ -190,17 +200,9 @@ def test_a_map_nobody_closed_does_not_hold_up_the_exit() -> None:
         _, err = proc.communicate(timeout=60)
         assert time.monotonic() - t0 < 15
         assert proc.returncode == 3, err
-        deadline = time.monotonic() + 10.0
-        while _session_pids(sid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert _session_pids(sid) == set()
+        _assert_reaped(sid)
     finally:
-        for pid in _session_pids(sid):
-            with contextlib.suppress(OSError):
-                os.kill(pid, signal.SIGKILL)
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _kill_session(sid, proc)
 
 
 def die_mid_result(job: int) -> None:
@@ -246,14 +248,6 @@ def test_a_worker_dying_mid_result_fails_the_map_instead_of_hanging() -> None:
                          r"while running a job \(killed for memory\?\)", out.strip())
         assert m, (out, err)
         assert float(m.group(1)) < 30  # spawning two workers on a loaded machine included
-        deadline = time.monotonic() + 10.0
-        while _session_pids(sid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert _session_pids(sid) == set()
+        _assert_reaped(sid)
     finally:
-        for pid in _session_pids(sid):
-            with contextlib.suppress(OSError):
-                os.kill(pid, signal.SIGKILL)
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _kill_session(sid, proc)
