@@ -11,24 +11,15 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import traci
+from cosim_client import connect  # this script's folder (tests/) leads sys.path
 from traci.exceptions import FatalTraCIError
 
 
 def main() -> None:
     port, steps, log_path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-    deadline = time.monotonic() + 120.0
-    while True:
-        try:
-            traci.init(port=port, numRetries=0)
-            break
-        except Exception:  # noqa: BLE001 - SUMO not listening yet
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
-    traci.setOrder(1)
+    connect(port, 1, timeout_s=120.0)
     log: dict = {"steps": 0, "params": {}, "ended_by_sumo": False}
     k = 0
     try:

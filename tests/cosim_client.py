@@ -19,14 +19,9 @@ import time
 import traci
 
 
-def mid_route(vid: str) -> bool:
-    """On its route, before the last edge (so its end cannot be an arrival)."""
-    return traci.vehicle.getRouteIndex(vid) < len(traci.vehicle.getRoute(vid)) - 1
-
-
-def main() -> None:
-    port, steps, order, log_path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-    deadline = time.monotonic() + 300.0
+def connect(port: int, order: int, timeout_s: float) -> None:
+    """``traci.init(port)`` once SUMO listens (retried for ``timeout_s``), then ``setOrder``."""
+    deadline = time.monotonic() + timeout_s
     while True:
         try:
             traci.init(port=port, numRetries=0)
@@ -36,6 +31,16 @@ def main() -> None:
                 raise
             time.sleep(0.05)
     traci.setOrder(order)
+
+
+def mid_route(vid: str) -> bool:
+    """On its route, before the last edge (so its end cannot be an arrival)."""
+    return traci.vehicle.getRouteIndex(vid) < len(traci.vehicle.getRoute(vid)) - 1
+
+
+def main() -> None:
+    port, steps, order, log_path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    connect(port, order, timeout_s=300.0)
     log: dict = {"removed": None, "removed_bg": None, "params": {}, "step_wall_max_s": 0.0,
                  "steps": 0}
     route_added = False
