@@ -289,7 +289,7 @@ class ObservationBuilder:
         gaps = a[:, 10:22:2]
         nsp = a[:, 11:22:2]
         bump = gaps + self.min_gap  # bumper-to-bumper [m]; NaN = nobody found
-        if n and getattr(agents[0], "min_gap", None) is not None:
+        if watched:
             # a vehicle charsim does not drive: SUMO's leader gaps are net of its own vType's
             # minGap, not of charsim_rl's
             own = np.array([ag.min_gap for ag in agents], dtype=float) - self.min_gap
