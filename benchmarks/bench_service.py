@@ -6,6 +6,9 @@ Cases (same scenario and seed, each session warmed up the same number of steps f
 - ``inproc``   : ``Session.step()`` in a process of its own (the baseline);
 - ``service1`` : ``POST /v1/sessions/{id}/step {"steps": 1}`` per step, a stream subscriber on;
 - ``service10``: ``{"steps": 10}`` per request, a stream subscriber on;
+                each service case is paired with an in-process session that advances in
+                alternating chunks of the same n steps (both cross the same steps side by
+                side, so the machine's slow spells hit both);
 - latency     : wall time from a frame's creation in the worker to its arrival at the
                 subscriber (p50/p99, loopback);
 - scaling     : k realtime sessions (factor 0) at once; steps/s per session, until it halves;
@@ -50,7 +53,8 @@ def _cfg(total: int) -> dict[str, Any]:
 SPARE_STEPS = 100
 
 
-def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
+def _inproc(total: int, conn: Any) -> None:
+    """The in-process session: runs ``n`` steps per command, answers (wall s, CPU s)."""
     import tempfile
 
     from charsim.config import build_config
@@ -58,18 +62,16 @@ def _inproc(total: int, warmup: int, q: mp.Queue) -> None:
 
     # the very session a service worker runs: live inference on, records streamed to a
     # run directory (charsim/service/worker.py), so the ratio is the service's own cost
-    steps = total - warmup
     s = build_session(build_config(_cfg(total + SPARE_STEPS), source="session"))
     tmp = tempfile.TemporaryDirectory()
     s.record_to(Path(tmp.name) / "run", overwrite=True, in_place=True)
     with s:
-        for _ in range(warmup):
-            s.step()
-        t = time.perf_counter()
-        c = time.process_time()
-        for _ in range(steps):
-            s.step()
-        q.put((steps / (time.perf_counter() - t), (time.process_time() - c) / steps))
+        while (n := conn.recv()) is not None:
+            t = time.perf_counter()
+            c = time.process_time()
+            for _ in range(n):
+                s.step()
+            conn.send((time.perf_counter() - t, time.process_time() - c))
     tmp.cleanup()
 
 
@@ -79,17 +81,6 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_inproc(total: int, warmup: int) -> tuple[float, float]:
-    """Steps/s of the in-process session, and its CPU seconds per step."""
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=_inproc, args=(total, warmup, q))
-    p.start()
-    rate = q.get(timeout=900)
-    p.join()
-    return rate
-
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -97,7 +88,7 @@ def _free_port() -> int:
 
 
 def start_server(max_sessions: int, runs: Path) -> tuple[subprocess.Popen, str]:
-    import httpx
+    import urllib3
 
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if k != "CHARSIM_TOKEN"}
@@ -108,47 +99,73 @@ def start_server(max_sessions: int, runs: Path) -> tuple[subprocess.Popen, str]:
     url = f"http://127.0.0.1:{port}"
     for _ in range(600):
         try:
-            if httpx.get(url + "/v1/health", timeout=2).status_code == 200:
+            if urllib3.request("GET", url + "/v1/health", timeout=2, retries=False).status == 200:
                 return proc, url
-        except httpx.HTTPError:
+        except urllib3.exceptions.HTTPError:
             time.sleep(0.2)
     proc.kill()
     raise RuntimeError("charsim serve did not start")
 
 
-def bench_service(url: str, total: int, warmup: int, n: int,
-                  server_pid: int) -> tuple[float, float, list[float]]:
-    """Steps/s of a lockstep session stepped ``n`` at a time with a subscriber, the CPU
-    seconds per step of its worker and the server together, and frame latencies [s]."""
+def bench_paired(url: str, total: int, warmup: int, n: int, server_pid: int) -> dict[str, Any]:
+    """One paired run: a service session stepped ``n`` at a time (a stream subscriber on)
+    and the same session in-process, advanced in alternating chunks of ``n`` steps.
+
+    Both sessions cross the same simulation steps side by side, chunk after chunk, so
+    whatever else slows the machine for a while slows both (the ratio of two separate runs
+    swung 1.3x-2.4x on this 2-core VM). Returns the wall ratio, the CPU ratio (worker +
+    server over the in-process session) and the stream's frame latencies [s].
+    """
     from charsim.client import Client
 
+    ctx = mp.get_context("spawn")
+    here, there = ctx.Pipe()
+    p = ctx.Process(target=_inproc, args=(total, there), daemon=True)
+    p.start()
     c = Client(url)
-    sid = c.create("default", overrides={**OVERRIDES, "sim.steps": total + SPARE_STEPS})["id"]
-    worker_pid = int(c.state(sid)["worker_pid"])
-    c.step(warmup)
-    lat: list[float] = []
-    done = threading.Event()
+    try:
+        sid = c.create("default", overrides={**OVERRIDES, "sim.steps": total + SPARE_STEPS})["id"]
+        worker_pid = int(c.state(sid)["worker_pid"])
+        c.step(warmup)
+        here.send(warmup)
+        here.recv()
+        lat: list[float] = []
+        done = threading.Event()
 
-    def sub() -> None:
-        for fr in c.stream():
-            lat.append(time.time() - fr["wall_time"])
-        done.set()
+        def sub() -> None:
+            for fr in c.stream():
+                if "step" not in fr:
+                    break
+                lat.append(time.time() - fr["wall_time"])
+                if fr["step"] >= total:  # the last timed frame (SPARE_STEPS follow)
+                    break
+            done.set()
 
-    threading.Thread(target=sub, daemon=True).start()
-    time.sleep(1.0)
-    left = total - warmup
-    cpu0 = _cpu_s(worker_pid) + _cpu_s(server_pid)
-    t = time.perf_counter()
-    steps = 0
-    while steps < left:
-        k = min(n, left - steps)
-        c.step(k)
-        steps += k
-    rate = steps / (time.perf_counter() - t)
-    cpu = (_cpu_s(worker_pid) + _cpu_s(server_pid) - cpu0) / steps
-    done.wait(60)
-    c.close()
-    return rate, cpu, lat
+        threading.Thread(target=sub, daemon=True).start()
+        time.sleep(1.0)
+        left = total - warmup
+        wall_in = cpu_in = wall_sv = 0.0
+        cpu0 = _cpu_s(worker_pid) + _cpu_s(server_pid)
+        steps = 0
+        while steps < left:
+            k = min(n, left - steps)
+            here.send(k)
+            w, cp = here.recv()
+            wall_in += w
+            cpu_in += cp
+            t = time.perf_counter()
+            c.step(k)
+            wall_sv += time.perf_counter() - t
+            steps += k
+        cpu_sv = _cpu_s(worker_pid) + _cpu_s(server_pid) - cpu0
+        done.wait(60)
+    finally:
+        c.close()
+        here.send(None)
+        p.join(120)
+    return {"ratio": wall_sv / wall_in, "cpu_ratio": cpu_sv / cpu_in,
+            "inproc_steps_per_s": steps / wall_in, "service_steps_per_s": steps / wall_sv,
+            "inproc_cpu_ms_per_step": 1e3 * cpu_in / steps, "latency_s": lat}
 
 
 def bench_scaling(url: str, max_k: int, seconds: float) -> list[dict[str, float]]:
@@ -211,7 +228,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=200, help="steps before timing")
     ap.add_argument("--max-sessions", type=int, default=4, help="most sessions in the scaling case")
     ap.add_argument("--repeat", type=int, default=3,
-                    help="service runs per case, alternating with in-process ones (median ratio)")
+                    help="paired runs per case (service and in-process side by side; median ratio)")
     ap.add_argument("--scaling-seconds", type=float, default=6.0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -222,46 +239,30 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         proc, url = start_server(args.max_sessions, Path(tmp) / "runs")
         try:
-            # in-process and service runs alternate, each ratio taken against the in-process
-            # runs just before and after it (the machine's speed drifts); the median is reported
-            runs = [bench_inproc(total, args.warmup)]
-            bases = [runs[0][0]]
-            cpus = [runs[0][1]]
-            pairs1: list[float] = []
-            pairs10: list[float] = []
-            cpu1: list[float] = []
-            cpu10: list[float] = []
-            r1s: list[float] = []
-            r10s: list[float] = []
-            lat: list[float] = []
-            for _ in range(args.repeat):
-                r1, c1, lat1 = bench_service(url, total, args.warmup, 1, proc.pid)
-                r10, c10, lat10 = bench_service(url, total, args.warmup, 10, proc.pid)
-                rate, cpu = bench_inproc(total, args.warmup)
-                bases.append(rate)
-                cpus.append(cpu)
-                base = 0.5 * (bases[-2] + bases[-1])
-                cbase = 0.5 * (cpus[-2] + cpus[-1])
-                r1s.append(r1)
-                r10s.append(r10)
-                pairs1.append(base / r1)
-                pairs10.append(base / r10)
-                cpu1.append(c1 / cbase)
-                cpu10.append(c10 / cbase)
-                lat += lat1 + lat10
-            base = float(np.median(bases))
-            r1, r10 = float(np.median(r1s)), float(np.median(r10s))
-            lat = list(np.asarray(lat) * 1000.0)
+            # paired runs: the in-process session and a service session advance in
+            # alternating chunks of n steps (bench_paired); the median over repeats is reported
+            runs1 = [bench_paired(url, total, args.warmup, 1, proc.pid) for _ in range(args.repeat)]
+            runs10 = [bench_paired(url, total, args.warmup, 10, proc.pid)
+                      for _ in range(args.repeat)]
+
+            def med(runs: list[dict[str, Any]], key: str) -> float:
+                return float(np.median([r[key] for r in runs]))
+
+            lat = list(1000.0 * np.concatenate([r["latency_s"] for r in runs1 + runs10]))
+            r1, r10 = med(runs1, "service_steps_per_s"), med(runs10, "service_steps_per_s")
             res.update({
-                "inproc_steps_per_s": base, "service_n1_steps_per_s": r1,
-                "service_n10_steps_per_s": r10, "overhead_n1": float(np.median(pairs1)),
-                "overhead_n10": float(np.median(pairs10)), "goal_overhead_n10": 1.3,
-                "overhead_n10_runs": pairs10, "overhead_n1_runs": pairs1, "inproc_runs": bases,
+                "inproc_steps_per_s": med(runs1 + runs10, "inproc_steps_per_s"),
+                "service_n1_steps_per_s": r1, "service_n10_steps_per_s": r10,
+                "overhead_n1": med(runs1, "ratio"), "overhead_n10": med(runs10, "ratio"),
+                "goal_overhead_n10": 1.3,
+                "overhead_n10_runs": [r["ratio"] for r in runs10],
+                "overhead_n1_runs": [r["ratio"] for r in runs1],
                 # CPU seconds per step of the service's worker + server over the in-process
-                # session's: the cost the service adds, whatever else runs on the machine
-                # (an upper bound of the wall overhead: the server may run on another core)
-                "cpu_overhead_n1": float(np.median(cpu1)), "cpu_overhead_n10": float(np.median(cpu10)),
-                "cpu_overhead_n10_runs": cpu10, "inproc_cpu_ms_per_step": 1e3 * float(np.median(cpus)),
+                # session's: the cost the service adds (an upper bound of the wall overhead:
+                # the server may run on another core)
+                "cpu_overhead_n1": med(runs1, "cpu_ratio"), "cpu_overhead_n10": med(runs10, "cpu_ratio"),
+                "cpu_overhead_n10_runs": [r["cpu_ratio"] for r in runs10],
+                "inproc_cpu_ms_per_step": med(runs1 + runs10, "inproc_cpu_ms_per_step"),
                 "latency_ms_p50": float(np.percentile(lat, 50)),
                 "latency_ms_p99": float(np.percentile(lat, 99)), "frames": len(lat),
             })
@@ -287,7 +288,7 @@ def main() -> None:
     print(f"  service, 1 step/request     {r1:8.1f} steps/s   overhead {res['overhead_n1']:.2f}x")
     print(f"  service, 10 steps/request   {r10:8.1f} steps/s   overhead {res['overhead_n10']:.2f}x "
           f"(goal <= 1.3x: {'met' if res['overhead_n10'] <= 1.3 else 'NOT met'})")
-    print("  (medians of " + str(len(res["overhead_n10_runs"])) + " alternating runs; n=10 ratios: "
+    print("  (medians of " + str(len(res["overhead_n10_runs"])) + " paired runs; n=10 ratios: "
           + ", ".join(f"{x:.2f}" for x in res["overhead_n10_runs"]) + ")")
     print(f"  CPU per step, worker + server over in-process ({res['inproc_cpu_ms_per_step']:.2f} ms): "
           f"n=1 {res['cpu_overhead_n1']:.2f}x, n=10 {res['cpu_overhead_n10']:.2f}x "
