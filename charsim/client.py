@@ -12,8 +12,11 @@
             ...
     # leaving the block deletes the sessions this client created
 
-HTTP goes through httpx, the stream through the ``websockets`` sync client. Errors from
-the service raise :class:`ServiceError` with its status, message and field.
+HTTP goes through urllib3 (a keep-alive connection pool; about half the client CPU of
+httpx per request, which a lockstep loop pays every step), the stream through the
+``websockets`` sync client. Errors from the service raise :class:`ServiceError` with its
+status, message and field; a service that cannot be reached raises urllib3's ``HTTPError``
+(``MaxRetryError`` naming the cause: no retries are made).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from collections.abc import Iterator
 from typing import Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
-import httpx
+import urllib3
 
 from charsim.errors import CharsimError
 
@@ -53,21 +56,27 @@ class Client:
     def __init__(self, url: str, token: str | None = None, timeout: float = 600.0) -> None:
         self.url = url.rstrip("/")
         self.token = token
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+        self._headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._json_headers = {**self._headers, "Content-Type": "application/json"}
+        self._http = urllib3.PoolManager(num_pools=2, maxsize=4, retries=False,
+                                         timeout=urllib3.Timeout(connect=30.0, read=timeout))
         self.session: str | None = None
         self._created: list[str] = []
 
     # ------------------------------------------------------------------ plumbing
     def _call(self, method: str, path: str, body: Any = None) -> Any:
-        r = self._http.request(method, path, json=body)
-        if r.status_code >= 400:
+        if body is None:
+            r = self._http.request(method, self.url + path, headers=self._headers)
+        else:
+            r = self._http.request(method, self.url + path, body=json.dumps(body).encode(),
+                                   headers=self._json_headers)
+        if r.status >= 400:
             try:
-                err = r.json()
-                raise ServiceError(r.status_code, str(err.get("error")), err.get("field"))
+                err = json.loads(r.data)
+                raise ServiceError(r.status, str(err.get("error")), err.get("field"))
             except (ValueError, AttributeError):
-                raise ServiceError(r.status_code, r.text) from None
-        return r.json()
+                raise ServiceError(r.status, r.data.decode("utf-8", "replace")) from None
+        return json.loads(r.data)
 
     def _sid(self, session: str | None) -> str:
         sid = session or self.session
@@ -200,9 +209,9 @@ class Client:
         for sid in list(self._created) if delete else []:
             try:
                 self.delete(sid)
-            except (ServiceError, httpx.HTTPError):
+            except (ServiceError, urllib3.exceptions.HTTPError):
                 pass
-        self._http.close()
+        self._http.clear()
 
     def __enter__(self) -> Client:
         return self

@@ -75,7 +75,7 @@ def test_dependency_step_installs_exactly_pyprojects_dependencies() -> None:
     deps = PYPROJECT["project"]["dependencies"]
     assert _requirements("") == deps
     assert _requirements("ray") == deps + PYPROJECT["project"]["optional-dependencies"]["ray"]
-    for name in ("fastapi", "uvicorn", "websockets", "httpx"):  # the service's own
+    for name in ("fastapi", "uvicorn", "websockets", "orjson", "urllib3"):  # the service's own
         assert any(d.startswith(name) for d in deps), name
 
 

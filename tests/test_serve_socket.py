@@ -10,8 +10,9 @@ import pytest
 from charsim.cli.serve import listen_socket
 
 
-def _nodelay_of_an_accepted_connection(sock: socket.socket) -> int:
-    """TCP_NODELAY of the transport asyncio (uvicorn's loop) makes for a connection."""
+def _nodelay_of_an_accepted_connection(sock: socket.socket, loop_factory=None) -> int:  # noqa: ANN001
+    """TCP_NODELAY of the transport an event loop makes for a connection (asyncio's own,
+    or uvloop's: the one uvicorn picks when it is installed, as charsim's dependencies do)."""
 
     async def main() -> int:
         loop = asyncio.get_running_loop()
@@ -32,16 +33,23 @@ def _nodelay_of_an_accepted_connection(sock: socket.socket) -> int:
             server.close()
             await server.wait_closed()
 
-    return asyncio.run(main())
+    with asyncio.Runner(loop_factory=loop_factory) as runner:
+        return runner.run(main())
 
 
-def test_accepted_connections_get_tcp_nodelay() -> None:
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+def test_accepted_connections_get_tcp_nodelay(loop: str) -> None:
     # Without IPPROTO_TCP on the listening socket asyncio leaves Nagle on, and every
     # keep-alive response waited ~40 ms for the client's delayed ACK.
+    factory = None
+    if loop == "uvloop":
+        import uvloop  # a dependency (uvicorn[standard]) on Linux
+
+        factory = uvloop.new_event_loop
     sock = listen_socket("127.0.0.1", 0)
     sock.listen()
     assert sock.proto == socket.IPPROTO_TCP
-    assert _nodelay_of_an_accepted_connection(sock) != 0
+    assert _nodelay_of_an_accepted_connection(sock, factory) != 0
 
 
 def test_a_plain_socket_would_not_get_it() -> None:

@@ -306,6 +306,53 @@ def test_errors_are_json_4xx(server: Server) -> None:
     assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
 
 
+def test_every_form_of_a_step_request_answers_as_the_route_does(server: Server) -> None:
+    # the plain forms take the fast path (charsim.service.app.LockstepFastPath), the others
+    # FastAPI's route: the same answers and errors either way
+    from charsim.service.models import StepOut
+
+    with server.client() as c:
+        sid = c.create("default", overrides={**BUSY, "sim.seed": 2})["id"]
+        u = f"{server.url}/v1/sessions/{sid}/step"
+        with httpx.Client(timeout=60) as h:
+            step = 0
+            for kw, n in [({}, 1), ({"json": {}}, 1), ({"json": {"steps": 3}}, 3),
+                          ({"json": {"steps": "2"}}, 2), ({"json": {"steps": 2.0}}, 2)]:
+                r = h.post(u, **kw)
+                step += n
+                assert r.status_code == 200, (kw, r.text)
+                assert r.headers["content-type"] == "application/json"
+                out = StepOut.model_validate(r.json())
+                assert out.step == step == out.frame.step and out.frame.dropped == 0
+                assert out.time == pytest.approx(0.1 * step)
+            for body, field in [({"steps": 0}, "steps"), ({"steps": 10_001}, "steps"),
+                                ({"steps": 2, "extra": 1}, "extra"), ({"steps": [1]}, "steps")]:
+                r = h.post(u, json=body)
+                assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
+            r = h.post(u, content=b"{not json", headers={"content-type": "application/json"})
+            assert r.status_code == 422 and "JSON" in r.json()["error"]
+            r = h.post(f"{server.url}/v1/sessions/nope/step", json={"steps": 1})
+            assert r.status_code == 404 and r.json()["field"] == "id"
+            assert c.state()["step"] == step  # no refused request stepped it
+            c.step(STEPS - step)
+            r = h.post(u, json={"steps": 1})  # finished: the session's own 409, as JSON
+            assert r.status_code == 409 and "finished" in r.json()["error"]
+
+
+def test_plain_step_bodies() -> None:
+    from charsim.service.app import _plain_steps
+
+    js = b"application/json"
+    assert _plain_steps(None, b"") == 1 and _plain_steps(js, b"  ") == 1
+    assert _plain_steps(js, b'{"steps": 7}') == 7 and _plain_steps(js, b"{}") == 1
+    assert _plain_steps(b"application/json; charset=utf-8", b'{"steps":10000}') == 10_000
+    for body in (b'{"steps": 0}', b'{"steps": 10001}', b'{"steps": true}', b'{"steps": "7"}',
+                 b'{"steps": 7.0}', b'{"steps": 7, "x": 1}', b"[7]", b"7", b"{bad"):
+        assert _plain_steps(js, body) is None, body
+    assert _plain_steps(b"text/plain", b'{"steps": 7}') is None
+    assert _plain_steps(None, b'{"steps": 7}') is None
+
+
 def test_the_images_healthcheck_command_works(server: Server) -> None:
     text = (Path(__file__).resolve().parents[1] / "docker" / "Dockerfile").read_text()
     cmd = json.loads(text.split("HEALTHCHECK", 1)[1].split("CMD", 1)[1].split("\n\n")[0]

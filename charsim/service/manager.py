@@ -178,8 +178,8 @@ class SessionHandle:
                 break
             frames: list[tuple[str, int]] = []
             for msg in [*batch, None]:
-                if msg is not None and msg[0] == "frame":  # ("frame", JSON text, step)
-                    frames.append((msg[1], msg[2]))
+                if msg is not None and msg[0] == "frames":  # ("frames", [(JSON text, step)])
+                    frames.extend(msg[1])
                     continue
                 if frames:
                     if self.mode == "lockstep":

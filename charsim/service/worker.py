@@ -10,17 +10,22 @@ Protocol (plain tuples, pickled over a pipe):
 
 - commands in: ``("step", req, n)``, ``("run", req)``, ``("pause", req)``,
   ``("vehicles", req)``, ``("network", req)``, ``("close", req)``, ``("subscribers", n)``;
-- messages out: ``("ready", info)``, ``("status", status)``, ``("frame", json_text, step)``,
-  ``("reply", req, ok, payload)``, ``("finished", status)``, ``("closed", status)``,
+- messages out: ``("ready", info)``, ``("status", status)``, ``("frames", [(json_text, step),
+  ...])``, ``("reply", req, ok, payload)``, ``("finished", status)``, ``("closed", status)``,
   ``("failed", reason)``.
 
+Frames of consecutive steps go up together, at most :data:`FLUSH_S` after the first of them
+was built (and always before the worker waits, answers or ends): one message per frame cost
+~0.1 ms of the worker's time a step on the 2-core VM, most of it the write itself.
+
 Stream frames are JSON text, encoded once in the worker (:class:`~charsim.service.models.Frame`
-without ``dropped``, which the server appends per subscriber); replies carry JSON-ready dicts.
+without ``dropped``, which the server appends per subscriber); the ``step`` reply is JSON text
+too (a :class:`~charsim.service.models.StepOut`, sent on by the server as it is); the other
+replies carry JSON-ready dicts.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -33,15 +38,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 log = logging.getLogger(__name__)
 
 Emit = Callable[[tuple], None]
 STATUS_INTERVAL = 0.25  # [s] wall time between status messages while stepping
+FLUSH_S = 0.008  # [s] longest a built frame waits to go up with the next ones
 
 
 def _r(v: float, nd: int = 4) -> float:
     return round(float(v), nd)
+
+
+def encode(obj: Any) -> str:
+    """Compact JSON text (orjson: ~15x faster than ``json.dumps`` on a frame; NaN -> null)."""
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
 class SessionWorker:
@@ -72,6 +84,9 @@ class SessionWorker:
         self._last_status = 0.0
         self._rate: deque[tuple[float, int]] = deque(maxlen=64)
         self._final: tuple[dict[str, Any], dict[str, Any], dict[str, Any]] | None = None
+        self._frames: list[tuple[str, int]] = []  # built, not yet sent
+        self._frames_t0 = 0.0  # when the oldest of them was built
+        self._step_s = 0.0  # wall time of the last step [s]
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -193,38 +208,71 @@ class SessionWorker:
         return read_network(self.session.world.net_path)
 
     # ------------------------------------------------------------------ stepping
-    def step_once(self, frame: bool) -> dict[str, Any] | None:
-        """One simulation step; emits its frame when subscribed; finalises at the end."""
+    def step_once(self, frame: bool) -> tuple[dict[str, Any], str] | None:
+        """One simulation step; emits its frame when subscribed; finalises at the end.
+
+        Returns the frame and its JSON text when one was built (``frame`` or subscribers).
+        """
+        t = time.perf_counter()
         self.session.step()
-        fr = self.frame() if frame or self.subscribers else None
-        if fr is not None and self.subscribers:
+        self._step_s = time.perf_counter() - t
+        out = None
+        if frame or self.subscribers:
+            fr = self.frame()
             # encoded here, once: the server forwards the text to every subscriber as it is
             # (pickling a str costs nothing; the nested dict cost the server ~2 ms a frame)
-            self.emit(("frame", json.dumps(fr, separators=(",", ":")), fr["step"]))
+            out = (fr, encode(fr))
+            if self.subscribers:
+                self._queue_frame(out[1], fr["step"])
         now = time.perf_counter()
         if now - self._last_status >= STATUS_INTERVAL:
             self._last_status = now
             self.emit(("status", self.status()))
         if self.session.finished:
             self.running = False
+            self.flush()
             self.finalise()
             self.emit(("finished", self.status()))
-        return fr
+        return out
 
-    def step(self, n: int) -> dict[str, Any]:
+    def _queue_frame(self, text: str, step: int) -> None:
+        now = time.perf_counter()
+        if not self._frames:
+            self._frames_t0 = now
+        self._frames.append((text, step))
+        # send now if the next step's frame would be built later than FLUSH_S after the first
+        if now - self._frames_t0 + self._step_s >= FLUSH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the frames built so far (one message)."""
+        if self._frames:
+            frames, self._frames = self._frames, []
+            self.emit(("frames", frames))
+
+    def step(self, n: int) -> str:
+        """Run ``n`` steps; the reply as JSON text (:class:`~charsim.service.models.StepOut`).
+
+        Text, not a dict: the server answers with it as it is, instead of validating and
+        encoding a frame of every vehicle once more per request.
+        """
         if self.done:
             raise ValueError("the session has finished; no steps are left to run")
         if self.mode != "lockstep":
             raise ValueError("step is for lockstep sessions; this one is realtime (use run/pause)")
-        fr: dict[str, Any] | None = None
+        out: tuple[dict[str, Any], str] | None = None
         for k in range(n):
-            fr = self.step_once(frame=k == n - 1 or self.session.finished)
+            out = self.step_once(frame=k == n - 1 or self.session.finished)
             if self.done:
                 break
-        if fr is None:  # it finished before the n-th step
+        if out is None:  # it finished before the n-th step
             fr = self.frame()
+            out = (fr, encode(fr))
+        self.flush()
         self.emit(("status", self.status()))
-        return {"step": fr["step"], "time": fr["time"], "frame": fr}
+        fr, text = out
+        return (f'{{"step":{int(fr["step"])},"time":{encode(fr["time"])},'
+                f'"frame":{text[:-1]},"dropped":0}}}}')
 
     def set_running(self, on: bool) -> dict[str, Any]:
         if self.mode != "realtime":
@@ -237,17 +285,22 @@ class SessionWorker:
         self.running = on
         if not on:
             self.lag = None
+            self.flush()
         st = self.status()
         self.emit(("status", st))
         return st
 
     def wait_s(self) -> float:
-        """Wall seconds until the next realtime step is due (0 = now)."""
+        """Wall seconds until the next realtime step is due (0 = now); frames not sent yet
+        go up first when there is a wait (the caller waits for a command meanwhile)."""
         if self.factor <= 0:
             return 0.0
         w = self.session.world
         due = self._anchor_wall + (w.time - self._anchor_sim) / self.factor
-        return max(0.0, due - time.perf_counter())
+        wait = max(0.0, due - time.perf_counter())
+        if wait > 0:
+            self.flush()
+        return wait
 
     def realtime_step(self) -> None:
         if self.factor > 0:
@@ -277,6 +330,7 @@ class SessionWorker:
                 payload = self.network()
             elif op == "close":
                 self.running = False
+                self.flush()
                 self.close()
                 self.emit(("closed", {"step": int(self.session.world.step_count)}))
                 self.emit(("reply", req, True, None))
