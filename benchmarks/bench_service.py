@@ -252,6 +252,8 @@ def main() -> None:
             r1, r10 = med(runs1, "service_steps_per_s"), med(runs10, "service_steps_per_s")
             res.update({
                 "inproc_steps_per_s": med(runs1 + runs10, "inproc_steps_per_s"),
+                "inproc_n1_steps_per_s": med(runs1, "inproc_steps_per_s"),
+                "inproc_n10_steps_per_s": med(runs10, "inproc_steps_per_s"),
                 "service_n1_steps_per_s": r1, "service_n10_steps_per_s": r10,
                 "overhead_n1": med(runs1, "ratio"), "overhead_n10": med(runs10, "ratio"),
                 "goal_overhead_n10": 1.3,
@@ -284,9 +286,11 @@ def main() -> None:
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
     print(f"lockstep session, {args.steps} steps after {args.warmup} warm-up (cpus: {res['cpus']})")
-    print(f"  in-process Session          {res['inproc_steps_per_s']:8.1f} steps/s")
-    print(f"  service, 1 step/request     {r1:8.1f} steps/s   overhead {res['overhead_n1']:.2f}x")
-    print(f"  service, 10 steps/request   {r10:8.1f} steps/s   overhead {res['overhead_n10']:.2f}x "
+    print("  (steps/s: medians; each overhead is the median of its pairs' ratios)")
+    print(f"  1 step/request:   service {r1:7.1f} steps/s, in-process "
+          f"{res['inproc_n1_steps_per_s']:7.1f}   overhead {res['overhead_n1']:.2f}x")
+    print(f"  10 steps/request: service {r10:7.1f} steps/s, in-process "
+          f"{res['inproc_n10_steps_per_s']:7.1f}   overhead {res['overhead_n10']:.2f}x "
           f"(goal <= 1.3x: {'met' if res['overhead_n10'] <= 1.3 else 'NOT met'})")
     print("  (medians of " + str(len(res["overhead_n10_runs"])) + " paired runs; n=10 ratios: "
           + ", ".join(f"{x:.2f}" for x in res["overhead_n10_runs"]) + ")")
