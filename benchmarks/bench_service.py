@@ -17,7 +17,7 @@ Cases (same scenario and seed, each session warmed up the same number of steps f
 
 The goal (issue 21): steps/s overhead <= 1.3x at n = 10. Prints a table; ``--json FILE``.
 
-    python benchmarks/bench_service.py [--steps 300] [--warmup 200] [--max-sessions 4] [--repeat 3]
+    python benchmarks/bench_service.py [--steps 300] [--warmup 100] [--max-sessions 4] [--repeat 5]
 """
 
 from __future__ import annotations
@@ -225,9 +225,9 @@ def bench_infer(url: str, vehicles: int = 100, messages: int = 200) -> tuple[flo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=300, help="timed steps per case")
-    ap.add_argument("--warmup", type=int, default=200, help="steps before timing")
+    ap.add_argument("--warmup", type=int, default=100, help="steps before timing")
     ap.add_argument("--max-sessions", type=int, default=4, help="most sessions in the scaling case")
-    ap.add_argument("--repeat", type=int, default=3,
+    ap.add_argument("--repeat", type=int, default=5,
                     help="paired runs per case (service and in-process side by side; median ratio)")
     ap.add_argument("--scaling-seconds", type=float, default=6.0)
     ap.add_argument("--json", type=Path, default=None)
