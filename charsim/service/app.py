@@ -227,17 +227,22 @@ class LimitsAndAuth:
                 return
             chunks.append(body)
             more = msg.get("more_body", False)
-        data = b"".join(chunks)
-        sent = False
+        await self.app(scope, _replay(b"".join(chunks), receive), send)
 
-        async def replay() -> Message:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": data, "more_body": False}
-            return await receive()
 
-        await self.app(scope, replay, send)
+def _replay(data: bytes, receive: Receive) -> Receive:
+    """An ASGI ``receive`` that gives the body already read (in one message), then the
+    connection's own messages (``http.disconnect``)."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": data, "more_body": False}
+        return await receive()
+
+    return replay
 
 
 def _plain_steps(content_type: bytes | None, body: bytes) -> int | None:
@@ -292,16 +297,7 @@ class LockstepFastPath:
         ctype = next((v for k, v in scope.get("headers", []) if k == b"content-type"), None)
         n = _plain_steps(ctype, data) if h is not None else None
         if n is None:
-            sent = False
-
-            async def replay() -> Message:
-                nonlocal sent
-                if not sent:
-                    sent = True
-                    return {"type": "http.request", "body": data, "more_body": False}
-                return await receive()
-
-            await self.app(scope, replay, send)
+            await self.app(scope, _replay(data, receive), send)
             return
         try:
             body = (await h.request("step", n)).encode()
