@@ -423,7 +423,10 @@ def test_every_vehicle_is_inferred_with_its_kind_and_controlled_estimates_are_un
     assert published and all(v != "" and 0.0 <= float(v) <= 1.0 for v in published.values())
     # summary: accuracy over controlled; counts per kind
     summ = s_all.summary()["inference"]
-    assert summ["accuracy_mean"] == s_ctl.summary()["inference"]["accuracy_mean"]
+    # equal but for float32 rounding: the IIN's batch holds the background vehicles too,
+    # and the CPU's matrix kernels round a bigger batch differently in the last bit
+    assert summ["accuracy_mean"] == pytest.approx(s_ctl.summary()["inference"]["accuracy_mean"],
+                                                  rel=0, abs=1e-7)
     by = summ["by_kind"]
     assert by["background"]["vehicles"] == n_bg and by["external"]["vehicles"] == 0
     assert by["controlled"]["vehicles"] == ctl.vehicle_id.nunique()

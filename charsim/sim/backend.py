@@ -215,7 +215,8 @@ class Connection:
 
 
 _HOT_VEHICLE_CALLS = ("getSpeed", "getAcceleration", "getRoadID", "getLaneID", "getLanePosition",
-                      "getRouteIndex", "getLeader", "getFollower", "getNeighbors", "setSpeed")
+                      "getRouteIndex", "getLeader", "getFollower", "getNeighbors", "setSpeed",
+                      "getPosition", "getAngle")
 
 
 def _raw_libsumo_vehicle() -> Any:
@@ -469,9 +470,12 @@ def exception_types() -> tuple[type[BaseException], ...]:
     sumo_home()  # before libsumo's import, which sets SUMO_HOME to a data-only copy
     types: list[type[BaseException]] = []
     try:
+        # libsumo's import replaces traci.exceptions.TraCIException with its own class; a
+        # traci connection raises the class its module held when it was imported (either)
+        import traci.connection as tconn
         import traci.exceptions as te
 
-        types += [te.TraCIException, te.FatalTraCIError]
+        types += [te.TraCIException, te.FatalTraCIError, tconn.TraCIException, tconn.FatalTraCIError]
     except ImportError:  # pragma: no cover
         pass
     try:
@@ -480,4 +484,4 @@ def exception_types() -> tuple[type[BaseException], ...]:
         types.append(libsumo.TraCIException)
     except (ImportError, AttributeError):  # pragma: no cover
         pass
-    return tuple(types)
+    return tuple(dict.fromkeys(types))

@@ -1,7 +1,10 @@
 """Writes observations_d800.npz: the observations of a fixed run, the reference that
 tests/test_world.py::test_bulk_observations_equal_the_reference compares against.
 
-Generated from the per-vehicle observation loop of main at 5df726c (before subscriptions):
+Generated from the per-vehicle observation loop of main at 5df726c (before subscriptions),
+on the development machine of 2026-12-16 (SUMO's floating-point results differ in the
+last digits from one CPU to another: the test compares them within a tolerance there, and
+bit for bit against the single calls of the same run):
 
     .venv/bin/python tests/data/make_observation_reference.py [--backend libsumo]
 """
@@ -9,7 +12,9 @@ Generated from the per-vehicle observation loop of main at 5df726c (before subsc
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,8 +22,10 @@ HERE = Path(__file__).parent
 STEPS = 300
 
 
-def reference_run(backend: str = "libsumo", steps: int = STEPS) -> dict[str, np.ndarray]:
-    """The fixed run: density 800, half controlled, IDM on the observation, 300 steps."""
+def reference_run(backend: str = "libsumo", steps: int = STEPS,
+                  each_step: Callable[[Any, Any], None] | None = None) -> dict[str, np.ndarray]:
+    """The fixed run: density 800, half controlled, IDM on the observation, 300 steps
+    (``each_step(world, observation)`` is called after each step's observation)."""
     from charsim.config import build_config
     from charsim.controllers import IdmController
     from charsim.sim.world import World
@@ -36,6 +43,8 @@ def reference_run(backend: str = "libsumo", steps: int = STEPS) -> dict[str, np.
         w.run_to(300)
         for k in range(steps):
             ob = w.observe()
+            if each_step is not None:
+                each_step(w, ob)
             ids += ob.ids
             step += [k] * len(ob)
             obs.append(ob.obs)
