@@ -6,9 +6,9 @@ RL-controlled vehicles. Cases:
 
 - ``raw``   : the same demand inserted, SUMO drives everyone, only ``simulationStep()``
 - ``world5``: the same with one decision every 0.5 s (action held over 5 steps)
-- ``world_reads`` (traci): ``world`` with nothing subscribed, every value read by a call
-  of its own (how the world read SUMO before its bulk reads), the baseline of the
-  subscription speed-up
+- ``world_reads`` (traci): ``world`` with nothing subscribed and nothing batched, every
+  value read by a call of its own, one round trip each (how the world read SUMO before
+  its bulk reads), the baseline of the traci speed-up
 - ``world`` : observe every controlled vehicle + apply its action (IDM on the
               observation, capped by SUMO's safe speed so nobody crashes) + rewards, every step
 
@@ -57,6 +57,7 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         from charsim.sim.observation import ObservationBuilder
 
         ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
+        World.traci_batches = False  # and a round trip per call, as before the batches
         kind = "world"
     w.start()
     w.run_to(warmup)

@@ -143,19 +143,21 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
     port = free_port()
     log = tmp_path / "driver.json"
     sumo = own_sumo(tmp_path, port, 0.1)
-    drv = driver(port, 3000, log)
+    # long enough that the simulation still runs when charsim is stopped (attached over
+    # traci, charsim steps at a few ms per step)
+    drv = driver(port, 10000, log)
     out = tmp_path / "run"
     try:
         proc = spawn(["attach", "--port", str(port), "--order", "2", "--out", str(out)])
         wait_for(lambda: (out.parent / "run.partial" / "config.yaml").is_file(), LOAD_S,
                  "charsim attached", proc)
-        time.sleep(3.0)
+        time.sleep(1.5)
         proc.send_signal(signal.SIGTERM)
         rc, o, e = finish(proc, timeout=60)
         assert rc == 143, (o, e)
         assert e.strip().splitlines()[-1].startswith("interrupted (SIGTERM): left SUMO"), e
         assert sumo.poll() is None and sumo_on(port)  # someone else's SUMO runs on
-        assert drv.wait(timeout=120) == 0  # and its owner finishes
+        assert drv.wait(timeout=300) == 0  # and its owner finishes
         assert sumo.wait(timeout=30) == 0
     finally:
         stop(drv, sumo)

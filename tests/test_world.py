@@ -304,14 +304,30 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
 
 @pytest.mark.parametrize("backend", ["libsumo", "traci"])
 def test_bulk_observations_equal_the_reference(backend: str) -> None:
-    """The subscription-based observation equals, bit for bit, what the per-vehicle loop
-    of 5df726c observed on the same run (tests/data/make_observation_reference.py)."""
+    """The subscription-based observation (and on traci the batched reads) equals, bit for
+    bit, the observation of every value read by a single call in the same state, at every
+    step of a fixed run; and the run is the one the per-vehicle loop of 5df726c observed
+    (tests/data/make_observation_reference.py): the same vehicles at the same steps, the
+    values within 1e-4 (SUMO's floating-point results differ by CPU: ~1e-6 between the
+    machine that made the file and an AMD EPYC without AVX-512)."""
     from pathlib import Path
 
     from tests.data.make_observation_reference import reference_run
 
+    compared = [0]
+
+    def single_calls(w: object, ob: object) -> None:
+        # no subscription results: every value comes by a single call (the fallback)
+        again = w._observation.build(w.api, w._fast_vehicle(), w._active, {})  # noqa: SLF001
+        assert again.ids == ob.ids
+        np.testing.assert_array_equal(again.obs, ob.obs)
+        for key, v in ob.raw.items():
+            np.testing.assert_array_equal(again.raw[key], v, err_msg=key)
+        compared[0] += len(ob)
+
     ref = np.load(Path(__file__).parent / "data" / "observations_d800.npz")
-    got = reference_run(backend)
+    got = reference_run(backend, each_step=single_calls)
+    assert compared[0] == len(got["ids"])
     # the pose (raw_x, raw_y, raw_angle, recorded in tracks.parquet) came after the reference
     assert set(ref.files) <= set(got) and set(got) - set(ref.files) == {"raw_x", "raw_y", "raw_angle"}
     assert len(ref["ids"]) > 3000  # ~13 controlled vehicles over 300 steps
@@ -319,7 +335,7 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
     np.testing.assert_array_equal(got["step"], ref["step"])
     for key in ref.files:
         if key not in ("ids", "step"):
-            np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+            np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-4, err_msg=key)
 
 
 def test_subscribed_variable_ids_are_traci_constants() -> None:
@@ -331,6 +347,72 @@ def test_subscribed_variable_ids_are_traci_constants() -> None:
         tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ROAD_ID, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION,
         tc.VAR_ROUTE_INDEX, tc.VAR_LEADER, tc.VAR_FOLLOWER)
     assert (o._XY, o._ANGLE) == (tc.VAR_POSITION, tc.VAR_ANGLE)
+    from charsim.sim import world as wm
+
+    assert wm._EVENT_VARS == (tc.VAR_TIME, tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLISIONS,
+                              tc.VAR_TELEPORT_STARTING_VEHICLES_IDS, tc.VAR_ARRIVED_VEHICLES_IDS)
+    assert wm._MIN_EXPECTED_VAR == tc.VAR_MIN_EXPECTED_VEHICLES
+
+
+def test_a_traci_batch_answers_as_the_single_calls(world_factory) -> None:
+    """One message of many commands: the values of the single calls, in order; a refused
+    command raises SUMO's error after the rest were carried out."""
+    import traci.constants as tc
+
+    from charsim.sim.batch import TraciBatch
+
+    w = world_factory(make_cfg(sim={"backend": "traci", "steps": 400, "seed": 3},
+                               demand={"density": 1200, "controlled_share": 0.5}))
+    w.run_to(350)
+    api = w.api
+    ids = list(api.vehicle.getIDList())
+    assert len(ids) > 15
+    single = [api.vehicle.getNeighbors(v, m) for v in ids for m in range(4)]
+    single += [api.vehicle.getSpeed(v) for v in ids]
+    single += [api.simulation.getTime(), api.simulation.getDepartedIDList(), api.simulation.getCollisions()]
+    batch = TraciBatch(api)
+    for v in ids:
+        for m in range(4):
+            batch.get(api.vehicle, tc.VAR_NEIGHBORS, v, "B", m)
+    for v in ids:
+        batch.get(api.vehicle, tc.VAR_SPEED, v)
+    for var in (tc.VAR_TIME, tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLISIONS):
+        batch.get(api.simulation, var)
+    assert len(batch) == len(single)
+    assert batch.send() == single
+    assert sum(1 for n in single[:4 * len(ids)] if n) > 10  # neighbours were found
+    assert len(batch) == 0 and batch.send() == []
+    batch.get(api.vehicle, tc.VAR_SPEED, "nobody")
+    batch.set(api.vehicle, tc.VAR_MAXSPEED, ids[0], "d", 3.25)
+    with pytest.raises(w._sumo_errors, match="'nobody' is not known") as refused:  # noqa: SLF001
+        batch.send()
+    # the class a single call raises (libsumo's import replaces traci.exceptions' name)
+    with pytest.raises(type(refused.value)):
+        api.vehicle.getSpeed("nobody")
+    assert api.vehicle.getMaxSpeed(ids[0]) == 3.25  # the command after the refused one ran
+    assert api.vehicle.getSpeed(ids[1]) == single[4 * len(ids) + 1]  # the connection is intact
+
+
+def test_traci_batches_change_nothing_but_the_round_trips() -> None:
+    """The traci world with its per-step commands batched gives the run of single calls."""
+    from charsim.sim.world import World
+
+    def frame() -> pd.DataFrame:
+        cfg = make_cfg(sim={"steps": 300, "seed": 6, "backend": "traci"},
+                       demand={"density": 900, "controlled_share": 0.5},
+                       control={"controller": "random", "guard": "junction"})
+        with Session(cfg) as s:
+            s.run()
+            return s.steps_frame()
+
+    batched = frame()
+    World.traci_batches = False
+    try:
+        single = frame()
+    finally:
+        World.traci_batches = True
+    assert len(batched) > 500
+    pd.testing.assert_frame_equal(batched, single)
 
 
 def test_ring_features_refer_to_the_current_or_next_roundabout() -> None:
@@ -403,3 +485,19 @@ def test_a_session_runs_on_one_numeric_thread_and_restores_them() -> None:
             s.add_hook(lambda sess, st: seen.append((torch.get_num_threads(), blas())))
             s.step()
         assert seen[-1] == (2, {2})
+
+
+@pytest.mark.parametrize("first", ["traci", "libsumo"])
+def test_sumo_errors_cover_traci_whichever_module_was_imported_first(first: str) -> None:
+    """libsumo's import replaces traci.exceptions.TraCIException; a traci connection raises
+    the class its module held when it was imported. The errors the world catches hold both."""
+    import subprocess
+    import sys
+
+    code = (f"import {first}, traci, libsumo, traci.connection as c\n"
+            "from charsim.sim.backend import exception_types\n"
+            "t = exception_types()\n"
+            "assert c.TraCIException in t and libsumo.TraCIException in t, t\n"
+            "assert c.FatalTraCIError in t\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr

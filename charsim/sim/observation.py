@@ -92,8 +92,11 @@ class ObservationBuilder:
     """
 
     def __init__(self, min_gap: float, vmax: float, sampled: bool, nchar: int,
-                 backend: str = "libsumo") -> None:
+                 backend: str = "libsumo", batch: bool = True) -> None:
         self.min_gap = min_gap
+        # traci: every call is a socket round trip, so the per-vehicle reads of a step go
+        # to SUMO as one message (:class:`~charsim.sim.batch.TraciBatch`)
+        self.batch = backend == "traci" and batch
         self.vmax = vmax
         self.sampled = sampled
         self.nchar = nchar
@@ -198,10 +201,12 @@ class ObservationBuilder:
             subs = api.vehicle.getAllSubscriptionResults()
         get_speed = veh.getSpeed
         get_neigh = veh.getNeighbors
+        missed: dict[str, float] = {}  # speeds of neighbours nobody subscribed, read once
+        if self.batch and active:
+            get_neigh = self._prefetch(api, active, subs, missed)
         gr = spaces.GAP_RANGE
         nan = math.nan
         lanes_of, offsets = self._lanes, self.offset_cache
-        missed: dict[str, float] = {}  # speeds of neighbours nobody subscribed, read once
         agents = list(active.values())
         ids = list(active)
         n = len(ids)
@@ -333,6 +338,66 @@ class ObservationBuilder:
                 pchar[:, :nchar] = [a.params.mu for a in agents]
                 pchar[:, nchar:] = [a.params.sigma for a in agents]
         return Observation(ids=ids, obs=obs, policy_character=pchar, raw=raw)
+
+
+    def _prefetch(self, api: Any, active: Mapping[str, ObservedAgent],
+                  subs: Mapping[str, Mapping[int, Any]], missed: dict[str, float]) -> Any:
+        """traci: read the side neighbours :meth:`build` will ask for, and the speeds of the
+        neighbours nobody subscribed, in two messages rather than a round trip each.
+
+        Fills ``missed`` with those speeds and returns a ``getNeighbors(vid, mode)`` that
+        answers from what was read (a single call for anything else). Each vehicle's sides
+        are chosen as :meth:`build` chooses them: by its lane now, or on a junction by the
+        last normal lane it was on.
+        """
+        from charsim.sim.batch import TraciBatch
+
+        tc_neigh, tc_speed = 0xBF, _SPEED  # traci.constants.VAR_NEIGHBORS, VAR_SPEED
+        veh = api.vehicle
+        batch = TraciBatch(api)
+        asked: list[tuple[str, int]] = []
+        lanes_of = self._lanes
+        for vid, agent in active.items():
+            r = subs.get(vid)
+            if r is None:
+                continue  # build reads this one by single calls
+            lane_id = r[_LANE]
+            info = lanes_of.get(lane_id)
+            if info is None:
+                info = self._lane(api, lane_id, r[_ROAD])
+            if info[0] < 0:
+                lane_idx, lanes = agent.last_lane, agent.last_lanes
+                slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
+            else:
+                slots = info[3]
+            for _, mode in slots:
+                batch.get(veh, tc_neigh, vid, "B", mode)
+                asked.append((vid, mode))
+        found = dict(zip(asked, batch.send()))
+        need: set[str] = set()
+        for vid in active:
+            r = subs.get(vid)
+            if r is None:
+                continue
+            for res in (r[_LEADER], r[_FOLLOWER]):
+                if res and res[0] and res[0] not in subs:
+                    need.add(res[0])
+        for neigh in found.values():
+            for nid, _ in neigh:
+                if nid not in subs:
+                    need.add(nid)
+        if need:
+            order = sorted(need)
+            for nid in order:
+                batch.get(veh, tc_speed, nid)
+            missed.update(zip(order, batch.send()))
+        single = veh.getNeighbors
+
+        def get_neighbors(vid: str, mode: int) -> Any:
+            got = found.get((vid, mode))
+            return got if got is not None else single(vid, mode)
+
+        return get_neighbors
 
 
 def _second(t: tuple[str, float]) -> float:

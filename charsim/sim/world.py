@@ -35,6 +35,7 @@ from charsim.rewards import (
     total_reward,
 )
 from charsim.sim.backend import Connection, exception_types, sumo_command
+from charsim.sim.batch import TraciBatch
 from charsim.sim.observation import ObservationBuilder, RouteGeom, ring_spans
 from charsim.sim.vehicles import (
     OBSERVE_PARAM,
@@ -63,6 +64,10 @@ BACKGROUND_TYPE = "background"
 _SPEED_VAR = 0x40  # traci.constants.VAR_SPEED, a subscribed value
 _ROAD_VAR, _LANE_VAR = 0x50, 0x51  # VAR_ROAD_ID, VAR_LANE_ID, subscribed too
 _XY_VAR, _ANGLE_VAR = 0x42, 0x43  # VAR_POSITION, VAR_ANGLE, subscribed too
+# traci.constants VAR_TIME, VAR_DEPARTED_VEHICLES_IDS, VAR_COLLISIONS,
+# VAR_TELEPORT_STARTING_VEHICLES_IDS, VAR_ARRIVED_VEHICLES_IDS: a step's events, read at once
+_EVENT_VARS = (0x66, 0x74, 0x23, 0x76, 0x7A)
+_MIN_EXPECTED_VAR = 0x7D  # VAR_MIN_EXPECTED_VEHICLES
 _FREE, _SAFE = 0, 31  # SUMO speed modes: the action as commanded / capped by SUMO's checks
 
 
@@ -74,6 +79,12 @@ class World:
         controller_drives: if False, SUMO drives the controlled vehicles (the ``sumo``
             controller): the world observes them and reports their realised actions.
     """
+
+    traci_batches = True
+    """traci: send each step's per-vehicle commands (side neighbours, speeds, the step's
+    events) as one message each (:class:`~charsim.sim.batch.TraciBatch`) rather than one
+    round trip per call; the same commands, the same values. False: a call each (how the
+    world read SUMO before; ``bench_world``'s baseline)."""
 
     def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True,
                  connection: Connection | None = None, stride: int = 1) -> None:
@@ -249,7 +260,10 @@ class World:
                 ) from None
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
                                                self.cfg.character.mode == "sampled", self.space.n,
-                                               backend=self.cfg.sim.backend)
+                                               backend=self.cfg.sim.backend,
+                                               batch=self.traci_batches)
+        self._batch = (TraciBatch(self.api) if self.cfg.sim.backend == "traci" and self.traci_batches
+                       else None)
 
     def _route_geom(self, rid: str, edges: tuple[str, ...]) -> RouteGeom:
         """Along-route geometry of ``edges``: per edge, the entry and exit positions of the
@@ -394,6 +408,18 @@ class World:
                 if want != agent.safe_mode:
                     agent.safe_mode = want
                     set_mode(agent.vid, _SAFE if want else _FREE)
+        batch = self._batch
+        if batch is not None:  # traci: the speeds go to SUMO in one message
+            subs = self._bulk() if not fresh else None
+            for agent in self._active.values():
+                if fresh:
+                    v = agent.speed
+                else:  # traci holds every step's subscription results already
+                    r = subs.get(agent.vid)  # type: ignore[union-attr]
+                    v = r[_SPEED_VAR] if r is not None else veh.getSpeed(agent.vid)
+                batch.set(veh, _SPEED_VAR, agent.vid, "d", max(0.0, min(vmax, v + agent.accel_cmd * dt)))
+            batch.send()
+            return
         if not fresh and self.cfg.sim.backend == "traci":
             # traci holds every step's subscription results already (no round trip each)
             subs = self._bulk()
@@ -439,13 +465,25 @@ class World:
         except self._sumo_errors as exc:
             raise SimulationError(f"SUMO failed at t={self.time:.1f} s: {exc}") from None
         self._subs = None
-        self.time = float(api.simulation.getTime())
-        for vid in api.simulation.getDepartedIDList():
+        batch = self._batch
+        if batch is not None:  # traci: the step's events in one message
+            sim = api.simulation
+            for var in _EVENT_VARS:
+                batch.get(sim, var)
+            if self.attached:
+                batch.get(sim, _MIN_EXPECTED_VAR)
+            now, departed, collisions, teleports, arrived, *expected = batch.send()
+        else:
+            now = api.simulation.getTime()
+            departed = api.simulation.getDepartedIDList()
+            collisions = teleports = arrived = expected = None
+        self.time = float(now)
+        for vid in departed:
             self._departed(vid)
-        for col in api.simulation.getCollisions():
+        for col in api.simulation.getCollisions() if collisions is None else collisions:
             for vid in (col.collider, col.victim):
                 self._end(vid, "collision")
-        for vid in api.simulation.getStartingTeleportIDList():
+        for vid in api.simulation.getStartingTeleportIDList() if teleports is None else teleports:
             self._end(vid, "teleport")
             if vid in self.agents:
                 try:
@@ -453,13 +491,13 @@ class World:
                     api.vehicle.remove(vid)
                 except self._sumo_errors:
                     pass
-        for vid in api.simulation.getArrivedIDList():
+        for vid in api.simulation.getArrivedIDList() if arrived is None else arrived:
             self._end(vid, "arrived" if self._reached_end(vid) else "removed")
         for vid in self._retired:
             self._end(vid, "arrived")
         self._retired = []
         if self.attached:
-            self._expected = int(api.simulation.getMinExpectedNumber())
+            self._expected = int(expected[0] if expected else api.simulation.getMinExpectedNumber())
             self._seen_traffic = self._seen_traffic or self._expected > 0
 
     def _departed(self, vid: str) -> None:
