@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
          ratios["world_total_over_own_sumo_step_libsumo"], 2.0, "le"),
         ("world step <= 1.3x its own SUMO step, 0.5 s decisions (libsumo)",
          ratios["world5_total_over_own_sumo_step_libsumo"], 1.3, "le"),
-        ("traci world step with subscriptions >= 3x faster than by single calls",
+        ("traci world step (subscriptions, batched commands) >= 3x faster than by single calls",
          ratios["traci_subscriptions_speedup"], 3.0, "ge"),
         ("world step <= 3x a separate raw SUMO run (libsumo; the core issue's goal)",
          ratios["world_over_raw_libsumo"], 3.0, "le"),
