@@ -304,9 +304,9 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
 
 @pytest.mark.parametrize("backend", ["libsumo", "traci"])
 def test_bulk_observations_equal_the_reference(backend: str) -> None:
-    """The subscription-based observation (and on traci the batched reads) equals, bit for
-    bit, the observation of every value read by a single call in the same state, at every
-    step of a fixed run; and the run is the one the per-vehicle loop of 5df726c observed
+    """The subscription-based observation (and on traci the batched reads, and the lane
+    facts kept from the last step) equals, bit for bit, the observation of every value read
+    by a single call and derived afresh in the same state, at every step of a fixed run; and the run is the one the per-vehicle loop of 5df726c observed
     (tests/data/make_observation_reference.py): the same vehicles at the same steps, the
     values within 1e-4 (SUMO's floating-point results differ by CPU: ~1e-6 between the
     machine that made the file and an AMD EPYC without AVX-512)."""
@@ -317,7 +317,10 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
     compared = [0]
 
     def single_calls(w: object, ob: object) -> None:
-        # no subscription results: every value comes by a single call (the fallback)
+        # no subscription results: every value comes by a single call (the fallback); and
+        # no lane facts kept from the last step: everything derived afresh
+        for agent in w._active.values():  # noqa: SLF001
+            agent.lane_key = ""
         again = w._observation.build(w.api, w._fast_vehicle(), w._active, {})  # noqa: SLF001
         assert again.ids == ob.ids
         np.testing.assert_array_equal(again.obs, ob.obs)

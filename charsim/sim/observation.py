@@ -76,6 +76,8 @@ class ObservedAgent(Protocol):
     last_lane: int
     last_lanes: int
     last_offset: float
+    lane_key: str  # the normal lane of lane_facts ("" before the first build)
+    lane_facts: tuple  # what build derived from that lane and the route, reused while on it
     # min_gap: float (optional) - the vType's minGap [m] of a vehicle charsim does not drive
 
 
@@ -226,36 +228,48 @@ class ObservationBuilder:
             v = r[_SPEED]
             lane_id = r[_LANE]
             lane_pos = r[_POS]
-            info = lanes_of.get(lane_id)
-            if info is None:
-                info = self._lane(api, lane_id, r[_ROAD])
-            if info[0] < 0:  # an internal lane (a junction): the last normal lane's values
-                ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
-                pos = g.start[ridx] + g.length[ridx] + lane_pos
-                in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
-                vmax = info[2]
-                lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
-                slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
-                agent.internal = True
-            else:
-                lane_idx, lanes, vmax, slots, road = info
-                ridx = g.index.get(road, 0)
-                pos = g.start[ridx] + lane_pos
-                in_ring = g.ring_mask[ridx]
-                offset = offsets.get((lane_id, g.rid))
-                if offset is None:
-                    offset = self.route_offset(api, vid, lane_id, g.rid)
-                agent.last_edge = road
-                agent.last_lane = lane_idx
-                agent.last_lanes = lanes
-                agent.last_offset = offset
+            if lane_id == agent.lane_key:  # the lane of the last build: its facts as they were
+                lane_idx, lanes, vmax, slots, start, in_ring, offset, exit_at, entry_at = agent.lane_facts
+                pos = start + lane_pos
                 agent.internal = False
+            else:
+                info = lanes_of.get(lane_id)
+                if info is None:
+                    info = self._lane(api, lane_id, r[_ROAD])
+                if info[0] < 0:  # an internal lane (a junction): the last normal lane's values
+                    ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
+                    pos = g.start[ridx] + g.length[ridx] + lane_pos
+                    in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
+                    vmax = info[2]
+                    lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
+                    slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
+                    exit_at, entry_at = g.exit_at[ridx], g.entry_at[ridx]
+                    agent.internal = True
+                else:
+                    lane_idx, lanes, vmax, slots, road = info
+                    ridx = g.index.get(road, 0)
+                    start = g.start[ridx]
+                    pos = start + lane_pos
+                    in_ring = g.ring_mask[ridx]
+                    offset = offsets.get((lane_id, g.rid))
+                    if offset is None:
+                        offset = self.route_offset(api, vid, lane_id, g.rid)
+                    exit_at, entry_at = g.exit_at[ridx], g.entry_at[ridx]
+                    agent.last_edge = road
+                    agent.last_lane = lane_idx
+                    agent.last_lanes = lanes
+                    agent.last_offset = offset
+                    agent.internal = False
+                    # everything above depends on the lane (and the vehicle's route) alone
+                    agent.lane_key = lane_id
+                    agent.lane_facts = (lane_idx, lanes, vmax, slots, start, in_ring, offset,
+                                        exit_at, entry_at)
             agent.speed = v
             agent.route_pos = pos
-            entry = g.entry_at[ridx] - pos
+            entry = entry_at - pos
             agent.dist_to_entry = entry
             # raw row: 10 own values, (gap, speed) of the six neighbours, then the pose
-            row = [v, r[_ACC], lane_idx, lanes, g.exit_at[ridx] - pos, entry,
+            row = [v, r[_ACC], lane_idx, lanes, exit_at - pos, entry,
                    in_ring, offset, vmax, pos,
                    nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0, nan, 0.0]
             res = r[_LEADER]

@@ -31,6 +31,8 @@ class Agent:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    lane_key: str = ""  # ObservationBuilder's per-lane cache
+    lane_facts: tuple = ()
     action: list[float] = field(default_factory=lambda: [0.0] * spaces.ACTION_DIM)  # held
     safe_mode: bool = False  # SUMO speed mode 31 (checks on) rather than 0
     dist_to_entry: float = 0.0  # [m] along the route to the ring (0 inside)
@@ -76,6 +78,8 @@ class Watched:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    lane_key: str = ""  # ObservationBuilder's per-lane cache
+    lane_facts: tuple = ()
     dist_to_entry: float = 0.0  # [m]
     internal: bool = False
     route_pos: float = 0.0  # [m]

@@ -653,13 +653,19 @@ class World:
             self.watched_step = self._watched_step(*watched, k * self.dt)
         ob = self.observe()
         # rows of the acting vehicles in the new observation; -1: gone (use their last values)
-        row = {vid: i for i, vid in enumerate(ob.ids)}
-        j = np.fromiter((row.get(v, -1) for v in prev.ids), dtype=np.int64, count=n)
-        here = j >= 0
-        jj = np.where(here, j, 0)
+        if ob.ids[:n] == prev.ids:  # nobody left (the usual step): the same rows, first
+            here = np.ones(n, dtype=bool)
 
-        def now(key: str) -> np.ndarray:
-            return np.where(here, ob.raw[key][jj], prev.raw[key]) if len(ob) else prev.raw[key]
+            def now(key: str) -> np.ndarray:
+                return ob.raw[key][:n].copy()
+        else:
+            row = {vid: i for i, vid in enumerate(ob.ids)}
+            j = np.fromiter((row.get(v, -1) for v in prev.ids), dtype=np.int64, count=n)
+            here = j >= 0
+            jj = np.where(here, j, 0)
+
+            def now(key: str) -> np.ndarray:
+                return np.where(here, ob.raw[key][jj], prev.raw[key]) if len(ob) else prev.raw[key]
 
         speed = now("speed")
         lane_change = lane_changes(agents, start_lane, here)
