@@ -403,3 +403,32 @@ def test_cli_checkpoints_bad_input(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "--finalists 0" in res.output
     res = runner.invoke(app, ["eval", "checkpoints", str(tmp_path), "--min-transitions", "-5"])
     assert res.exit_code == 2 and "--min-transitions -5" in res.output
+
+
+def test_the_direct_actor_path_acts_as_sb3_predict() -> None:
+    """PolicyController computes SAC's deterministic action without predict(): the same
+    actions, bit for bit, on recorded observations of the shipped policy's own run."""
+    import torch
+
+    path = shipped_policy_path()
+    if not path.is_file():
+        pytest.skip("no shipped policy in this tree yet")
+    ctrl = PolicyController(path)
+    assert ctrl._direct  # noqa: SLF001 - the shipped SAC takes the direct path
+    cfg = make_cfg(sim={"steps": 200, "seed": 5}, demand={"density": 900, "controlled_share": 0.6})
+    rows = []
+    with Session(cfg, controller=ctrl) as s:
+        for st in s.steps():
+            if len(st.observation):
+                rows.append(ctrl.inputs(st.observation))
+    x = np.concatenate(rows)
+    assert len(x) > 1000
+    got = ctrl.act_rows(x)
+    with torch.no_grad():
+        want, _ = ctrl.model.predict(x, deterministic=True)
+    np.testing.assert_array_equal(got, want)
+    for i in (0, 7, len(x) - 1):  # one row at a time too (BLAS rounds M = 1 its own way)
+        with torch.no_grad():
+            one, _ = ctrl.model.predict(x[i:i + 1], deterministic=True)
+        np.testing.assert_array_equal(ctrl.act_rows(x[i:i + 1]), one)
+    assert np.abs(got).max() <= 1.0 and got.std(axis=0).min() > 0.05

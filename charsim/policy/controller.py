@@ -65,6 +65,14 @@ class PolicyController:
         self._torch = torch
         self._low = self.model.observation_space.low
         self._high = self.model.observation_space.high
+        policy = self.model.policy
+        policy.set_training_mode(False)  # once: SB3's predict() walks every module each call
+        actor = getattr(policy, "actor", None)
+        # SB3's deterministic SAC action is tanh(mu(latent_pi(features))), unscaled to the
+        # action space; computed here without predict()'s per-call tensor conversion, mode
+        # switch and distribution objects (the same operations: equal actions, tested)
+        self._direct = (actor is not None and not getattr(actor, "use_sde", True)
+                        and bool(getattr(policy, "squash_output", False)))
 
     def reset(self, seed: int) -> None:
         pass
@@ -77,6 +85,19 @@ class PolicyController:
     def act(self, ob: Observation) -> np.ndarray:
         if not len(ob):
             return np.zeros((0, spaces.ACTION_DIM), dtype=np.float32)
-        with self._torch.no_grad():
-            a, _ = self.model.predict(self.inputs(ob), deterministic=True)
-        return np.asarray(a, dtype=np.float32).reshape(len(ob), spaces.ACTION_DIM)
+        return self.act_rows(self.inputs(ob))
+
+    def act_rows(self, x: np.ndarray) -> np.ndarray:
+        """Deterministic actions of policy input rows :meth:`inputs` made, (M, ACTION_DIM)."""
+        torch = self._torch
+        if not self._direct:
+            with torch.no_grad():
+                a, _ = self.model.predict(x, deterministic=True)
+            return np.asarray(a, dtype=np.float32).reshape(len(x), spaces.ACTION_DIM)
+        policy = self.model.policy
+        actor = policy.actor
+        with torch.no_grad():
+            features = actor.extract_features(torch.as_tensor(x), actor.features_extractor)
+            a = torch.tanh(actor.mu(actor.latent_pi(features))).numpy()
+        a = policy.unscale_action(a)
+        return np.asarray(a, dtype=np.float32).reshape(len(x), spaces.ACTION_DIM)
