@@ -116,13 +116,12 @@ OPT_IN_EVERY = 10
 
 def lane_changes(agents: list, start_lane: list[tuple[str, int]], here: np.ndarray) -> np.ndarray:
     """+1 / -1 per vehicle that moved one lane left / right on the same edge, else 0."""
-    out = np.zeros(len(agents), dtype=np.int8)
-    for i in np.flatnonzero(here):
-        a = agents[i]
-        edge0, lane0 = start_lane[i]
-        if a.last_edge == edge0 and a.last_lane != lane0:
+    # plain Python over the rows: numpy's per-element indexing costs more than the test
+    out = [0] * len(agents)
+    for i, (a, (edge0, lane0), h) in enumerate(zip(agents, start_lane, here.tolist())):
+        if h and a.last_edge == edge0 and a.last_lane != lane0:
             out[i] = 1 if a.last_lane > lane0 else -1
-    return out
+    return np.array(out, dtype=np.int8)
 
 
 def route_of(api: object, vid: str) -> str:

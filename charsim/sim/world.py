@@ -672,8 +672,8 @@ class World:
         outcomes: list[Outcome] = [a.outcome for a in agents]
         dt = k * self.dt
         accel = (speed - prev.raw["speed"]) / dt
-        prev_accel = np.fromiter((a.prev_accel for a in agents), dtype=float, count=n)
-        failed = np.fromiter((o == "collision" or o == "teleport" for o in outcomes), dtype=float, count=n)
+        prev_accel = np.array([a.prev_accel for a in agents], dtype=float)
+        failed = np.array([o == "collision" or o == "teleport" for o in outcomes], dtype=float)
         inputs = RewardInputs(
             speed=speed, v_target=now("v_target"), accel=accel, prev_accel=prev_accel,
             dt=dt, time_gap_leader=now("time_gap_leader"),
@@ -694,7 +694,7 @@ class World:
             actions = self._realised_actions(accel, lane_change)
         for a, acc_i in zip(agents, accel.tolist()):
             a.prev_accel = acc_i
-        done = np.fromiter((o != "running" for o in outcomes), dtype=bool, count=n)
+        done = np.array([o != "running" for o in outcomes], dtype=bool)
         return Transition(
             ids=list(prev.ids), actions=actions, components=comps, weights=weights, fixed=fixed,
             reward=total_reward(comps, weights, fixed), done=done, outcome=outcomes,
