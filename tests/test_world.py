@@ -306,7 +306,8 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
 def test_bulk_observations_equal_the_reference(backend: str) -> None:
     """The subscription-based observation (and on traci the batched reads, and the lane
     facts kept from the last step) equals, bit for bit, the observation of every value read
-    by a single call and derived afresh in the same state, at every step of a fixed run; and the run is the one the per-vehicle loop of 5df726c observed
+    by a single call and derived afresh in the same state, at every step of a fixed run;
+    and the run is the one the per-vehicle loop of 5df726c observed
     (tests/data/make_observation_reference.py): the same vehicles at the same steps, the
     values within 1e-4 (SUMO's floating-point results differ by CPU: ~1e-6 between the
     machine that made the file and an AMD EPYC without AVX-512)."""
@@ -349,7 +350,7 @@ def test_subscribed_variable_ids_are_traci_constants() -> None:
     assert (o._SPEED, o._ACC, o._ROAD, o._LANE, o._POS, o._RIDX, o._LEADER, o._FOLLOWER) == (
         tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ROAD_ID, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION,
         tc.VAR_ROUTE_INDEX, tc.VAR_LEADER, tc.VAR_FOLLOWER)
-    assert (o._XY, o._ANGLE) == (tc.VAR_POSITION, tc.VAR_ANGLE)
+    assert (o._XY, o._ANGLE, o._NEIGHBORS) == (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_NEIGHBORS)
     from charsim.sim import world as wm
 
     assert wm._EVENT_VARS == (tc.VAR_TIME, tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLISIONS,
@@ -372,7 +373,8 @@ def test_a_traci_batch_answers_as_the_single_calls(world_factory) -> None:
     assert len(ids) > 15
     single = [api.vehicle.getNeighbors(v, m) for v in ids for m in range(4)]
     single += [api.vehicle.getSpeed(v) for v in ids]
-    single += [api.simulation.getTime(), api.simulation.getDepartedIDList(), api.simulation.getCollisions()]
+    sim = api.simulation
+    single += [sim.getTime(), sim.getDepartedIDList(), sim.getCollisions()]
     batch = TraciBatch(api)
     for v in ids:
         for m in range(4):

@@ -475,7 +475,8 @@ def exception_types() -> tuple[type[BaseException], ...]:
         import traci.connection as tconn
         import traci.exceptions as te
 
-        types += [te.TraCIException, te.FatalTraCIError, tconn.TraCIException, tconn.FatalTraCIError]
+        types += [te.TraCIException, te.FatalTraCIError,
+                  tconn.TraCIException, tconn.FatalTraCIError]
     except ImportError:  # pragma: no cover
         pass
     try:

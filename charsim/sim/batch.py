@@ -34,7 +34,8 @@ class TraciBatch:
     def __init__(self, conn: Any) -> None:
         self._conn = conn
         self._parts: list[bytes] = []
-        # per command: (the domain whose parsers read a get's result, its variable) or None
+        # per command: (the domain whose parsers read a get's result, its variable, its
+        # object) or None for a set
         self._reads: list[tuple[Any, int, str] | None] = []
 
     def __len__(self) -> int:
@@ -96,8 +97,8 @@ class TraciBatch:
             response, ret_var = answer.read("!BB")
             ret_obj = answer.readString()
             if response - domain._cmdGetID != 16 or ret_var != var_id or ret_obj != obj_id:
-                raise tconn.FatalTraCIError(f"Received answer {response},{ret_var},{ret_obj} for "
-                                      f"command {domain._cmdGetID},{var_id},{obj_id}.")
+                raise tconn.FatalTraCIError(f"Received answer {response},{ret_var},{ret_obj} "
+                                            f"for command {domain._cmdGetID},{var_id},{obj_id}.")
             out.append(_parse(domain._retValFunc, var_id, answer))
         if error is not None:
             raise error

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from charsim import spaces
+from charsim.sim.batch import TraciBatch
 from charsim.types import CharacterParams, Observation
 
 __all__ = ["ObservationBuilder", "ObservedAgent", "RouteGeom"]
@@ -29,6 +30,7 @@ __all__ = ["ObservationBuilder", "ObservedAgent", "RouteGeom"]
 # TraCI variable ids (traci.constants) of the subscribed values
 _SPEED, _ROAD, _LANE, _POS, _LEADER, _RIDX, _ACC, _FOLLOWER = 0x40, 0x50, 0x51, 0x56, 0x68, 0x69, 0x72, 0x78
 _XY, _ANGLE = 0x42, 0x43  # the pose, recorded (tracks.parquet), not observed
+_NEIGHBORS = 0xBF  # VAR_NEIGHBORS: getNeighbors, not subscribed (read per vehicle, or batched)
 _SUB_VARS = (_SPEED, _ACC, _ROAD, _LANE, _POS, _RIDX, _LEADER, _FOLLOWER, _XY, _ANGLE)
 _SUB_END = float(2**31 - 1)  # [s] subscriptions last until the vehicle leaves
 # getNeighbors mode bits: 1 = right (else left), 2 = leaders (else followers)
@@ -229,7 +231,8 @@ class ObservationBuilder:
             lane_id = r[_LANE]
             lane_pos = r[_POS]
             if lane_id == agent.lane_key:  # the lane of the last build: its facts as they were
-                lane_idx, lanes, vmax, slots, start, in_ring, offset, exit_at, entry_at = agent.lane_facts
+                (lane_idx, lanes, vmax, slots, start, in_ring, offset, exit_at,
+                 entry_at) = agent.lane_facts
                 pos = start + lane_pos
                 agent.internal = False
             else:
@@ -239,7 +242,8 @@ class ObservationBuilder:
                 if info[0] < 0:  # an internal lane (a junction): the last normal lane's values
                     ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
                     pos = g.start[ridx] + g.length[ridx] + lane_pos
-                    in_ring = g.ring_mask[ridx] and ridx + 1 < len(g.edges) and g.ring_mask[ridx + 1]
+                    in_ring = (g.ring_mask[ridx] and ridx + 1 < len(g.edges)
+                               and g.ring_mask[ridx + 1])
                     vmax = info[2]
                     lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
                     slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
@@ -353,7 +357,6 @@ class ObservationBuilder:
                 pchar[:, nchar:] = [a.params.sigma for a in agents]
         return Observation(ids=ids, obs=obs, policy_character=pchar, raw=raw)
 
-
     def _prefetch(self, api: Any, active: Mapping[str, ObservedAgent],
                   subs: Mapping[str, Mapping[int, Any]], missed: dict[str, float]) -> Any:
         """traci: read the side neighbours :meth:`build` will ask for, and the speeds of the
@@ -364,9 +367,6 @@ class ObservationBuilder:
         are chosen as :meth:`build` chooses them: by its lane now, or on a junction by the
         last normal lane it was on.
         """
-        from charsim.sim.batch import TraciBatch
-
-        tc_neigh, tc_speed = 0xBF, _SPEED  # traci.constants.VAR_NEIGHBORS, VAR_SPEED
         veh = api.vehicle
         batch = TraciBatch(api)
         asked: list[tuple[str, int]] = []
@@ -385,7 +385,7 @@ class ObservationBuilder:
             else:
                 slots = info[3]
             for _, mode in slots:
-                batch.get(veh, tc_neigh, vid, "B", mode)
+                batch.get(veh, _NEIGHBORS, vid, "B", mode)
                 asked.append((vid, mode))
         found = dict(zip(asked, batch.send()))
         need: set[str] = set()
@@ -403,7 +403,7 @@ class ObservationBuilder:
         if need:
             order = sorted(need)
             for nid in order:
-                batch.get(veh, tc_speed, nid)
+                batch.get(veh, _SPEED, nid)
             missed.update(zip(order, batch.send()))
         single = veh.getNeighbors
 

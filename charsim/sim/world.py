@@ -262,8 +262,8 @@ class World:
                                                self.cfg.character.mode == "sampled", self.space.n,
                                                backend=self.cfg.sim.backend,
                                                batch=self.traci_batches)
-        self._batch = (TraciBatch(self.api) if self.cfg.sim.backend == "traci" and self.traci_batches
-                       else None)
+        batched = self.cfg.sim.backend == "traci" and self.traci_batches
+        self._batch = TraciBatch(self.api) if batched else None
 
     def _route_geom(self, rid: str, edges: tuple[str, ...]) -> RouteGeom:
         """Along-route geometry of ``edges``: per edge, the entry and exit positions of the
@@ -417,7 +417,8 @@ class World:
                 else:  # traci holds every step's subscription results already
                     r = subs.get(agent.vid)  # type: ignore[union-attr]
                     v = r[_SPEED_VAR] if r is not None else veh.getSpeed(agent.vid)
-                batch.set(veh, _SPEED_VAR, agent.vid, "d", max(0.0, min(vmax, v + agent.accel_cmd * dt)))
+                batch.set(veh, _SPEED_VAR, agent.vid, "d",
+                          max(0.0, min(vmax, v + agent.accel_cmd * dt)))
             batch.send()
             return
         if not fresh and self.cfg.sim.backend == "traci":
