@@ -29,7 +29,7 @@ Writes a log-log plot (``--plot``, default docs/benchmarks/scale.png), prints a 
 the goals, and writes JSON (``--json``).
 
     python benchmarks/bench_scale.py [--sizes 10,50,100,300,1000] [--steps 200]
-        [--net FILE] [--plot FILE] [--iin-steps 10000] [--skip-iin] [--jobs 4]
+        [--net FILE] [--plot FILE] [--iin-steps 10000] [--skip-iin] [--model DIR] [--jobs 4]
         [--clock cpu|wall] [--json out.json]
 """
 
@@ -80,7 +80,7 @@ def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue) -
         "demand": {"total_density": 1.3 * n * 3600.0 / TRAVEL_S, "controlled_share": 1.0,
                    "controlled_count": n},
         "control": {"controller": "policy" if full else "sumo"},
-        "inference": {"enabled": full},
+        "inference": {"enabled": full, "model": args.model},
     })
     session = build_session(cfg, record=full)
     sumo_s = [0.0]
@@ -203,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", default="docs/benchmarks/scale.png")
     ap.add_argument("--iin-steps", type=int, default=10000)
     ap.add_argument("--skip-iin", action="store_true")
+    ap.add_argument("--model", default=None,
+                    help="IIN model of the full pipeline (a `charsim train iin` directory) "
+                         "[default: the shipped LSTM]")
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
                     help="CPU time of the simulating process (default) or wall time")
     ap.add_argument("--json", default=None)
