@@ -138,7 +138,7 @@ class ObservationBuilder:
             info: tuple[int, int, float, tuple[tuple[int, int], ...], str] = (-1, 0, vmax, (), edge)
         else:
             idx = int(lane_id[lane_id.rindex("_") + 1:])
-            info = (idx, lanes, vmax, _NEIGH_SLOTS[(idx > 0) + 2 * (idx < lanes - 1)], edge)
+            info = (idx, lanes, vmax, _side_slots(idx, lanes), edge)
         self._lanes[lane_id] = info
         return info
 
@@ -246,7 +246,7 @@ class ObservationBuilder:
                                and g.ring_mask[ridx + 1])
                     vmax = info[2]
                     lanes, lane_idx, offset = agent.last_lanes, agent.last_lane, agent.last_offset
-                    slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
+                    slots = _side_slots(lane_idx, lanes)
                     exit_at, entry_at = g.exit_at[ridx], g.entry_at[ridx]
                     agent.internal = True
                 else:
@@ -370,6 +370,7 @@ class ObservationBuilder:
         veh = api.vehicle
         batch = TraciBatch(api)
         asked: list[tuple[str, int]] = []
+        need: set[str] = set()  # neighbours without a subscription of their own
         lanes_of = self._lanes
         for vid, agent in active.items():
             r = subs.get(vid)
@@ -379,23 +380,14 @@ class ObservationBuilder:
             info = lanes_of.get(lane_id)
             if info is None:
                 info = self._lane(api, lane_id, r[_ROAD])
-            if info[0] < 0:
-                lane_idx, lanes = agent.last_lane, agent.last_lanes
-                slots = _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
-            else:
-                slots = info[3]
+            slots = _side_slots(agent.last_lane, agent.last_lanes) if info[0] < 0 else info[3]
             for _, mode in slots:
                 batch.get(veh, _NEIGHBORS, vid, "B", mode)
                 asked.append((vid, mode))
-        found = dict(zip(asked, batch.send()))
-        need: set[str] = set()
-        for vid in active:
-            r = subs.get(vid)
-            if r is None:
-                continue
             for res in (r[_LEADER], r[_FOLLOWER]):
                 if res and res[0] and res[0] not in subs:
                     need.add(res[0])
+        found = dict(zip(asked, batch.send()))
         for neigh in found.values():
             for nid, _ in neigh:
                 if nid not in subs:
@@ -412,6 +404,11 @@ class ObservationBuilder:
             return got if got is not None else single(vid, mode)
 
         return get_neighbors
+
+
+def _side_slots(lane_idx: int, lanes: int) -> tuple[tuple[int, int], ...]:
+    """The side neighbours to ask for on lane ``lane_idx`` of an edge of ``lanes`` lanes."""
+    return _NEIGH_SLOTS[(lane_idx > 0) + 2 * (lane_idx < lanes - 1)]
 
 
 def _second(t: tuple[str, float]) -> float:

@@ -408,26 +408,24 @@ class World:
                 if want != agent.safe_mode:
                     agent.safe_mode = want
                     set_mode(agent.vid, _SAFE if want else _FREE)
-        batch = self._batch
-        if batch is not None:  # traci: the speeds go to SUMO in one message
-            subs = self._bulk() if not fresh else None
+        if self.cfg.sim.backend == "traci":
+            # the speeds of every step's subscription results (no round trip each), and the
+            # commands in one message (batch) or one call each
+            subs = None if fresh else self._bulk()
+            batch = self._batch
             for agent in self._active.values():
-                if fresh:
+                if subs is None:
                     v = agent.speed
-                else:  # traci holds every step's subscription results already
-                    r = subs.get(agent.vid)  # type: ignore[union-attr]
+                else:
+                    r = subs.get(agent.vid)
                     v = r[_SPEED_VAR] if r is not None else veh.getSpeed(agent.vid)
-                batch.set(veh, _SPEED_VAR, agent.vid, "d",
-                          max(0.0, min(vmax, v + agent.accel_cmd * dt)))
-            batch.send()
-            return
-        if not fresh and self.cfg.sim.backend == "traci":
-            # traci holds every step's subscription results already (no round trip each)
-            subs = self._bulk()
-            for agent in self._active.values():
-                r = subs.get(agent.vid)
-                v = r[_SPEED_VAR] if r is not None else veh.getSpeed(agent.vid)
-                veh.setSpeed(agent.vid, max(0.0, min(vmax, v + agent.accel_cmd * dt)))
+                target = max(0.0, min(vmax, v + agent.accel_cmd * dt))
+                if batch is None:
+                    veh.setSpeed(agent.vid, target)
+                else:
+                    batch.set(veh, _SPEED_VAR, agent.vid, "d", target)
+            if batch is not None:
+                batch.send()
             return
         for agent in self._active.values():
             v = agent.speed if fresh else veh.getSpeed(agent.vid)
