@@ -132,8 +132,12 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
         assert time.monotonic() - t0 < 15
         assert out.strip() == "interrupted 0"
         # interrupted workers exit quietly; one still starting up (on a loaded machine) may
-        # show the KeyboardInterrupt Python raises before its handler is installed
-        assert "Traceback" not in err or err.strip().endswith("KeyboardInterrupt"), err
+        # show the KeyboardInterrupt Python raises before its handler is installed (in any
+        # module it was importing, cut short when the pool stops it), but never a traceback
+        # through a job or through the parent's script (whose lines past the first: the
+        # workers' bootstrap is a one-line -c)
+        assert "_run_job" not in err, err
+        assert not re.search(r'File "<string>", line (?!1,)\d+', err), err
         assert proc.returncode == 0
         _assert_reaped(sid)
     finally:
