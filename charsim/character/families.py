@@ -164,6 +164,10 @@ class TruncNormFamily(CharacterFamily):
         else:
             ap = -beta
         tail = ap >= TAIL
+        if xp is NP and not np.any(tail):
+            # no element in a tail: the tail formulas would all be discarded by the
+            # selection below (96 continued-fraction steps of numpy calls on few numbers)
+            return _TNMoments(log_z, mean, var, h0)
         ap_s = xp.where(tail, ap, TAIL)
         g_a, h_a = mills_cf(xp, ap_s)
         if a_fin and b_fin:
