@@ -9,6 +9,9 @@ RL-controlled vehicles. Cases:
 - ``world_reads`` (traci): ``world`` with nothing subscribed and nothing batched, every
   value read by a call of its own, one round trip each (how the world read SUMO before
   its bulk reads), the baseline of the traci speed-up
+- ``world_subs`` / ``world5_subs`` (libsumo): ``world`` / ``world5`` reading the observed
+  vehicles' values from subscriptions (one bulk read per step) instead of direct calls:
+  SUMO's step then fills every subscription, so it is compared by total seconds per step
 - ``world`` : observe every controlled vehicle + apply its action (IDM on the
               observation, capped by SUMO's safe speed so nobody crashes) + rewards, every step
 
@@ -36,6 +39,7 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
     label = kind
     # kind: raw | world (decide every 0.1 s step) | world5 (decide every 0.5 s, action held)
     # | world_reads (world, nothing subscribed: the per-vehicle reads of before, traci)
+    # | world_subs, world5_subs (libsumo reading subscriptions)
     from charsim.config import build_config
     from charsim.controllers import IdmController
     from charsim.sim.world import World
@@ -44,7 +48,7 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         "sim": {"backend": backend, "steps": warmup + steps + 10, "seed": 1},
         "demand": {"density": 1100, "controlled_share": 1.0, "controlled_count": 50},
         "control": {"controller": "idm", "guard": "full",
-                    "decision_interval": 0.5 if kind == "world5" else None},
+                    "decision_interval": 0.5 if kind.startswith("world5") else None},
     })
     # IDM with the charsim_rl vType's headway (tau = 1 s), so the controlled traffic flows
     # about like the SUMO-driven traffic of the raw case (same vehicle counts to compare).
@@ -59,6 +63,9 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
         World.traci_batches = False  # and a round trip per call, as before the batches
         kind = "world"
+    if kind.endswith("_subs"):
+        World.libsumo_subscriptions = True
+        kind = kind[: -len("_subs")]
     w.start()
     w.run_to(warmup)
     # time spent inside SUMO's own step, to split each case into SUMO and world overhead
@@ -135,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=str, default=None)
     args = ap.parse_args(argv)
     cases = [(b, k) for b in ("libsumo", "traci") for k in ("raw", "world", "world5")]
-    cases.append(("traci", "world_reads"))
+    cases += [("libsumo", "world_subs"), ("libsumo", "world5_subs"), ("traci", "world_reads")]
     results = [run_case(k, b, args.steps, args.warmup, args.repeat if b == "libsumo" else 1)
                for b, k in cases]
     by = {(r["backend"], r["kind"]): r for r in results}
@@ -149,14 +156,20 @@ def main(argv: list[str] | None = None) -> int:
         # by single calls (what it did before the bulk reads)
         "traci_subscriptions_speedup": by[("traci", "world")]["steps_per_s"]
         / by[("traci", "world_reads")]["steps_per_s"],
+        # libsumo: the world step (total seconds, SUMO's step included) reading the values by
+        # direct calls over the same world reading them from subscriptions
+        "libsumo_direct_speedup": by[("libsumo", "world_subs")]["seconds"]
+        / by[("libsumo", "world")]["seconds"],
+        "libsumo_direct_speedup_world5": by[("libsumo", "world5_subs")]["seconds"]
+        / by[("libsumo", "world5")]["seconds"],
     }
     for r in results:
         r["total_over_sumo_step"] = r["seconds"] / r["sumo_seconds"]
         ratios[f"{r['kind']}_total_over_own_sumo_step_{r['backend']}"] = r["total_over_sumo_step"]
-    print(f"{'backend':8} {'case':7} {'steps/s':>9} {'ms/step':>8} {'SUMO ms':>8} {'total/SUMO':>10} "
+    print(f"{'backend':8} {'case':11} {'steps/s':>9} {'ms/step':>8} {'SUMO ms':>8} {'total/SUMO':>10} "
           f"{'ctrl ms':>8} {'vehicles':>9} {'controlled':>10}")
     for r in results:
-        print(f"{r['backend']:8} {r['kind']:7} {r['steps_per_s']:9.1f} {1000 / r['steps_per_s']:8.3f} "
+        print(f"{r['backend']:8} {r['kind']:11} {r['steps_per_s']:9.1f} {1000 / r['steps_per_s']:8.3f} "
               f"{1000 * r['sumo_seconds'] / r['steps']:8.3f} {r['total_over_sumo_step']:10.2f} "
               f"{1000 * r.get('controller_seconds', 0.0) / r['steps']:8.3f} {r['mean_vehicles']:9.1f} {r['mean_controlled']:10.1f}")
     print()

@@ -4,10 +4,16 @@
 speed, acceleration, lane, distances along its route, and gap and speed of the six
 neighbours: leader, follower, left/right leader and follower) and normalises them into
 the ``spaces.OBS_DIM`` observation of :mod:`charsim.spaces`, plus the raw values
-(:class:`~charsim.types.Observation`). The :class:`~charsim.sim.world.World` subscribes
-each vehicle when it departs and calls :meth:`ObservationBuilder.build` once per step
-(caching the result for that step): one bulk read of the subscriptions (TraCI's own
-advice for speed, for libsumo and traci alike) plus the side neighbours per vehicle.
+(:class:`~charsim.types.Observation`). The :class:`~charsim.sim.world.World` calls
+:meth:`ObservationBuilder.build` once per step (caching the result for that step).
+
+How the values come depends on the backend. Over traci, where every call is a socket
+round trip, each vehicle is subscribed when it departs and a step's values come in one
+bulk read of the subscriptions (TraCI's advice for speed), the rest in one batched
+message. With libsumo, in process, the values are read by direct calls: a call costs
+about 0.5 µs, while a subscribed value costs about as much inside SUMO's step (which
+fills every subscription at every step, observed or not) plus as much again to convert
+the bulk result (measured in ``benchmarks/bench_world.py``).
 
 It is part of the simulator layer (it reads SUMO through the world's connection).
 """
@@ -78,8 +84,11 @@ class ObservedAgent(Protocol):
     last_lane: int
     last_lanes: int
     last_offset: float
+    lane_id: str  # the lane at the last build (a junction's internal lane too)
     lane_key: str  # the normal lane of lane_facts ("" before the first build)
     lane_facts: tuple  # what build derived from that lane and the route, reused while on it
+    # policy_row: tuple[float, ...] - the policy's character input, (c_mu, c_sigma) or
+    # (c_t, 0) (a vehicle charsim drives, params not None)
     # min_gap: float (optional) - the vType's minGap [m] of a vehicle charsim does not drive
 
 
@@ -93,11 +102,16 @@ class ObservationBuilder:
             than (c_mu, c_sigma).
         nchar: character components N.
         backend: ``libsumo`` or ``traci`` (they take subscription parameters differently).
+        batch: traci: send a step's per-vehicle reads in one message.
+        subscriptions: subscribe every vehicle's values (default: on traci only; see the
+            module's docstring).
     """
 
     def __init__(self, min_gap: float, vmax: float, sampled: bool, nchar: int,
-                 backend: str = "libsumo", batch: bool = True) -> None:
+                 backend: str = "libsumo", batch: bool = True,
+                 subscriptions: bool | None = None) -> None:
         self.min_gap = min_gap
+        self.subscriptions = backend == "traci" if subscriptions is None else subscriptions
         # traci: every call is a socket round trip, so the per-vehicle reads of a step go
         # to SUMO as one message (:class:`~charsim.sim.batch.TraciBatch`)
         self.batch = backend == "traci" and batch
@@ -130,9 +144,10 @@ class ObservationBuilder:
             self.edge_lanes[edge] = n
         return vmax, n
 
-    def _lane(self, api: Any, lane_id: str, edge: str
+    def _lane(self, api: Any, lane_id: str
               ) -> tuple[int, int, float, tuple[tuple[int, int], ...], str]:
         """The cached facts of a lane :meth:`build` reads (filled on the first visit)."""
+        edge = str(api.lane.getEdgeID(lane_id))
         vmax, lanes = self.lane_info(api, lane_id, edge)
         if edge[:1] == ":":
             info: tuple[int, int, float, tuple[tuple[int, int], ...], str] = (-1, 0, vmax, (), edge)
@@ -141,6 +156,10 @@ class ObservationBuilder:
             info = (idx, lanes, vmax, _side_slots(idx, lanes), edge)
         self._lanes[lane_id] = info
         return info
+
+    def edge_of(self, lane_id: str) -> str:
+        """The edge of a lane :meth:`build` has seen."""
+        return self._lanes[lane_id][4]
 
     def route_offset(self, api: Any, vid: str, lane_id: str, rid: str) -> float:
         """Lanes to move (+ left) so the route can be followed without a forced change later.
@@ -164,21 +183,24 @@ class ObservationBuilder:
 
     def subscribe(self, veh: Any, vid: str) -> None:
         """Subscribe a vehicle to the values :meth:`build` reads (kept fresh by every SUMO
-        step; dropped by SUMO when the vehicle leaves).
+        step; dropped by SUMO when the vehicle leaves), if this builder reads subscriptions.
 
         Args:
             veh: ``api.vehicle`` of the libsumo module or a traci connection.
             vid: the vehicle.
         """
-        veh.subscribe(vid, _SUB_VARS, 0.0, _SUB_END, self._sub_params)
+        if self.subscriptions:
+            veh.subscribe(vid, _SUB_VARS, 0.0, _SUB_END, self._sub_params)
 
-    def _read(self, veh: Any, vid: str) -> dict[int, Any]:
-        """The subscribed values of one vehicle read by single calls (a vehicle whose
-        subscription has no result, e.g. one that is no longer known: SUMO's error then)."""
+    def _read(self, veh: Any, vid: str, speed: float | None = None) -> dict[int, Any]:
+        """The values :meth:`build` reads of one vehicle, by single calls (no subscription,
+        or a vehicle whose subscription has no result, e.g. one that is no longer known:
+        SUMO's error then). The road and the route index, needed on a new lane or a
+        junction only, are read there."""
         gr = spaces.GAP_RANGE
-        return {_SPEED: veh.getSpeed(vid), _ACC: veh.getAcceleration(vid), _ROAD: veh.getRoadID(vid),
-                _LANE: veh.getLaneID(vid), _POS: veh.getLanePosition(vid),
-                _RIDX: veh.getRouteIndex(vid), _LEADER: veh.getLeader(vid, gr),
+        return {_SPEED: veh.getSpeed(vid) if speed is None else speed,
+                _ACC: veh.getAcceleration(vid), _LANE: veh.getLaneID(vid),
+                _POS: veh.getLanePosition(vid), _LEADER: veh.getLeader(vid, gr),
                 _FOLLOWER: veh.getFollower(vid, gr), _XY: veh.getPosition(vid),
                 _ANGLE: veh.getAngle(vid)}
 
@@ -208,6 +230,9 @@ class ObservationBuilder:
         missed: dict[str, float] = {}  # speeds of neighbours nobody subscribed, read once
         if self.batch and active:
             get_neigh = self._prefetch(api, active, subs, missed)
+        elif not self.subscriptions:
+            # every vehicle's own speed first: the neighbours' are then found, not read again
+            missed = {vid: get_speed(vid) for vid in active}
         gr = spaces.GAP_RANGE
         nan = math.nan
         lanes_of, offsets = self._lanes, self.offset_cache
@@ -225,11 +250,12 @@ class ObservationBuilder:
             g = agent.route
             r = subs.get(vid)
             if r is None:
-                r = self._read(veh, vid)
+                r = self._read(veh, vid, missed.get(vid))
                 missed[vid] = r[_SPEED]
             v = r[_SPEED]
             lane_id = r[_LANE]
             lane_pos = r[_POS]
+            agent.lane_id = lane_id
             if lane_id == agent.lane_key:  # the lane of the last build: its facts as they were
                 (lane_idx, lanes, vmax, slots, start, in_ring, offset, exit_at,
                  entry_at) = agent.lane_facts
@@ -238,9 +264,12 @@ class ObservationBuilder:
             else:
                 info = lanes_of.get(lane_id)
                 if info is None:
-                    info = self._lane(api, lane_id, r[_ROAD])
+                    info = self._lane(api, lane_id)
                 if info[0] < 0:  # an internal lane (a junction): the last normal lane's values
-                    ridx = min(max(r[_RIDX], 0), len(g.edges) - 1)
+                    ridx = r.get(_RIDX)
+                    if ridx is None:
+                        ridx = veh.getRouteIndex(vid)
+                    ridx = min(max(ridx, 0), len(g.edges) - 1)
                     pos = g.start[ridx] + g.length[ridx] + lane_pos
                     in_ring = (g.ring_mask[ridx] and ridx + 1 < len(g.edges)
                                and g.ring_mask[ridx + 1])
@@ -347,14 +376,11 @@ class ObservationBuilder:
             # front bumper [m] and heading [deg, SUMO's: 0 = north, clockwise]
             "x": p[:, 0], "y": p[:, 1], "angle": p[:, 2],
         }
-        nchar = self.nchar
-        pchar = np.zeros((n, 2 * nchar), dtype=np.float32)
         if n and agents[0].params is not None:
-            if self.sampled:
-                pchar[:, :nchar] = [a.momentary for a in agents]
-            else:
-                pchar[:, :nchar] = [a.params.mu for a in agents]
-                pchar[:, nchar:] = [a.params.sigma for a in agents]
+            # each agent's (c_mu, c_sigma), or (c_t, 0) when sampled, kept as plain floats
+            pchar = np.array([a.policy_row for a in agents], dtype=np.float32)
+        else:
+            pchar = np.zeros((n, 2 * self.nchar), dtype=np.float32)
         return Observation(ids=ids, obs=obs, policy_character=pchar, raw=raw)
 
     def _prefetch(self, api: Any, active: Mapping[str, ObservedAgent],
@@ -379,7 +405,7 @@ class ObservationBuilder:
             lane_id = r[_LANE]
             info = lanes_of.get(lane_id)
             if info is None:
-                info = self._lane(api, lane_id, r[_ROAD])
+                info = self._lane(api, lane_id)
             slots = _side_slots(agent.last_lane, agent.last_lanes) if info[0] < 0 else info[3]
             for _, mode in slots:
                 batch.get(veh, _NEIGHBORS, vid, "B", mode)

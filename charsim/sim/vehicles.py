@@ -22,6 +22,10 @@ class Agent:
     params: CharacterParams
     weights: np.ndarray  # reward weights: expected character or momentary c_t
     momentary: np.ndarray  # c_t (= expected character in ``expected`` mode)
+    # the same as plain floats, for the per-step arrays built over all agents: the reward
+    # weights, and the policy's character input (c_mu, c_sigma) or (c_t, 0)
+    weights_row: tuple[float, ...] = ()
+    policy_row: tuple[float, ...] = ()
     next_resample: float = math.inf
     present: bool = False
     accel_cmd: float = 0.0
@@ -31,6 +35,7 @@ class Agent:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    lane_id: str = ""  # the lane at the last observation
     lane_key: str = ""  # ObservationBuilder's per-lane cache
     lane_facts: tuple = ()
     action: list[float] = field(default_factory=lambda: [0.0] * spaces.ACTION_DIM)  # held
@@ -78,6 +83,7 @@ class Watched:
     last_lane: int = 0
     last_lanes: int = 1
     last_offset: float = 0.0
+    lane_id: str = ""  # the lane at the last observation
     lane_key: str = ""  # ObservationBuilder's per-lane cache
     lane_facts: tuple = ()
     dist_to_entry: float = 0.0  # [m]

@@ -85,6 +85,11 @@ class World:
     events) as one message each (:class:`~charsim.sim.batch.TraciBatch`) rather than one
     round trip per call; the same commands, the same values. False: a call each (how the
     world read SUMO before; ``bench_world``'s baseline)."""
+    libsumo_subscriptions = False
+    """libsumo: read the observed vehicles' values from subscriptions (one bulk read per
+    step) rather than by direct calls. Off: in process a direct call is cheaper than a
+    subscribed value, which SUMO fills at every step and libsumo converts in bulk
+    (``bench_world``'s ``world_subs`` case measures it). traci always subscribes."""
 
     def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True,
                  connection: Connection | None = None, stride: int = 1) -> None:
@@ -261,7 +266,9 @@ class World:
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
                                                self.cfg.character.mode == "sampled", self.space.n,
                                                backend=self.cfg.sim.backend,
-                                               batch=self.traci_batches)
+                                               batch=self.traci_batches,
+                                               subscriptions=(self.cfg.sim.backend == "traci"
+                                                              or self.libsumo_subscriptions))
         batched = self.cfg.sim.backend == "traci" and self.traci_batches
         self._batch = TraciBatch(self.api) if batched else None
 
@@ -346,12 +353,18 @@ class World:
         agent = Agent(vid, self.routes[route_id], ch, weights=expected, momentary=expected.copy())
         if self.cfg.character.mode == "sampled":
             self._resample(agent)
+        else:
+            agent.weights_row = tuple(expected.tolist())
+            agent.policy_row = (*np.asarray(ch.mu, dtype=float).reshape(-1).tolist(),
+                                *np.asarray(ch.sigma, dtype=float).reshape(-1).tolist())
         return agent
 
     def _resample(self, agent: Agent) -> None:
         c = self.space.sample_character(self._rng_char, agent.params.mu, agent.params.sigma)
         agent.momentary = np.asarray(c, dtype=float).reshape(-1)
         agent.weights = agent.momentary
+        agent.weights_row = tuple(agent.momentary.tolist())
+        agent.policy_row = agent.weights_row + (0.0,) * len(agent.weights_row)
         agent.next_resample = self.time + self.cfg.character.resample_s
 
     # ------------------------------------------------------------------ stepping
@@ -668,10 +681,16 @@ class World:
 
         speed = now("speed")
         lane_change = lane_changes(agents, start_lane, here)
-        outcomes: list[Outcome] = [a.outcome for a in agents]
+        outcomes: list[Outcome] = []
+        prev_acc: list[float] = []
+        rows: list[tuple[float, ...]] = []
+        for a in agents:
+            outcomes.append(a.outcome)
+            prev_acc.append(a.prev_accel)
+            rows.append(a.weights_row)
         dt = k * self.dt
         accel = (speed - prev.raw["speed"]) / dt
-        prev_accel = np.array([a.prev_accel for a in agents], dtype=float)
+        prev_accel = np.array(prev_acc, dtype=float)
         failed = np.array([o == "collision" or o == "teleport" for o in outcomes], dtype=float)
         inputs = RewardInputs(
             speed=speed, v_target=now("v_target"), accel=accel, prev_accel=prev_accel,
@@ -681,7 +700,7 @@ class World:
             gap_leader=now("gap_leader"),
         )
         comps = reward_components(inputs, self.cfg.reward)
-        weights = np.array([a.weights for a in agents], dtype=float).reshape(n, self.space.n)
+        weights = np.array(rows, dtype=float).reshape(n, self.space.n)
         fixed = fixed_reward(inputs, self.cfg.reward)
         if self.controller_drives:
             if self._act_ids == prev.ids:
@@ -765,9 +784,11 @@ class World:
         return self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
 
     def _bulk(self) -> dict[str, dict[int, object]]:
-        """This step's subscription results of every subscribed vehicle (one read)."""
+        """This step's subscription results of every subscribed vehicle (one read; none
+        when the observation reads by direct calls)."""
         if self._subs is None:
-            self._subs = self.api.vehicle.getAllSubscriptionResults()
+            self._subs = (self.api.vehicle.getAllSubscriptionResults()
+                          if self._observation.subscriptions else {})
         return self._subs
 
     # ------------------------------------------------------------------ reporting
@@ -823,10 +844,22 @@ class World:
         edge: list[str] = []
         agents = self.agents
         # pose, speed, lane and edge of every observed vehicle are in this step's
-        # subscription results already (read once per step)
+        # subscription results already (read once per step), or in its observation
         subs = self._bulk()
+        known = {} if subs else self._observed_now()
+        edge_of = self._observation.edge_of
         for vid in ids:
             kinds.append("controlled" if vid in agents else self.kind_of(vid))
+            k = known.get(vid)
+            if k is not None:
+                px, py, a, v, ln = k
+                angle.append(a)
+                speed.append(v)
+                lane.append(ln)
+                edge.append(edge_of(ln))
+                x.append(px)
+                y.append(py)
+                continue
             r = subs.get(vid)
             if r is not None:
                 px, py = r[_XY_VAR]
@@ -852,6 +885,21 @@ class World:
             events.extend((vid, "arrived") for vid in sim.getArrivedIDList())
         return WorldSnapshot(self.step_count, self.time, ids, kinds, x, y, angle, speed, lane,
                              edge, events)
+
+    def _observed_now(self) -> dict[str, tuple[float, float, float, float, str]]:
+        """(x, y, angle, speed, lane) of the vehicles observed at this very step, from the
+        observations built (read by direct calls; nothing to read again)."""
+        out: dict[str, tuple[float, float, float, float, str]] = {}
+        for ob, pool in ((self._obs_cache, self._active), (self._watched_cache, self._watched)):
+            if ob is None or not len(ob):
+                continue
+            raw = ob.raw
+            for vid, px, py, a, v in zip(ob.ids, raw["x"].tolist(), raw["y"].tolist(),
+                                         raw["angle"].tolist(), raw["speed"].tolist()):
+                agent = pool.get(vid)
+                if agent is not None:
+                    out[vid] = (px, py, a, v, agent.lane_id)
+        return out
 
     def vehicle_count(self) -> int:
         """Vehicles now in the network."""
