@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from charsim import spaces
-from charsim.controllers import CONTROLLERS
+from charsim.controllers import CONTROLLERS, IdmController
 from charsim.errors import SimulationError
 from charsim.session import Session
 from charsim.types import CharacterParams, Observation
@@ -302,11 +302,13 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
     assert guarded["arrived_controlled"] > free["arrived_controlled"]
 
 
-@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+@pytest.mark.parametrize("backend", ["libsumo", "traci", "libsumo_subscriptions"])
 def test_bulk_observations_equal_the_reference(backend: str) -> None:
-    """The subscription-based observation (and on traci the batched reads, and the lane
-    facts kept from the last step) equals, bit for bit, the observation of every value read
-    by a single call and derived afresh in the same state, at every step of a fixed run;
+    """The observation as the world reads it (libsumo: direct calls, or with
+    ``World.libsumo_subscriptions`` the subscriptions; traci: subscriptions and batched
+    reads; and the lane facts kept from the last step) equals, bit for bit, the observation
+    of every value read by a single call and derived afresh in the same state, at every
+    step of a fixed run;
     and the run is the one the per-vehicle loop of 5df726c observed
     (tests/data/make_observation_reference.py): the same vehicles at the same steps, the
     values within 1e-4 (SUMO's floating-point results differ by CPU: ~1e-6 between the
@@ -329,8 +331,15 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
             np.testing.assert_array_equal(again.raw[key], v, err_msg=key)
         compared[0] += len(ob)
 
+    from charsim.sim.world import World
+
     ref = np.load(Path(__file__).parent / "data" / "observations_d800.npz")
-    got = reference_run(backend, each_step=single_calls)
+    subscribed = backend == "libsumo_subscriptions"
+    World.libsumo_subscriptions = subscribed
+    try:
+        got = reference_run(backend.split("_")[0], each_step=single_calls)
+    finally:
+        World.libsumo_subscriptions = False
     assert compared[0] == len(got["ids"])
     # the pose (raw_x, raw_y, raw_angle, recorded in tracks.parquet) came after the reference
     assert set(ref.files) <= set(got) and set(got) - set(ref.files) == {"raw_x", "raw_y", "raw_angle"}
@@ -340,6 +349,41 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
     for key in ref.files:
         if key not in ("ids", "step"):
             np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-4, err_msg=key)
+
+
+@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+def test_the_snapshot_from_the_observation_equals_single_calls(backend: str) -> None:
+    """After a step the snapshot takes the observed vehicles' pose, speed and lane from the
+    step's observation (or subscriptions); the same as reading each by single calls."""
+    from charsim.sim.world import World
+
+    cfg = make_cfg(sim={"steps": 400, "seed": 4, "backend": backend},
+                   demand={"density": 900, "controlled_share": 0.5},
+                   control={"controller": "idm", "guard": "full"})
+    ctrl = IdmController(T=1.0, s0=2.5)
+    ctrl.reset(4)
+    compared = 0
+    w = World(cfg)
+    w.watch("all")
+    with w.start():
+        w.run_to(100)
+        for k in range(200):
+            ob = w.observe()
+            w.act(ob.ids, ctrl.act(ob))
+            w.advance()
+            if k % 20:
+                continue
+            snap = w.snapshot()
+            caches = w._obs_cache, w._watched_cache, w._subs  # noqa: SLF001
+            w._obs_cache = w._watched_cache = None  # noqa: SLF001
+            w._subs = {}  # noqa: SLF001
+            try:
+                single = w.snapshot()
+            finally:
+                w._obs_cache, w._watched_cache, w._subs = caches  # noqa: SLF001
+            assert snap == single
+            compared += sum(kind != "background" for kind in snap.kind)
+    assert compared > 100
 
 
 def test_subscribed_variable_ids_are_traci_constants() -> None:
