@@ -9,9 +9,11 @@ RL-controlled vehicles. Cases:
 - ``world_reads`` (traci): ``world`` with nothing subscribed and nothing batched, every
   value read by a call of its own, one round trip each (how the world read SUMO before
   its bulk reads), the baseline of the traci speed-up
-- ``world_subs`` / ``world5_subs`` (libsumo): ``world`` / ``world5`` reading the observed
-  vehicles' values from subscriptions (one bulk read per step) instead of direct calls:
-  SUMO's step then fills every subscription, so it is compared by total seconds per step
+- ``direct_vs_subs`` / ``direct_vs_subs5`` (libsumo): one ``world`` / ``world5`` run whose
+  observed vehicles are read by direct calls (the default) and from subscriptions (one
+  bulk read per step; SUMO's step then fills every subscribed value) in alternating
+  blocks of 20 steps: the two ways over the same traffic, side by side, compared by total
+  seconds per step (separate processes on this VM differ by up to 25% from run to run)
 - ``world`` : observe every controlled vehicle + apply its action (IDM on the
               observation, capped by SUMO's safe speed so nobody crashes) + rewards, every step
 
@@ -39,7 +41,6 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
     label = kind
     # kind: raw | world (decide every 0.1 s step) | world5 (decide every 0.5 s, action held)
     # | world_reads (world, nothing subscribed: the per-vehicle reads of before, traci)
-    # | world_subs, world5_subs (libsumo reading subscriptions)
     from charsim.config import build_config
     from charsim.controllers import IdmController
     from charsim.sim.world import World
@@ -48,7 +49,7 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         "sim": {"backend": backend, "steps": warmup + steps + 10, "seed": 1},
         "demand": {"density": 1100, "controlled_share": 1.0, "controlled_count": 50},
         "control": {"controller": "idm", "guard": "full",
-                    "decision_interval": 0.5 if kind.startswith("world5") else None},
+                    "decision_interval": 0.5 if kind == "world5" else None},
     })
     # IDM with the charsim_rl vType's headway (tau = 1 s), so the controlled traffic flows
     # about like the SUMO-driven traffic of the raw case (same vehicle counts to compare).
@@ -63,9 +64,6 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
         World.traci_batches = False  # and a round trip per call, as before the batches
         kind = "world"
-    if kind.endswith("_subs"):
-        World.libsumo_subscriptions = True
-        kind = kind[: -len("_subs")]
     w.start()
     w.run_to(warmup)
     # time spent inside SUMO's own step, to split each case into SUMO and world overhead
@@ -111,13 +109,76 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
            "mean_controlled": n_ctrl / steps})
 
 
+BLOCK = 20
+"""Steps per block of ``direct_vs_subs`` (a multiple of the 5 steps of a 0.5 s decision)."""
+
+
+def _reads_case(kind: str, steps: int, warmup: int, q: mp.Queue) -> None:
+    """libsumo, one run: direct reads and subscriptions in alternating blocks."""
+    import libsumo
+
+    from charsim.config import build_config
+    from charsim.controllers import IdmController
+    from charsim.sim.world import World
+
+    cfg = build_config({
+        "sim": {"backend": "libsumo", "steps": warmup + 2 * steps + 10 * BLOCK, "seed": 1},
+        "demand": {"density": 1100, "controlled_share": 1.0, "controlled_count": 50},
+        "control": {"controller": "idm", "guard": "full",
+                    "decision_interval": 0.5 if kind.endswith("5") else None},
+    })
+    ctrl = IdmController(T=1.0, s0=2.5)
+    ctrl.reset(1)
+    w = World(cfg)
+    w.start()
+    w.run_to(warmup)
+    sumo_s = [0.0]
+    inner = libsumo.simulationStep
+
+    def timed_step(*a: object) -> None:
+        t = time.perf_counter()
+        inner(*a)
+        sumo_s[0] += time.perf_counter() - t
+
+    libsumo.simulationStep = timed_step
+    builder = w._observation  # switched between its two ways of reading
+    acc = {"direct": [0.0, 0.0, 0], "subs": [0.0, 0.0, 0]}
+    for block in range(2 * max(steps // BLOCK, 1)):
+        way = ("direct", "subs")[block % 2]
+        builder.subscriptions = way == "subs"
+        for vid in list(w._active):
+            libsumo.vehicle.unsubscribe(vid)
+            builder.subscribe(libsumo.vehicle, vid)  # a no-op for direct reads
+        w._subs = w._obs_cache = None  # this step's values are read the new way
+        sumo_s[0] = ctrl_s = 0.0
+        t0 = time.perf_counter()
+        for _ in range(BLOCK // w.repeat):
+            ob = w.observe()
+            tc = time.perf_counter()
+            u = ctrl.act(ob)
+            ctrl_s += time.perf_counter() - tc
+            w.act(ob.ids, u)
+            w.advance()
+        a = acc[way]
+        a[0] += time.perf_counter() - t0 - ctrl_s
+        a[1] += sumo_s[0]
+        a[2] += BLOCK // w.repeat * w.repeat
+    w.close()
+    (d_s, d_sumo, d_n), (s_s, s_sumo, s_n) = acc["direct"], acc["subs"]
+    q.put({"kind": kind, "backend": "libsumo", "steps": d_n, "seconds": d_s,
+           "sumo_seconds": d_sumo, "steps_per_s": d_n / d_s, "subs_seconds": s_s * d_n / s_n,
+           "subs_sumo_seconds": s_sumo * d_n / s_n, "speedup": (s_s / s_n) / (d_s / d_n)})
+
+
 def run_case(kind: str, backend: str, steps: int, warmup: int, repeat: int = 1) -> dict:
     """Best of ``repeat`` runs, each in a fresh process (same seed, same trajectory)."""
     ctx = mp.get_context("spawn")
     best = None
     for _ in range(repeat):
         q: mp.Queue = ctx.Queue()
-        p = ctx.Process(target=_case, args=(kind, backend, steps, warmup, q))
+        target = _reads_case if kind.startswith("direct_vs_subs") else _case
+        p = ctx.Process(target=target, args=(kind, steps, warmup, q) if target is _reads_case
+                        else (kind, backend, steps, warmup, q))
         p.start()
         while True:
             try:
@@ -127,7 +188,7 @@ def run_case(kind: str, backend: str, steps: int, warmup: int, repeat: int = 1) 
                 if not p.is_alive():
                     raise RuntimeError(f"case {kind}/{backend} crashed (exit code {p.exitcode})") from None
         p.join()
-        if best is None or res["seconds"] < best["seconds"]:
+        if best is None or res["seconds"] < best["seconds"] or "speedup" in res:
             best = res
     assert best is not None
     best["repeat"] = repeat
@@ -142,9 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=str, default=None)
     args = ap.parse_args(argv)
     cases = [(b, k) for b in ("libsumo", "traci") for k in ("raw", "world", "world5")]
-    cases += [("libsumo", "world_subs"), ("libsumo", "world5_subs"), ("traci", "world_reads")]
+    cases.append(("traci", "world_reads"))
     results = [run_case(k, b, args.steps, args.warmup, args.repeat if b == "libsumo" else 1)
                for b, k in cases]
+    # libsumo's two ways of reading, side by side in one run each (one repeat: the blocks
+    # alternate, so the ratio needs no best-of)
+    reads = {k: run_case(k, "libsumo", args.steps, args.warmup)
+             for k in ("direct_vs_subs", "direct_vs_subs5")}
     by = {(r["backend"], r["kind"]): r for r in results}
     ratios = {
         "world_over_raw_libsumo": by[("libsumo", "raw")]["steps_per_s"] / by[("libsumo", "world")]["steps_per_s"],
@@ -156,22 +221,26 @@ def main(argv: list[str] | None = None) -> int:
         # by single calls (what it did before the bulk reads)
         "traci_subscriptions_speedup": by[("traci", "world")]["steps_per_s"]
         / by[("traci", "world_reads")]["steps_per_s"],
-        # libsumo: the world step (total seconds, SUMO's step included) reading the values by
-        # direct calls over the same world reading them from subscriptions
-        "libsumo_direct_speedup": by[("libsumo", "world_subs")]["seconds"]
-        / by[("libsumo", "world")]["seconds"],
-        "libsumo_direct_speedup_world5": by[("libsumo", "world5_subs")]["seconds"]
-        / by[("libsumo", "world5")]["seconds"],
+        # libsumo: the world step (SUMO's step included) from subscriptions over the same by
+        # direct calls, in one run (> 1: direct calls are faster)
+        "libsumo_subs_over_direct": reads["direct_vs_subs"]["speedup"],
+        "libsumo_subs_over_direct_world5": reads["direct_vs_subs5"]["speedup"],
     }
     for r in results:
         r["total_over_sumo_step"] = r["seconds"] / r["sumo_seconds"]
         ratios[f"{r['kind']}_total_over_own_sumo_step_{r['backend']}"] = r["total_over_sumo_step"]
-    print(f"{'backend':8} {'case':11} {'steps/s':>9} {'ms/step':>8} {'SUMO ms':>8} {'total/SUMO':>10} "
+    print(f"{'backend':8} {'case':7} {'steps/s':>9} {'ms/step':>8} {'SUMO ms':>8} {'total/SUMO':>10} "
           f"{'ctrl ms':>8} {'vehicles':>9} {'controlled':>10}")
     for r in results:
-        print(f"{r['backend']:8} {r['kind']:11} {r['steps_per_s']:9.1f} {1000 / r['steps_per_s']:8.3f} "
+        print(f"{r['backend']:8} {r['kind']:7} {r['steps_per_s']:9.1f} {1000 / r['steps_per_s']:8.3f} "
               f"{1000 * r['sumo_seconds'] / r['steps']:8.3f} {r['total_over_sumo_step']:10.2f} "
               f"{1000 * r.get('controller_seconds', 0.0) / r['steps']:8.3f} {r['mean_vehicles']:9.1f} {r['mean_controlled']:10.1f}")
+    for k, r in reads.items():
+        n = r["steps"]
+        print(f"libsumo  {k}: direct {1000 * r['seconds'] / n:.3f} ms/step (SUMO "
+              f"{1000 * r['sumo_seconds'] / n:.3f}), subscriptions {1000 * r['subs_seconds'] / n:.3f}"
+              f" ms/step (SUMO {1000 * r['subs_sumo_seconds'] / n:.3f}): subscriptions / direct "
+              f"{r['speedup']:.3f}")
     print()
     for k, v in ratios.items():
         print(f"{k:28} {v:6.2f}x")
@@ -196,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"goal {g['goal']}: {'met' if g['met'] else 'NOT met'} ({g['ratio']:.2f}x)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"results": results, "ratios": ratios, "goal_met": goal,
+            json.dump({"results": results, "reads": list(reads.values()), "ratios": ratios, "goal_met": goal,
                        "goal_met_same_traffic": in_run, "goals": goals}, f, indent=2)
     return 0
 
