@@ -22,9 +22,11 @@ stand-in) is timed apart and left out of the world's seconds (column ``ctrl ms``
 full pipeline with the policy and the IIN is ``bench_scale.py``'s).
 
 Prints a table and writes JSON (``--json FILE``). The goal of the core issue: world
-overhead <= 3x raw SUMO (ratio of seconds per step, libsumo).
+overhead <= 3x raw SUMO (ratio of seconds per step, libsumo), against a separate raw run:
+the libsumo cases run in ``--repeat`` rounds (raw, world, world5 each), and a ratio across
+cases is the median of the rounds' ratios.
 
-    python benchmarks/bench_world.py [--steps 1500] [--warmup 600] [--json out.json]
+    python benchmarks/bench_world.py [--steps 1500] [--warmup 600] [--repeat 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import argparse
 import json
 import multiprocessing as mp
 import queue
+import statistics
 import sys
 import time
 
@@ -199,21 +202,33 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--warmup", type=int, default=600)
-    ap.add_argument("--repeat", type=int, default=3, help="best of N runs per case (libsumo)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="rounds of the libsumo cases (best round per case; paired ratios)")
     ap.add_argument("--json", type=str, default=None)
     args = ap.parse_args(argv)
-    cases = [(b, k) for b in ("libsumo", "traci") for k in ("raw", "world", "world5")]
-    cases.append(("traci", "world_reads"))
-    results = [run_case(k, b, args.steps, args.warmup, args.repeat if b == "libsumo" else 1)
-               for b, k in cases]
+    # libsumo: rounds of raw, world, world5 (each a fresh process); a case's row is its best
+    # round, and a ratio across cases is the median over rounds of the ratio within a round
+    # (neighbours in time: this VM's speed drifts by up to 25% between processes)
+    rounds = [{k: run_case(k, "libsumo", args.steps, args.warmup) for k in ("raw", "world", "world5")}
+              for _ in range(max(args.repeat, 1))]
+    results = [min((r[k] for r in rounds), key=lambda x: x["seconds"])
+               for k in ("raw", "world", "world5")]
+    for r in results:
+        r["repeat"] = len(rounds)
+    results += [run_case(k, "traci", args.steps, args.warmup) for k in ("raw", "world", "world5")]
+    results.append(run_case("world_reads", "traci", args.steps, args.warmup))
+
+    def paired(kind: str) -> float:
+        return statistics.median(r["raw"]["steps_per_s"] / r[kind]["steps_per_s"] for r in rounds)
+
     # libsumo's two ways of reading, side by side in one run each (one repeat: the blocks
     # alternate, so the ratio needs no best-of)
     reads = {k: run_case(k, "libsumo", args.steps, args.warmup)
              for k in ("direct_vs_subs", "direct_vs_subs5")}
     by = {(r["backend"], r["kind"]): r for r in results}
     ratios = {
-        "world_over_raw_libsumo": by[("libsumo", "raw")]["steps_per_s"] / by[("libsumo", "world")]["steps_per_s"],
-        "world5_over_raw_libsumo": by[("libsumo", "raw")]["steps_per_s"] / by[("libsumo", "world5")]["steps_per_s"],
+        "world_over_raw_libsumo": paired("world"),
+        "world5_over_raw_libsumo": paired("world5"),
         "world_over_raw_traci": by[("traci", "raw")]["steps_per_s"] / by[("traci", "world")]["steps_per_s"],
         "traci_over_libsumo_world": by[("libsumo", "world")]["steps_per_s"] / by[("traci", "world")]["steps_per_s"],
         "traci_over_libsumo_raw": by[("libsumo", "raw")]["steps_per_s"] / by[("traci", "raw")]["steps_per_s"],

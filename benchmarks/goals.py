@@ -74,7 +74,7 @@ def _memory(d: dict) -> list[dict]:
 
 def benchmarks(quick: bool) -> list[tuple[str, list[str], object]]:
     out: list[tuple[str, list[str], object]] = [
-        ("bench_world", ["--repeat", "1"] if quick else [], _world),
+        ("bench_world", ["--repeat", "3", "--steps", "1000"] if quick else [], _world),
         ("bench_iin", ["--repeats", "2"] if quick else [], _iin),
         ("bench_scale", ["--sizes", "100,1000", "--steps", "60" if quick else "120", "--plot", ""],
          _generic),
