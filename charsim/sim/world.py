@@ -89,7 +89,7 @@ class World:
     """libsumo: read the observed vehicles' values from subscriptions (one bulk read per
     step) rather than by direct calls. Off: in process a direct call is cheaper than a
     subscribed value, which SUMO fills at every step and libsumo converts in bulk
-    (``bench_world``'s ``world_subs`` case measures it). traci always subscribes."""
+    (``bench_world``'s ``direct_vs_subs`` cases measure it). traci always subscribes."""
 
     def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True,
                  connection: Connection | None = None, stride: int = 1) -> None:
