@@ -99,8 +99,8 @@ class ObservationBuilder:
         min_gap: the controlled vType's minGap [m] (SUMO's gaps exclude it).
         vmax: the controlled vType's maximum speed [m/s].
         sampled: the policy sees the momentary character c_t (``sampled`` mode) rather
-            than (c_mu, c_sigma).
-        nchar: character components N.
+            than (c_mu, c_sigma); each agent's ``policy_row`` holds whichever it is.
+        nchar: character components N (the width of an empty observation's character).
         backend: ``libsumo`` or ``traci`` (they take subscription parameters differently).
         batch: traci: send a step's per-vehicle reads in one message.
         subscriptions: subscribe every vehicle's values (default: on traci only; see the
