@@ -40,38 +40,29 @@ import sys
 import time
 
 
-def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None:
-    label = kind
-    # kind: raw | world (decide every 0.1 s step) | world5 (decide every 0.5 s, action held)
-    # | world_reads (world, nothing subscribed: the per-vehicle reads of before, traci)
+def _world(backend: str, steps: int, decide_s: float | None, drives: bool) -> tuple:
+    """The benchmark's world (not started) and its controller, the same in every case."""
     from charsim.config import build_config
     from charsim.controllers import IdmController
     from charsim.sim.world import World
 
     cfg = build_config({
-        "sim": {"backend": backend, "steps": warmup + steps + 10, "seed": 1},
+        "sim": {"backend": backend, "steps": steps, "seed": 1},
         "demand": {"density": 1100, "controlled_share": 1.0, "controlled_count": 50},
-        "control": {"controller": "idm", "guard": "full",
-                    "decision_interval": 0.5 if kind == "world5" else None},
+        "control": {"controller": "idm", "guard": "full", "decision_interval": decide_s},
     })
     # IDM with the charsim_rl vType's headway (tau = 1 s), so the controlled traffic flows
     # about like the SUMO-driven traffic of the raw case (same vehicle counts to compare).
     ctrl = IdmController(T=1.0, s0=2.5)
     ctrl.reset(1)
-    w = World(cfg, controller_drives=(kind != "raw"))
-    if kind == "world_reads":
-        # the world as it read SUMO before subscriptions: nothing subscribed, so every
-        # vehicle's values come by single calls (ObservationBuilder._read, the fallback)
-        from charsim.sim.observation import ObservationBuilder
+    return World(cfg, controller_drives=drives), ctrl
 
-        ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
-        World.traci_batches = False  # and a round trip per call, as before the batches
-        kind = "world"
-    w.start()
-    w.run_to(warmup)
-    # time spent inside SUMO's own step, to split each case into SUMO and world overhead
+
+def _time_sumo(w: object, backend: str) -> list[float]:
+    """Wrap SUMO's step to add the seconds spent in it to the returned one-element list
+    (to split a case into SUMO and world overhead)."""
     sumo_s = [0.0]
-    api = w.api
+    api = w.api  # type: ignore[attr-defined]
     inner = api.simulationStep
 
     def timed_step(*a: object) -> None:
@@ -85,6 +76,28 @@ def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None
         libsumo.simulationStep = timed_step
     else:
         api.simulationStep = timed_step
+    return sumo_s
+
+
+def _case(kind: str, backend: str, steps: int, warmup: int, q: mp.Queue) -> None:
+    label = kind
+    # kind: raw | world (decide every 0.1 s step) | world5 (decide every 0.5 s, action held)
+    # | world_reads (world, nothing subscribed: the per-vehicle reads of before, traci)
+    from charsim.sim.world import World
+
+    w, ctrl = _world(backend, warmup + steps + 10, 0.5 if kind == "world5" else None,
+                     drives=kind != "raw")
+    if kind == "world_reads":
+        # the world as it read SUMO before subscriptions: nothing subscribed, so every
+        # vehicle's values come by single calls (ObservationBuilder._read, the fallback)
+        from charsim.sim.observation import ObservationBuilder
+
+        ObservationBuilder.subscribe = lambda self, veh, vid: None  # type: ignore[method-assign]
+        World.traci_batches = False  # and a round trip per call, as before the batches
+        kind = "world"
+    w.start()
+    w.run_to(warmup)
+    sumo_s = _time_sumo(w, backend)
     n_ctrl = 0
     n_veh = 0
     ctrl_s = 0.0
@@ -120,30 +133,11 @@ def _reads_case(kind: str, steps: int, warmup: int, q: mp.Queue) -> None:
     """libsumo, one run: direct reads and subscriptions in alternating blocks."""
     import libsumo
 
-    from charsim.config import build_config
-    from charsim.controllers import IdmController
-    from charsim.sim.world import World
-
-    cfg = build_config({
-        "sim": {"backend": "libsumo", "steps": warmup + 2 * steps + 10 * BLOCK, "seed": 1},
-        "demand": {"density": 1100, "controlled_share": 1.0, "controlled_count": 50},
-        "control": {"controller": "idm", "guard": "full",
-                    "decision_interval": 0.5 if kind.endswith("5") else None},
-    })
-    ctrl = IdmController(T=1.0, s0=2.5)
-    ctrl.reset(1)
-    w = World(cfg)
+    w, ctrl = _world("libsumo", warmup + 2 * steps + 10 * BLOCK,
+                     0.5 if kind.endswith("5") else None, drives=True)
     w.start()
     w.run_to(warmup)
-    sumo_s = [0.0]
-    inner = libsumo.simulationStep
-
-    def timed_step(*a: object) -> None:
-        t = time.perf_counter()
-        inner(*a)
-        sumo_s[0] += time.perf_counter() - t
-
-    libsumo.simulationStep = timed_step
+    sumo_s = _time_sumo(w, "libsumo")
     builder = w._observation  # switched between its two ways of reading
     acc = {"direct": [0.0, 0.0, 0], "subs": [0.0, 0.0, 0]}
     for block in range(2 * max(steps // BLOCK, 1)):
@@ -191,7 +185,7 @@ def run_case(kind: str, backend: str, steps: int, warmup: int, repeat: int = 1) 
                 if not p.is_alive():
                     raise RuntimeError(f"case {kind}/{backend} crashed (exit code {p.exitcode})") from None
         p.join()
-        if best is None or res["seconds"] < best["seconds"] or "speedup" in res:
+        if best is None or res["seconds"] < best["seconds"]:
             best = res
     assert best is not None
     best["repeat"] = repeat
