@@ -10,8 +10,10 @@ vehicle, more than its arithmetic), and runs the same computation:
   (ã repeated over the K anchors) and the layer's bias fold into the first layer's
   weights, so the first layer is one matmul of the raw row [x, decision, held actions, 1];
 - the LSTM's two gate matrices and biases are stacked into one, its gates reordered to
-  (i, f, o, g) with i, f, o pre-scaled by 1/2, so one ``tanh`` over all four gates gives
-  the three sigmoids (σ(x) = (1 + tanh(x / 2)) / 2) and the cell input at once;
+  (i, f, o, g) with i, f, o pre-scaled by -1 and g by -2, so one ``exp`` and one
+  reciprocal over all four gates give the three sigmoids σ(x) = 1 / (1 + e^-x) and
+  σ(2x) = (1 + tanh x) / 2, the cell input's tanh in one more affine map (NumPy's float32
+  ``exp`` costs about half its ``tanh``);
 - the head's mean outputs are pre-scaled the same way, so ĉ_mu = low + span σ(y) is one
   ``tanh`` and one affine map.
 
@@ -83,9 +85,10 @@ class StepKernel:
                 if rnn.bias:
                     b = _np(getattr(rnn, f"bias_ih_l{k}")) + _np(getattr(rnn, f"bias_hh_l{k}"))
                 w = np.concatenate([wih, whh], axis=0)
-                # torch's gate order (i, f, g, o) -> (i, f, o, g); i, f, o halved
+                # torch's gate order (i, f, g, o) -> (i, f, o, g); i, f, o negated, g
+                # doubled and negated (σ(x) = 1 / (1 + e^-x), tanh(x) = 2 σ(2x) - 1)
                 idx = np.r_[0:2 * hs, 3 * hs:4 * hs, 2 * hs:3 * hs]
-                scale = np.r_[np.full(3 * hs, 0.5), np.ones(hs)]
+                scale = np.r_[np.full(3 * hs, -1.0), np.full(hs, -2.0)]
                 w, b = w[:, idx] * scale, b[idx] * scale
                 if k or layers:  # the bias as a last row, fed by a constant 1 (layer 0: below)
                     w, b = np.concatenate([w, b[None]], axis=0), None
@@ -122,7 +125,7 @@ class StepKernel:
         lo, span = float(net.low), float(net.span)
         # constants as 0-d arrays: a ufunc takes them ~1 us faster than a scalar
         self.mu_scale, self.mu_offset = np.array(span / 2, F32), np.array(lo + span / 2, F32)
-        self._zero, self._half = np.array(0.0, F32), np.array(0.5, F32)
+        self._zero, self._unit, self._two = np.array(0.0, F32), np.array(1.0, F32), np.array(2.0, F32)
         self._sigma_min = np.array(SIGMA_MIN, F32)
         self._ones: dict[int, np.ndarray] = {}
 
@@ -210,14 +213,17 @@ class StepKernel:
                 if state is None:
                     state = self.zeros(bsz)
                 g = np.concatenate((parts if i == 0 else [z]) + [state[0][li], one], axis=1) @ w
-                np.tanh(g, out=g)  # i, f, o: 2 σ - 1; g: tanh
-                s = g[:, :3 * H]
-                s *= self._half
-                s += self._half
-                c = s[:, H:2 * H] * state[1][li]
-                c += s[:, :H] * g[:, 3 * H:]
+                with np.errstate(over="ignore"):  # e^-x = inf for a saturated gate: σ = 0
+                    np.exp(g, out=g)
+                g += self._unit
+                np.divide(self._unit, g, out=g)  # i, f, o: σ; the cell input: σ(2x)
+                cell = g[:, 3 * H:]
+                cell *= self._two
+                cell -= self._unit  # tanh
+                c = g[:, H:2 * H] * state[1][li]
+                c += g[:, :H] * cell
                 z = np.tanh(c)
-                z *= s[:, 2 * H:3 * H]
+                z *= g[:, 2 * H:3 * H]
                 hs.append(z)
                 cs.append(c)
                 li += 1
