@@ -40,12 +40,12 @@ def rss_mib() -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from charsim.config import build_config
+    from charsim.config import override, resolve_scenario
     from charsim.pipeline import build_session
 
-    cfg = build_config({"sim": {"steps": args.steps, "seed": args.seed},
-                        "demand": {"density": args.density},
-                        "inference": {"enabled": not args.no_inference}})
+    cfg = override(resolve_scenario(args.config), **{
+        "sim.steps": args.steps, "sim.seed": args.seed, "demand.density": args.density,
+        "inference.enabled": not args.no_inference})
     warm = max(int(args.steps * args.warmup), args.every)
     samples: list[tuple[int, float]] = []
     peak_state: dict[str, int] = {}
@@ -88,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=36000, help="simulation steps (0.1 s each)")
     ap.add_argument("--density", type=float, default=800.0, help="veh/h per entry")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--config", default="default",
+                    help="scenario (a YAML file or a shipped name) [default: the shipped default "
+                         "scenario, as `charsim run`]")
     ap.add_argument("--no-inference", action="store_true", help="policy only, no online IIN")
     ap.add_argument("--no-record", action="store_true", help="record nothing (summary only)")
     ap.add_argument("--every", type=int, default=500, help="sample RSS every N steps")

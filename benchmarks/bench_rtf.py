@@ -32,15 +32,15 @@ import time
 
 
 def _case(density: float, args: argparse.Namespace, raw: bool, q: mp.Queue) -> None:
-    from charsim.config import build_config
+    from charsim.config import override, resolve_scenario
     from charsim.pipeline import build_session
 
     total = args.warmup + args.steps
-    cfg = build_config({
-        "net": args.net, "sim": {"steps": total + 1, "seed": args.seed},
-        "demand": {"density": density},
-        "control": {"controller": "sumo" if raw else "policy"},
-        "inference": {"enabled": not raw},
+    cfg = override(resolve_scenario(args.config), **{
+        "net": args.net, "sim.steps": total + 1, "sim.seed": args.seed,
+        "demand.density": density,
+        "control.controller": "sumo" if raw else "policy",
+        "inference.enabled": not raw,
     })
     session = build_session(cfg, record=not (raw or args.no_record))
     n_ctrl = n_veh = 0
@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=600)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--net", default=None, help=".net.xml [default: the shipped roundabout]")
+    ap.add_argument("--config", default="default",
+                    help="scenario (a YAML file or a shipped name) [default: the shipped default "
+                         "scenario, as `charsim run`]")
     ap.add_argument("--no-record", action="store_true")
     ap.add_argument("--jobs", type=int, default=1,
                     help="cases run at once (CPU RTF does not depend on it; wall RTF does)")

@@ -2,9 +2,11 @@
 
 One large roundabout built for the run with ``charsim net build`` (6 arms of 800 m, 4
 lanes each way, a 4-lane ring of 150 m radius; big enough to hold 1,000 vehicles; ``--net``
-takes another network, e.g. a town). For every size N, in its own process (libsumo allows
-one simulation per process), ``demand.controlled_count = N`` with arrivals sized to keep
-about N vehicles in the network:
+takes another network, e.g. a town). The scenario is the shipped default one (``--config``
+another): its control (decisions every 0.5 s, the action held between), reward,
+character and inference settings, as ``charsim run`` runs it. For every size N, in its
+own process (libsumo allows one simulation per process), ``demand.controlled_count = N``
+with arrivals sized to keep about N vehicles in the network:
 
 - ``full``: the whole pipeline per step: the shipped policy decides for every controlled
   vehicle, the world observes them, the observer + online IIN (shipped LSTM) update every
@@ -29,7 +31,8 @@ Writes a log-log plot (``--plot``, default docs/benchmarks/scale.png), prints a 
 the goals, and writes JSON (``--json``).
 
     python benchmarks/bench_scale.py [--sizes 10,50,100,300,1000] [--steps 200]
-        [--net FILE] [--plot FILE] [--iin-steps 10000] [--skip-iin] [--model DIR] [--jobs 4]
+        [--net FILE] [--config NAME|FILE] [--plot FILE] [--iin-steps 10000] [--skip-iin]
+        [--model DIR] [--jobs 4]
         [--clock cpu|wall] [--json out.json]
 """
 
@@ -71,16 +74,16 @@ def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue) -
 
     clock = _clock(args.clock)
 
-    from charsim.config import build_config
+    from charsim.config import override, resolve_scenario
     from charsim.pipeline import build_session
 
     steps = args.max_warmup + args.steps + 1
-    cfg = build_config({
-        "net": net, "sim": {"steps": steps, "seed": args.seed},
-        "demand": {"total_density": 1.3 * n * 3600.0 / TRAVEL_S, "controlled_share": 1.0,
-                   "controlled_count": n},
-        "control": {"controller": "policy" if full else "sumo"},
-        "inference": {"enabled": full, "model": args.model},
+    cfg = override(resolve_scenario(args.config), **{
+        "net": net, "sim.steps": steps, "sim.seed": args.seed,
+        "demand.total_density": 1.3 * n * 3600.0 / TRAVEL_S, "demand.controlled_share": 1.0,
+        "demand.controlled_count": n,
+        "control.controller": "policy" if full else "sumo",
+        "inference.enabled": full, "inference.model": args.model,
     })
     session = build_session(cfg, record=full)
     sumo_s = [0.0]
@@ -200,6 +203,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="cases run at once (CPU times do not depend on it; wall time does)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--net", default=None, help=".net.xml [default: a big roundabout, built]")
+    ap.add_argument("--config", default="default",
+                    help="scenario whose control, reward, character and inference settings "
+                         "the pipeline runs (a YAML file or a shipped name) [default: the "
+                         "shipped default scenario, as `charsim run`]")
     ap.add_argument("--plot", default="docs/benchmarks/scale.png")
     ap.add_argument("--iin-steps", type=int, default=10000)
     ap.add_argument("--skip-iin", action="store_true")

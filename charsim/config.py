@@ -423,6 +423,28 @@ def override(cfg: ScenarioConfig, **dotted: Any) -> ScenarioConfig:
     return build_config(data, source="options")
 
 
+def resolve_scenario(config: str | Path | None = None) -> ScenarioConfig:
+    """A scenario from a YAML path or a shipped scenario's name (``default``, ``dense``...);
+    ``None``: the shipped default scenario (what ``charsim run`` runs without ``--config``).
+
+    Raises:
+        ConfigError: neither a file nor a shipped scenario (the message lists them), or the
+            file is not a valid scenario.
+    """
+    examples = example_scenarios()
+    if config is None:
+        return load_config(examples["default"]) if "default" in examples else ScenarioConfig()
+    p = Path(config)
+    if p.exists() or p.suffix in (".yaml", ".yml"):
+        return load_config(p)
+    if str(config) in examples:
+        return load_config(examples[str(config)])
+    raise ConfigError(
+        f"config '{config}' is neither a file nor a shipped scenario; "
+        f"shipped: {', '.join(sorted(examples))}"
+    )
+
+
 def example_scenarios() -> dict[str, Path]:
     """Shipped example scenarios by name (``default``, ``dense``...)."""
     root = resources.files("charsim.scenarios")

@@ -18,21 +18,9 @@ from charsim.cli.common import console, errors_to_exit, interrupted, on_interrup
 
 def resolve_config(config: str | None):  # noqa: ANN201
     """Load a scenario from a YAML path or a shipped example name (``default``, ``dense``...)."""
-    from charsim.config import ScenarioConfig, example_scenarios, load_config
-    from charsim.errors import ConfigError
+    from charsim.config import resolve_scenario
 
-    examples = example_scenarios()
-    if config is None:
-        return load_config(examples["default"]) if "default" in examples else ScenarioConfig()
-    p = Path(config)
-    if p.exists() or p.suffix in (".yaml", ".yml"):
-        return load_config(p)
-    if config in examples:
-        return load_config(examples[config])
-    raise ConfigError(
-        f"config '{config}' is neither a file nor a shipped scenario; "
-        f"shipped: {', '.join(sorted(examples))}"
-    )
+    return resolve_scenario(config)
 
 
 def _controller_names() -> list[str]:

@@ -406,3 +406,25 @@ def test_default_character_space_matches_config() -> None:
     assert isinstance(space, CharacterSpace)
     assert (space.family, space.low, space.high, space.sigma_low, space.sigma_high) == (
         cc.family, cc.low, cc.high, cc.sigma_low, cc.sigma_high)
+
+
+def test_resolve_scenario_takes_a_file_or_a_shipped_name(tmp_path: Path) -> None:
+    """``charsim run --config`` and the benchmarks resolve a scenario the same way: a YAML
+    file, a shipped scenario's name, or (nothing given) the shipped default scenario."""
+    from charsim.config import resolve_scenario
+    from charsim.errors import ConfigError
+
+    ex = example_scenarios()
+    default = resolve_scenario()
+    assert default == load_config(ex["default"])
+    assert default.control.decision_interval == pytest.approx(0.5)  # as the policy was trained
+    assert default != ScenarioConfig()  # the shipped scenario, not the bare config defaults
+    assert resolve_scenario("dense") == load_config(ex["dense"])
+    own = override(default, **{"demand.density": 123.0, "name": "mine"})
+    path = _write(tmp_path, own.to_yaml())
+    assert resolve_scenario(path) == resolve_scenario(str(path)) == own
+    with pytest.raises(ConfigError, match=r"'nope' is neither a file nor a shipped scenario; "
+                                          r"shipped: default, dense, traci"):
+        resolve_scenario("nope")
+    with pytest.raises(ConfigError, match="missing.yaml"):
+        resolve_scenario(tmp_path / "missing.yaml")  # a path that is not there: named

@@ -448,7 +448,7 @@ def _plan(cfg: PaperConfig, gen_train: bool, gen_held: bool, nets: dict[str, IIN
 
 def _base_scenario(data: str | Path | None) -> Any:
     """The scenario a dataset was generated with (its metadata), else the shipped default."""
-    from charsim.config import build_config, example_scenarios, load_config
+    from charsim.config import build_config, resolve_scenario
     from charsim.datasets import read_metadata
 
     if data is not None:
@@ -458,7 +458,7 @@ def _base_scenario(data: str | Path | None) -> Any:
                 return build_config(conf, source=f"metadata of '{data}'")
         except ConfigError:
             pass
-    return load_config(example_scenarios()["default"])
+    return resolve_scenario()
 
 
 def _family_scenario(base: Any, family: str, low: float, high: float) -> Any:
