@@ -17,7 +17,11 @@ with arrivals sized to keep about N vehicles in the network:
 Both first fill the network (SUMO stepping and driving everyone, not timed) until N
 controlled vehicles drive or ``--max-warmup`` steps passed, then time ``--steps`` steps. Ratios, measured in
 the same run: full s/step / raw s/step (goals: <= 2.5 at 100 controlled, <= 2 at 1000)
-and full s/step / its own SUMO step (same traffic).
+and full s/step / its own SUMO step (same traffic). A size's full and raw case run as a
+pair: two processes whose timed steps take turns in blocks of ``--block`` steps, so that
+both meet the machine alike (a shared one's speed drifts by tens of percent within
+minutes, and its two cores need not run at the same speed); ``--repeat R`` runs R rounds
+of pairs and keeps, per size, the round with the median ratio.
 
 A micro-benchmark then times ``OnlineIIN.update`` on synthetic pairs for 100 vehicles over
 10,000 steps of one trajectory: the per-vehicle-step cost of the last 1,000 steps over
@@ -32,7 +36,7 @@ the goals, and writes JSON (``--json``).
 
     python benchmarks/bench_scale.py [--sizes 10,50,100,300,1000] [--steps 200]
         [--net FILE] [--config NAME|FILE] [--plot FILE] [--iin-steps 10000] [--skip-iin]
-        [--model DIR] [--jobs 4]
+        [--model DIR] [--jobs 1] [--block 10] [--repeat 1]
         [--clock cpu|wall] [--json out.json]
 """
 
@@ -45,13 +49,17 @@ import os
 import subprocess
 import sys
 import tempfile
+import queue
 import time
 from pathlib import Path
+from typing import Any
 
 GOALS = {100: 2.5, 1000: 2.0}
 """Controlled vehicles -> the most the full pipeline step may cost, in raw SUMO steps."""
 IIN_FLAT = 1.2
 """Online IIN per-vehicle-step cost at 10,000 steps over that at 1,000-2,000, at most."""
+PAIR_WAIT_S = 900.0
+"""Longest wait for the other case's turn [s] (then it is taken to have stopped)."""
 TRAVEL_S = 140.0
 """About how long a vehicle stays in the big network [s] (sizes the arrivals)."""
 
@@ -69,7 +77,12 @@ def _clock(name: str):  # noqa: ANN202
     return time.process_time if name == "cpu" else time.perf_counter
 
 
-def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue) -> None:
+def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue,
+          mine: Any = None, theirs: Any = None, cpu: int | None = None) -> None:
+    """One case in its own process; with ``mine``/``theirs`` (the pair's semaphores) its
+    timed steps run in blocks that take turns with the other case's, on core ``cpu``."""
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})  # both cases of a pair on one core: the same hardware
     import libsumo
 
     clock = _clock(args.clock)
@@ -107,36 +120,61 @@ def _case(n: int, full: bool, args: argparse.Namespace, net: str, q: mp.Queue) -
         session.step()  # the first step observes every vehicle anew: not timed
         libsumo.simulationStep = timed_step
         n_ctrl = n_veh = 0
-        t0 = clock()
-        if full:
-            for _ in range(args.steps):
-                st = session.step()
-                n_ctrl += len(st.observation)
-                n_veh += w.vehicle_count()
-        else:
-            for _ in range(args.steps):
-                w.run_to(1)
-                n_ctrl += len(w._active)  # noqa: SLF001
-                n_veh += w.vehicle_count()
-        wall = clock() - t0
+        spent = 0.0
+        done = 0
+        while done < args.steps:
+            k = min(max(args.block, 1), args.steps - done)
+            if mine is not None and not mine.acquire(timeout=PAIR_WAIT_S):
+                raise RuntimeError(f"the other case of the pair at N={n} stopped")
+            t0 = clock()
+            if full:
+                for _ in range(k):
+                    st = session.step()
+                    n_ctrl += len(st.observation)
+                    n_veh += w.vehicle_count()
+            else:
+                for _ in range(k):
+                    w.run_to(1)
+                    n_ctrl += len(w._active)  # noqa: SLF001
+                    n_veh += w.vehicle_count()
+            spent += clock() - t0
+            if theirs is not None:
+                theirs.release()
+            done += k
         libsumo.simulationStep = inner
     s = args.steps
     q.put({"n": n, "case": "full" if full else "raw", "warmup_steps": warm,
-           "s_per_step": wall / s, "sumo_s_per_step": sumo_s[0] / s,
+           "s_per_step": spent / s, "sumo_s_per_step": sumo_s[0] / s,
            "mean_controlled": n_ctrl / s, "mean_vehicles": n_veh / s})
 
 
-def run_case(n: int, full: bool, args: argparse.Namespace, net: str) -> dict:
+def run_pair(n: int, args: argparse.Namespace, net: str, cpu: int | None = None) -> tuple[dict, dict]:
+    """The full and the raw case of size ``n``, each in its own process (both on core
+    ``cpu`` if given), their timed steps in alternating blocks of ``args.block`` (the full
+    case first): both meet the machine as it is within a second of each other."""
     ctx = mp.get_context("spawn")
     q: mp.Queue = ctx.Queue()
-    p = ctx.Process(target=_case, args=(n, full, args, net, q))
-    p.start()
+    turn_full, turn_raw = ctx.Semaphore(1), ctx.Semaphore(0)
+    procs = [ctx.Process(target=_case, args=(n, True, args, net, q, turn_full, turn_raw, cpu)),
+             ctx.Process(target=_case, args=(n, False, args, net, q, turn_raw, turn_full, cpu))]
+    for p in procs:
+        p.start()
     try:
-        return q.get(timeout=3600)
+        got: dict[str, dict] = {}
+        while len(got) < 2:
+            try:
+                r = q.get(timeout=5)
+                got[r["case"]] = r
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode != 0]
+                if dead:
+                    raise RuntimeError(f"a case at N={n} crashed (exit code {dead[0].exitcode})") from None
+        return got["full"], got["raw"]
     finally:
-        p.join(30)
-        if p.is_alive():
-            p.kill()
+        for p in procs:
+            p.join(30)
+            if p.is_alive():
+                p.kill()
 
 
 def iin_micro(steps: int, clock_name: str = "cpu", vehicles: int = 100,
@@ -199,8 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="10,50,100,300,1000")
     ap.add_argument("--steps", type=int, default=200, help="timed steps per case")
     ap.add_argument("--max-warmup", type=int, default=2000, help="fill steps at most")
-    ap.add_argument("--jobs", type=int, default=4,
-                    help="cases run at once (CPU times do not depend on it; wall time does)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="pairs (a size's full and raw case, taking turns) at once, each pinned "
+                         "to a core of its own while the machine has enough")
+    ap.add_argument("--block", type=int, default=10,
+                    help="timed steps a case runs before the other case of its pair takes a turn")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds of pairs; a size's row is its round with the median "
+                         "full / raw ratio (the lower one of an even count)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--net", default=None, help=".net.xml [default: a big roundabout, built]")
     ap.add_argument("--config", default="default",
@@ -226,11 +270,32 @@ def main(argv: list[str] | None = None) -> int:
               f"{'raw ms':>7} {'full/raw':>8} {'full/own':>8} {'us/veh':>7}", flush=True)
         from concurrent.futures import ThreadPoolExecutor
 
-        cases = [(n, full) for n in sorted(sizes, reverse=True) for full in (True, False)]
-        with ThreadPoolExecutor(max(args.jobs, 1)) as pool:  # each case is its own process
-            done = dict(zip(cases, pool.map(lambda c: run_case(c[0], c[1], args, net), cases)))
+        # a size's full and raw case run as a pair, their timed steps taking turns
+        # (run_pair): both meet the machine, whose speed drifts by the minute, alike
+        pairs = [(n, k) for k in range(max(args.repeat, 1)) for n in sorted(sizes, reverse=True)]
+
+        jobs = max(args.jobs, 1)
+        free: queue.Queue = queue.Queue()  # cores no pair runs on now
+        cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        for c in (cores * jobs)[:jobs] if cores else [None] * jobs:
+            free.put(c)
+
+        def pair(p: tuple[int, int]) -> tuple[dict, dict]:
+            cpu = free.get()
+            try:
+                return run_pair(p[0], args, net, cpu)
+            finally:
+                free.put(cpu)
+
+        with ThreadPoolExecutor(jobs) as pool:
+            done = dict(zip(pairs, pool.map(pair, pairs)))
         for n in sizes:
-            full, raw = done[(n, True)], done[(n, False)]
+            rounds = [done[(n, k)] for k in range(max(args.repeat, 1))]
+            ratios = sorted(f["s_per_step"] / r["s_per_step"] for f, r in rounds)
+            # the round with the median ratio gives the row (its own numbers, consistent)
+            mid = ratios[(len(ratios) - 1) // 2]
+            full, raw = next((f, r) for f, r in rounds if f["s_per_step"] / r["s_per_step"] == mid)
+            full["round_ratios"] = ratios
             full["over_raw"] = full["s_per_step"] / raw["s_per_step"]
             full["over_own_sumo"] = full["s_per_step"] / full["sumo_s_per_step"]
             full["overhead_us_per_vehicle"] = (1e6 * (full["s_per_step"] - full["sumo_s_per_step"])

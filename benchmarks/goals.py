@@ -76,7 +76,8 @@ def benchmarks(quick: bool) -> list[tuple[str, list[str], object]]:
     out: list[tuple[str, list[str], object]] = [
         ("bench_world", ["--repeat", "3", "--steps", "1000"] if quick else [], _world),
         ("bench_iin", ["--repeats", "2"] if quick else [], _iin),
-        ("bench_scale", ["--sizes", "100,1000", "--steps", "60" if quick else "120", "--plot", ""],
+        ("bench_scale", ["--sizes", "100,1000", "--steps", "60" if quick else "120",
+                         "--repeat", "3", "--jobs", "2", "--plot", ""],
          _generic),
         ("bench_memory", ["--steps", "3000" if quick else "6000", "--warmup", "0.25",
                           "--no-inference"], _memory),
