@@ -4,6 +4,8 @@ SUMO-free and small (hidden <= 16, a few dozen batches)."""
 
 from __future__ import annotations
 
+import warnings
+
 from pathlib import Path
 
 import numpy as np
@@ -148,25 +150,31 @@ def test_numpy_step_kernel_equals_the_torch_step(arch: str, extra: dict) -> None
     with torch.no_grad():  # large weights: saturated gates and softplus far from 0 are covered
         for p in net.parameters():
             p.mul_(4.0)
-    kern = StepKernel(net)
+    # the LSTM gates by tanh (few rows) and by exp (from kern.exp_gates_from rows on)
+    kerns = {"tanh": StepKernel(net), "exp": StepKernel(net)}
+    kerns["tanh"].exp_gates_from, kerns["exp"].exp_gates_from = 10**9, 1
+    kern = kerns["tanh"]
     assert kern.recurrent == (arch == "lstm")
     x = 3.0 * np.random.default_rng(2).standard_normal((4, 15, d)).astype(np.float32)
+    x[:, 7] *= 30.0  # gates far beyond e^-x's float32 range (x < -88): σ = 0 exactly, no warning
     dec = np.random.default_rng(3).random((4, 15)) < 0.3 if spec.uses_decisions else None
-    st_t, st_k = None, None
-    with torch.inference_mode():
+    st_t, st_k = None, {name: None for name in kerns}
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # saturated gates: e^-x = inf is not one
         for t in range(15):
             d_t = None if dec is None else dec[:, t]
             m_t, s_t, st_t = net.step(torch.from_numpy(x[:, t]), st_t,
                                       decision=None if d_t is None else torch.from_numpy(d_t).reshape(4, 1))
-            out, st_k = kern(x[:, t], st_k, d_t)
-            assert out.dtype == np.float32 and out.shape == (4, 2 * net.n)
-            np.testing.assert_allclose(out[:, :net.n], m_t.numpy(), rtol=1e-5, atol=1e-5)
-            np.testing.assert_allclose(out[:, net.n:], s_t.numpy(), rtol=1e-5, atol=1e-5)
-            if arch == "lstm":
-                np.testing.assert_allclose(st_k[0], st_t[0].numpy(), atol=1e-5)
-                np.testing.assert_allclose(st_k[1], st_t[1].numpy(), rtol=1e-5, atol=1e-5)
-            else:
-                assert st_k is None
+            for name, k in kerns.items():
+                out, st_k[name] = k(x[:, t], st_k[name], d_t)
+                assert out.dtype == np.float32 and out.shape == (4, 2 * net.n)
+                np.testing.assert_allclose(out[:, :net.n], m_t.numpy(), rtol=1e-5, atol=1e-5)
+                np.testing.assert_allclose(out[:, net.n:], s_t.numpy(), rtol=1e-5, atol=1e-5)
+                if arch == "lstm":
+                    np.testing.assert_allclose(st_k[name][0], st_t[0].numpy(), atol=1e-5)
+                    np.testing.assert_allclose(st_k[name][1], st_t[1].numpy(), rtol=1e-5, atol=1e-5)
+                else:
+                    assert st_k[name] is None
     if spec.uses_decisions:
         with pytest.raises(ValueError, match="decision"):
             kern(x[:, 0], None, None)

@@ -13,7 +13,9 @@ vehicle, more than its arithmetic), and runs the same computation:
   (i, f, o, g) with i, f, o pre-scaled by -1 and g by -2, so one ``exp`` and one
   reciprocal over all four gates give the three sigmoids σ(x) = 1 / (1 + e^-x) and
   σ(2x) = (1 + tanh x) / 2, the cell input's tanh in one more affine map (NumPy's float32
-  ``exp`` costs about half its ``tanh``);
+  ``exp`` costs about half its ``tanh``); below :data:`EXP_GATES_FROM` rows, where each
+  call costs more than its arithmetic, one ``tanh`` of the gates times -1/2 gives the
+  sigmoids as (1 + tanh(x / 2)) / 2 and the cell input in fewer calls;
 - the head's mean outputs are pre-scaled the same way, so ĉ_mu = low + span σ(y) is one
   ``tanh`` and one affine map.
 
@@ -33,6 +35,11 @@ F32 = np.float32
 # fold the input mean into the first layer's bias only while |mean / std| stays below
 # this (beyond it the folded sum cancels badly in float32: centre explicitly instead)
 _FOLD_MEAN_MAX = 64.0
+
+
+EXP_GATES_FROM = 32
+"""Batch size from which the LSTM gates go through ``exp`` (fewer rows: ``tanh``, in fewer
+calls; both give the same numbers to float32 rounding)."""
 
 
 def _np(t) -> np.ndarray:
@@ -126,6 +133,8 @@ class StepKernel:
         # constants as 0-d arrays: a ufunc takes them ~1 us faster than a scalar
         self.mu_scale, self.mu_offset = np.array(span / 2, F32), np.array(lo + span / 2, F32)
         self._zero, self._unit, self._two = np.array(0.0, F32), np.array(1.0, F32), np.array(2.0, F32)
+        self._half, self._minus_half = np.array(0.5, F32), np.array(-0.5, F32)
+        self.exp_gates_from = EXP_GATES_FROM
         self._sigma_min = np.array(SIGMA_MIN, F32)
         self._ones: dict[int, np.ndarray] = {}
 
@@ -213,13 +222,21 @@ class StepKernel:
                 if state is None:
                     state = self.zeros(bsz)
                 g = np.concatenate((parts if i == 0 else [z]) + [state[0][li], one], axis=1) @ w
-                with np.errstate(over="ignore"):  # e^-x = inf for a saturated gate: σ = 0
-                    np.exp(g, out=g)
-                g += self._unit
-                np.divide(self._unit, g, out=g)  # i, f, o: σ; the cell input: σ(2x)
-                cell = g[:, 3 * H:]
-                cell *= self._two
-                cell -= self._unit  # tanh
+                if bsz >= self.exp_gates_from:
+                    with np.errstate(over="ignore"):  # e^-x = inf for a saturated gate: σ = 0
+                        np.exp(g, out=g)
+                    g += self._unit
+                    np.divide(self._unit, g, out=g)  # i, f, o: σ; the cell input: σ(2x)
+                    cell = g[:, 3 * H:]
+                    cell *= self._two
+                    cell -= self._unit  # tanh
+                else:  # few rows: fewer calls (each costs more than its arithmetic here)
+                    g *= self._minus_half  # i, f, o: x / 2; the cell input: x
+                    np.tanh(g, out=g)
+                    s = g[:, :3 * H]
+                    s *= self._half
+                    s += self._half  # σ(x) = (1 + tanh(x / 2)) / 2
+                    cell = g[:, 3 * H:]
                 c = g[:, H:2 * H] * state[1][li]
                 c += g[:, :H] * cell
                 z = np.tanh(c)
