@@ -203,7 +203,7 @@ def test_both_supervision_is_end_plus_every_step(loss: str) -> None:
     every, _ = window_loss(net, x, mask, mu, sigma, loss, supervise="every_step")
     torch.testing.assert_close(both, end + every)
     torch.testing.assert_close(m_both, m_end)
-    assert float(every) > 0 and float(end) > 0
+    assert float(every.detach()) > 0 and float(end.detach()) > 0
 
 
 @pytest.mark.parametrize("arch", ["lstm", "ff"])
