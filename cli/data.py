@@ -78,9 +78,9 @@ def generate(
     rewards and the vehicle's final outcome (schema: charsim.datasets).
     """
     from charsim import datasets
-    from charsim.cli.run import resolve_config
+    from charsim.config import resolve_scenario
 
-    cfg = resolve_config(config)
+    cfg = resolve_scenario(config)
     densities = parse_densities(density)
     progress = Progress(
         TextColumn("[bold]episodes[/]"), BarColumn(), MofNCompleteColumn(),

@@ -32,8 +32,7 @@ def policy(
 
     Prints the measured bar of the universal-policy issue and whether it is met.
     """
-    from charsim.cli.run import resolve_config
-    from charsim.config import override
+    from charsim.config import override, resolve_scenario
     from charsim.io import check_out_file, write_json
     from charsim.policy.controller import PolicyController
     from charsim.evaluation.policy import evaluate_policy
@@ -41,7 +40,7 @@ def policy(
 
     if out is not None:
         check_out_file(out, overwrite=True)  # a bad --out fails now, not after the simulations
-    cfg = resolve_config(config) if config else training_scenario_of(model)
+    cfg = resolve_scenario(config) if config else training_scenario_of(model)
     cfg = override(cfg, **{"demand.density": density if density is not None else 400.0,
                            "demand.controlled_share": controlled_share,
                            "sim.steps": steps, "control.controller": "policy",
@@ -236,8 +235,7 @@ def drivers(
     import math
     from datetime import datetime
 
-    from charsim.cli.run import resolve_config
-    from charsim.config import override
+    from charsim.config import override, resolve_scenario
     from charsim.evaluation.drivers import driver_types, drivers_report
     from charsim.io import check_out_dir
 
@@ -251,7 +249,7 @@ def drivers(
     for opt, (v, valid, ok) in checks.items():  # name the option, before any work starts
         if not ok:
             raise ValueError(f"{opt} {v}; need {valid}")
-    cfg = resolve_config(config or "default")
+    cfg = resolve_scenario(config or "default")
     cfg = override(cfg, **{"sim.seed": seed, "demand.density": density,
                            "inference.model": str(iin_) if iin_ is not None else None})
     chosen = driver_types(types.split(",") if types is not None else None, cfg.vtypes)

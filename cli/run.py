@@ -16,13 +16,6 @@ from charsim import schema
 from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 
 
-def resolve_config(config: str | None):  # noqa: ANN201
-    """Load a scenario from a YAML path or a shipped example name (``default``, ``dense``...)."""
-    from charsim.config import resolve_scenario
-
-    return resolve_scenario(config)
-
-
 def _controller_names() -> list[str]:
     from charsim.controllers import CONTROLLERS
 
@@ -66,12 +59,12 @@ def register(app: typer.Typer) -> None:
         controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json
         (with --no-record: config.yaml and summary.json only).
         """
-        from charsim.config import override
+        from charsim.config import override, resolve_scenario
         from charsim.controllers import CONTROLLERS
         from charsim.io import check_out_dir
         from charsim.pipeline import build_session
 
-        cfg = resolve_config(config)
+        cfg = resolve_scenario(config)
         cfg = override(
             cfg,
             net=str(net) if net is not None else None,

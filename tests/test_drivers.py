@@ -215,9 +215,9 @@ def test_run_selects_first_arrivals_by_departure_and_is_deterministic() -> None:
     """Several vehicles: the selected ones are the first by departure that arrived (no
     one skipped that arrived after >= min_steps), their behaviour follows their type, and
     the same seed gives the same estimates."""
-    from charsim.cli.run import resolve_config
+    from charsim.config import resolve_scenario
 
-    cfg = resolve_config("default")
+    cfg = resolve_scenario("default")
     slow, fast = driver_types(["bg_aggressive", "bg_timid"])  # in the list's order
     assert (slow.name, fast.name) == ("bg_timid", "bg_aggressive")
     res = {}
