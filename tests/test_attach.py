@@ -169,6 +169,39 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
     assert_no_sumo(port)
 
 
+@pytest.mark.parametrize("command", ["simulationStep", "getIDList"])
+def test_leaving_after_an_interrupted_exchange_leaves_sumo_running(tmp_path: Path,
+                                                                   command: str) -> None:
+    """Ctrl-C or SIGTERM between traci's send and SUMO's reply (here: the reply's read
+    raises KeyboardInterrupt): leaving must not send the command again with the close (a
+    second simulationStep made SUMO end for every client). SUMO and its owner run on."""
+    from charsim.sim.backend import Connection
+
+    port = free_port()
+    log = tmp_path / "driver.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = driver(port, 300, log)
+    try:
+        conn = Connection.attach(port, order=2, timeout_s=LOAD_S)
+        for _ in range(20):
+            conn.api.simulationStep()
+
+        def interrupted_read() -> None:
+            raise KeyboardInterrupt
+
+        conn.api._recvExact = interrupted_read
+        with pytest.raises(KeyboardInterrupt):
+            conn.api.simulationStep() if command == "simulationStep" else conn.api.vehicle.getIDList()
+        del conn.api._recvExact  # the close command's own exchange is real
+        conn.leave()
+        assert drv.wait(timeout=120) == 0
+        assert sumo.wait(timeout=30) == 0  # SUMO ended with its owner, not with charsim
+    finally:
+        stop(drv, sumo)
+    seen = json.loads(log.read_text())
+    assert seen["steps"] == 300 and seen["ended_by_sumo"] is False
+
+
 def test_attach_keeps_what_it_read_when_sumo_dies(tmp_path: Path) -> None:
     """SUMO killed mid-run: charsim's connection breaks; it writes what it read, exit 0."""
     port = free_port()

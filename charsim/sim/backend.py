@@ -194,6 +194,13 @@ class Connection:
             self.close()
             return
         self._closed = True
+        # An exchange cut short (Ctrl-C or SIGTERM between traci's send and its reply)
+        # leaves its command in traci's outgoing buffer, and close() would send it again in
+        # front of the close command: a second simulationStep in a co-simulation makes SUMO
+        # end (or crash) for every client. What was sent was sent; drop the rest.
+        if hasattr(self.api, "_string"):
+            self.api._string = b""
+            self.api._queue = []
         try:
             sock = getattr(self.api, "_socket", None)
             if sock is not None:  # an interrupted exchange must not leave us waiting for SUMO
