@@ -103,6 +103,38 @@ def time_recompute(net: IINNet, n: int, history: int, steps: int, repeats: int) 
     return best
 
 
+def gemm_shapes(net: IINNet, n: int) -> list[tuple[int, int, int]]:
+    """(rows, inner, cols) of every matrix product one online step of ``n`` vehicles runs
+    in the NumPy kernel: the layers before the head and the head for every vehicle, the
+    frozen policy's layers at its K anchors for the vehicles deciding at this step (one
+    in ``decision_repeat``, the schedules staggered)."""
+    kern = OnlineIIN(net, capacity=1).kernel
+    shapes = [(n, w.shape[0], w.shape[1]) for w, _, _ in kern.net_layers]
+    shapes += [(n, w.shape[0], w.shape[1]) for w, _ in kern.head]
+    if kern.n_pol:
+        dec = decisions(net, n, 0)
+        m = int(dec.sum()) if dec is not None else n
+        shapes.append((m, kern.pol_w0o.shape[0], kern.pol_w0o.shape[1]))
+        shapes += [(m * kern.k, w.shape[0], w.shape[1]) for w, _ in kern.pol_rest]
+    return shapes
+
+
+def time_gemms(shapes: list[tuple[int, int, int]], steps: int, repeats: int) -> float:
+    """Seconds per step of the matrix products alone (float32, NumPy's BLAS on one core):
+    the floor of the kernel's step for this net (everything else it does is on top)."""
+    rng = np.random.default_rng(0)
+    ops = [(rng.standard_normal((m, k)).astype(np.float32),
+            rng.standard_normal((k, c)).astype(np.float32)) for m, k, c in shapes]
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            for a, b in ops:
+                a @ b
+        best = min(best, (time.perf_counter() - t0) / steps)
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="IIN model [default: shipped LSTM]")
@@ -136,8 +168,20 @@ def main() -> None:
     ok = at100["online_us_per_vehicle_step"] <= 10.0
     print(f"goal <= 10 us per vehicle-step at 100 vehicles: "
           f"{at100['online_us_per_vehicle_step']:.2f} us -> {'met' if ok else 'NOT met'}")
+    # the step's matrix products alone, timed in this run: how much of the 10 us they take
+    shapes = gemm_shapes(net, 100)
+    gemm_s = time_gemms(shapes, 200, args.repeats)
+    flops = sum(2 * m * k * c for m, k, c in shapes)
+    floor = {"shapes": shapes, "us_per_vehicle_step": 1e6 * gemm_s / 100,
+             "gflops": flops / gemm_s / 1e9,
+             "share_of_online": gemm_s / (at100["online_us_per_vehicle_step"] * 1e-6 * 100)}
+    print(f"its matrix products alone at 100 vehicles ({len(shapes)} float32 GEMMs, "
+          f"{flops / 1e6:.1f} MFLOP per step): {floor['us_per_vehicle_step']:.2f} us per "
+          f"vehicle-step at {floor['gflops']:.0f} GFLOPS, "
+          f"{100 * floor['share_of_online']:.0f}% of the online step")
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "goal_met": ok}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"rows": rows, "goal_met": ok, "gemm_floor": floor},
+                                              indent=2) + "\n")
 
 
 if __name__ == "__main__":
