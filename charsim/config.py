@@ -56,12 +56,20 @@ class SimConfig(_Model):
     stops with an error (and the SUMO charsim started is stopped)."""
 
 
+MAX_DENSITY = 20_000.0
+"""[veh/h per entry] The most ``demand.density`` takes: about eight lanes at capacity. More
+arrivals would only queue before the entries (SUMO keeps every one of them waiting, so
+memory and each step's insertion work grow without bound)."""
+MAX_TOTAL_DENSITY = 200_000.0
+"""[veh/h] The most ``demand.total_density`` takes (a town of ten entries at MAX_DENSITY)."""
+
+
 class DemandConfig(_Model):
     """Traffic entering the network."""
 
-    density: float = Field(400.0, ge=0.0)
+    density: float = Field(400.0, ge=0.0, le=MAX_DENSITY)
     """Arrival rate per entry edge [veh/h per entry] (Poisson arrivals)."""
-    total_density: float | None = Field(None, ge=0.0)
+    total_density: float | None = Field(None, ge=0.0, le=MAX_TOTAL_DENSITY)
     """If set, the total arrival rate over all entries [veh/h]; overrides ``density``."""
     controlled_share: float = Field(0.3, ge=0.0, le=1.0)
     """Probability that an inserted vehicle is RL-controlled [-]."""

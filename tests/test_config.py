@@ -213,6 +213,20 @@ def test_nan_density_from_yaml_file(tmp_path: Path) -> None:
     assert "demand.density" in msg and "nan" in msg
 
 
+@pytest.mark.parametrize(("key", "value"), [("density", 1e12), ("density", 20_000.5),
+                                            ("total_density", 1e9)])
+def test_density_beyond_any_roads_capacity_rejected(key: str, value: float) -> None:
+    # such arrivals only queue before the entries: memory and each step's insertion work
+    # would grow without bound (a service session hung at density 1e12)
+    msg = _rejected({"demand": {key: value}})
+    assert f"demand.{key}" in msg and "less than or equal" in msg
+
+
+def test_densest_valid_demand_accepted() -> None:
+    cfg = build_config({"demand": {"density": 20_000, "total_density": 200_000}})
+    assert (cfg.demand.density, cfg.demand.total_density) == (20_000, 200_000)
+
+
 def test_nan_total_density_rejected() -> None:
     with pytest.raises(ConfigError, match="total_density"):
         build_config({"demand": {"total_density": math.nan}})
