@@ -166,6 +166,9 @@ class Client:
                max_queue: int | None = 16, include_end: bool = False) -> Iterator[dict[str, Any]]:
         """Frames of the session as they come (until it ends, or ``limit`` frames).
 
+        Raises :class:`ServiceError` (404, 422) when the service refuses the stream: an
+        unknown session, or ``every`` outside 1..100000.
+
         ``max_queue``: frames buffered client-side before the socket stops reading (a slow
         reader of a realtime session then loses frames, counted in ``dropped``).
         """
@@ -178,6 +181,9 @@ class Client:
             for text in ws:
                 fr = json.loads(text)
                 if fr.get("end"):
+                    if fr.get("field"):  # the request was refused: no such session, bad every
+                        raise ServiceError(404 if fr["field"] == "id" else 422, str(fr["error"]),
+                                           fr["field"])
                     if include_end:
                         yield fr
                     return

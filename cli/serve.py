@@ -96,6 +96,7 @@ def register(app: typer.Typer) -> None:
         import uvicorn
 
         from charsim.service.app import ServiceSettings, create_app
+        from charsim.service.server import SessionServer
         from charsim.service.manager import default_max_sessions
 
         settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
@@ -121,7 +122,7 @@ def register(app: typer.Typer) -> None:
         config = uvicorn.Config(app_, log_level=log_level, ws="websockets",
                                 ws_per_message_deflate=False, timeout_graceful_shutdown=5,
                                 lifespan="on")
-        server = uvicorn.Server(config)
+        server = SessionServer(config, app_.state.manager)
         # the API process's own numeric work (the inference endpoints) is small batches
         # per message: one BLAS thread, as in the session workers (Session(threads=1))
         from threadpoolctl import threadpool_limits

@@ -23,6 +23,7 @@ import httpx
 import numpy as np
 import pandas as pd
 import pytest
+import websockets
 
 from charsim import spaces
 from charsim.client import Client, ServiceError
@@ -196,6 +197,43 @@ def test_session_lifecycle_step_vehicles_stream_delete(server: Server) -> None:
     assert json.loads((run_dir / "summary.json").read_text())["steps"] == STEPS
 
 
+def test_delete_stops_a_long_step_at_its_next_step(server: Server) -> None:
+    """A DELETE while a lockstep step of many steps runs stops it there (the step is answered
+    409 with how far it got), not after all of them; the subscriber gets its end frame."""
+    with server.client() as c:
+        sid = c.create("default", overrides={**BUSY, "sim.steps": 100_000})["id"]
+        frames: list[dict] = []
+        ready = threading.Event()
+        t = _collect(c, frames, 100_000, ready)
+        ready.wait(30)
+        c.wait(lambda st: st["subscribers"] == 1, session=sid, timeout=30)
+        answer: list[object] = []
+
+        def long_step() -> None:
+            with server.client() as other:
+                try:
+                    answer.append(other.step(20_000 // 2, session=sid))
+                except ServiceError as exc:
+                    answer.append(exc)
+
+        stepper = threading.Thread(target=long_step, daemon=True)
+        stepper.start()
+        c.wait(lambda st: st["step"] >= 50, session=sid, timeout=120)
+        gone = c.delete(session=sid)
+        stepper.join(60)
+        t.join(60)
+    assert not stepper.is_alive() and not t.is_alive()
+    assert gone["state"] == "closed"
+    err = answer[0]
+    assert isinstance(err, ServiceError) and err.status == 409, err
+    done = int(err.message.split("deleted after ")[1].split()[0])
+    assert 50 <= done < 10_000 and "of the 10000 steps asked" in err.message
+    assert gone["step"] == done  # nothing ran after the interrupted step
+    assert [f["step"] for f in frames] == list(range(1, done + 1))  # every frame up to there
+    summary = json.loads((Path(gone["run_dir"]) / "summary.json").read_text())
+    assert summary["steps"] == done
+
+
 def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
     with server.client() as c:
         ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k}, wait=False)["id"]
@@ -205,7 +243,8 @@ def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
         assert c.health()["sessions"] == 3
         with pytest.raises(ServiceError) as full:
             c.create("default", wait=False)
-        assert full.value.status == 503 and "3" in full.value.message
+        assert full.value.status == 503 and "all 3 session slots" in full.value.message
+        assert "(3 ready)" in full.value.message
         victim = c.state(ids[0])
         os.kill(victim["worker_pid"], signal.SIGKILL)
         s = c.wait(lambda st: st["state"] == "failed", session=ids[0], timeout=30)
@@ -218,6 +257,12 @@ def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
         with pytest.raises(ServiceError) as err:
             c.step(1, session=ids[0])
         assert err.value.status == 409
+        c.create("default", overrides={"sim.steps": 120})  # the killed one's slot
+        with pytest.raises(ServiceError) as full:  # says what holds the slots
+            c.create("default", wait=False)
+        assert "(2 finished, 1 ready)" in full.value.message
+        assert "keeps its slot until it is deleted" in full.value.message
+        c.delete()
         for sid in ids:
             c.delete(sid)
         assert c.health()["sessions"] == 0
@@ -303,7 +348,41 @@ def test_errors_are_json_4xx(server: Server) -> None:
     r = httpx.post(u + "/v1/infer", json={"trajectories": [{"id": "a", "pairs": [[0.0] * 21]}]},
                    timeout=60)
     assert r.status_code == 422 and r.json()["field"] == "trajectories.0.pairs.0"
+    for bad in (1e300, -1e39):  # no float32 holds them: they would be read as inf
+        pairs = [[0.0] * 22, [0.0] * 21 + [bad]]
+        r = httpx.post(u + "/v1/infer", content=json.dumps({"trajectories": [
+            {"id": "a", "pairs": pairs}]}), headers={"content-type": "application/json"},
+            timeout=60)
+        assert r.status_code == 422 and "pairs.1" in r.json()["error"], r.text
+        assert "beyond float32's range" in r.json()["error"]
     assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
+
+
+def test_a_bad_stream_request_is_told_why(server: Server) -> None:
+    """A refused stream is accepted, told why in its end frame (naming the field) and closed
+    with 1008, not refused at the handshake with a bare 403."""
+    from websockets.sync.client import connect
+
+    with server.client() as c:
+        sid = c.create("default", overrides={"sim.steps": 50})["id"]
+        ws_url = server.url.replace("http", "ws", 1) + f"/v1/sessions/{sid}/stream"
+        for every in ("0", "-3", "abc", "100001", "2.5", ""):
+            with connect(f"{ws_url}?every={every}", open_timeout=30) as ws:
+                end = json.loads(ws.recv(timeout=30))
+                with pytest.raises(websockets.ConnectionClosed) as closed:
+                    ws.recv(timeout=30)
+            assert end["end"] is True and end["field"] == "every", every
+            assert f"every={every!r}" in end["error"] and "1 to 100000" in end["error"]
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+        with pytest.raises(ServiceError) as err:
+            next(c.stream(every=0))
+        assert err.value.status == 422 and err.value.field == "every"
+        with pytest.raises(ServiceError) as err:
+            next(c.stream(session="nope"))
+        assert err.value.status == 404 and "no session 'nope'" in err.value.message
+        # a good stride still streams
+        out = c.step(10)
+        assert out["step"] == 10 and c.state()["state"] == "ready"
 
 
 def test_every_form_of_a_step_request_answers_as_the_route_does(server: Server) -> None:
@@ -546,6 +625,32 @@ def test_ctrl_c_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None
         assert len(pd.read_parquet(srv.runs / a / "steps.parquet")) > 0
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_shutdown_sends_every_stream_its_end_frame(tmp_path: Path, sig: signal.Signals) -> None:
+    """Ctrl-C or SIGTERM: the sessions close before the connections, so a subscriber reads
+    the final ``{"end": true, "state": "closed"}`` (not only a close code 1012)."""
+    with serve(tmp_path, "--max-sessions", "1") as srv:
+        c = srv.client()
+        c.create("default", overrides={**BUSY, "sim.steps": 100_000}, mode="realtime",
+                 realtime_factor=0)
+        c.run()
+        frames: list[dict] = []
+        ready = threading.Event()
+        t = _collect(c, frames, 10**9, ready, every=20, include_end=True)
+        ready.wait(30)
+        c.wait(lambda st: st["subscribers"] == 1 and st["step"] >= 200)
+        end = time.monotonic() + 30
+        while not frames and time.monotonic() < end:
+            time.sleep(0.1)
+        c.close(delete=False)
+        srv.proc.send_signal(sig)
+        t.join(60)
+        srv.proc.wait(60)
+    assert not t.is_alive()
+    assert len(frames) >= 2 and "vehicles" in frames[0]
+    assert frames[-1] == {"end": True, "state": "closed", "error": None}
+
+
 def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
     with serve(tmp_path, "--max-sessions", "1") as srv:
         c = srv.client()
@@ -612,6 +717,15 @@ def test_web_view_in_headless_chromium(server: Server, tmp_path: Path) -> None:
                 "for (let i = 0; i < d.length; i += 4 * 7) s.add(d[i] + ',' + d[i+1] + ',' + d[i+2]);"
                 "return s.size;")
             assert colours > 5
+            # every vehicle with an estimate is coloured by it, not only the controlled ones
+            def fills(d: object) -> list | None:
+                got = driver.execute_script(
+                    "return frame.vehicles.filter((v) => v.c_mu_hat)"
+                    ".map((v) => [v.kind, fillOf(v, 0), colour(v.c_mu_hat[0])]);")
+                return got if {k for k, _, _ in got} >= {"controlled", "background"} else None
+
+            got = WebDriverWait(driver, 30).until(fills)
+            assert all(f == want and f.startswith("rgb(") for _, f, want in got)
         finally:
             driver.quit()
 

@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 MAX_BODY = 1 << 20  # [bytes] request bodies over 1 MiB -> 413
 MAX_WS_MESSAGE = 1 << 20  # [bytes]
+MAX_EVERY = 100_000  # [steps] the longest stride of a stream (?every=)
 # Fields a remote client may not set: they name files on the server.
 SERVER_PATHS = ("net", "vtypes", "control.model")
 SHIPPED_IINS = ("lstm", "ff")
@@ -442,15 +443,22 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return (await manager.delete(sid)).describe()
 
     @app.websocket("/v1/sessions/{sid}/stream")
-    async def stream(ws: WebSocket, sid: str, every: int = Query(1, ge=1, le=100_000)) -> None:
+    async def stream(ws: WebSocket, sid: str, every: str = Query("1")) -> None:
         """One JSON frame per step (or every ``every``-th); a final ``{"end": true}``."""
         h = manager.sessions.get(sid)
         await ws.accept()
-        if h is None:
-            await ws.send_json({"end": True, "state": "closed", "error": f"no session {sid!r}"})
+        # checked here, not by FastAPI: a refused handshake is a bare HTTP 403 that names
+        # nothing; after the accept the client reads why, as for an unknown session
+        n = int(every) if every.strip().isdigit() else 0
+        error = (f"no session {sid!r}" if h is None else
+                 None if 1 <= n <= MAX_EVERY else
+                 f"every={every!r}: need a whole number of steps from 1 to {MAX_EVERY}")
+        if error is not None:
+            await ws.send_json({"end": True, "state": "closed" if h is None else h.state,
+                                "error": error, "field": "id" if h is None else "every"})
             await ws.close(code=1008)
             return
-        sub = h.subscribe(every)
+        sub = h.subscribe(n)
         gone = asyncio.ensure_future(_until_disconnect(ws))
 
         def hang_up(_: asyncio.Future) -> None:  # the client left: wake the loop below

@@ -18,6 +18,7 @@ from charsim import spaces
 
 _NETS: dict[str, Any] = {}
 _LOCK = threading.Lock()
+NON_FINITE = "NaN, infinite or beyond float32's range (|x| <= 3.4e38) value"
 
 
 def net_for(name: str) -> Any:
@@ -55,7 +56,7 @@ def infer_trajectories(model: str, trajectories: list[dict[str, Any]],
         x = np.asarray(rows, dtype=np.float32)
         if not np.isfinite(x).all():
             i = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
-            raise ValueError(f"trajectories.{k}.pairs.{i}: NaN or infinite value")
+            raise ValueError(f"trajectories.{k}.pairs.{i}: {NON_FINITE}")
         st = tr.get("steps")
         if st is not None and len(st) != len(rows):
             raise ValueError(f"trajectories.{k}.steps: {len(st)} steps for {len(rows)} pairs")
@@ -113,7 +114,7 @@ class StreamInference:
             x = np.asarray([[*r["o"], *r["a"]] for r in rows], dtype=np.float32)
             if not np.isfinite(x).all():
                 i = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
-                raise ValueError(f"rows.{i}: NaN or infinite value")
+                raise ValueError(f"rows.{i}: {NON_FINITE}")
             dec = None
             if self.net.spec.uses_decisions:
                 due = self.repeat > 0 and step % self.repeat == 0

@@ -22,6 +22,7 @@ import signal
 import threading
 import time
 import uuid
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,8 +76,11 @@ class ProcessWorker:
 
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe(duplex=True)
+        # beside the pipe: a long step reads no command until it is done, but sees this
+        self._interrupt = ctx.Event()
         self.proc = ctx.Process(target=process_main, name="charsim-session",
-                                args=(child, cfg, mode, factor, run_dir, os.getpid()), daemon=True)
+                                args=(child, cfg, mode, factor, run_dir, os.getpid(),
+                                      self._interrupt), daemon=True)
         self.proc.start()
         child.close()  # only the worker holds its end: its death reads as EOF here
         self._out: queue.SimpleQueue = queue.SimpleQueue()
@@ -89,6 +93,10 @@ class ProcessWorker:
 
     def send(self, cmd: tuple) -> None:
         self._out.put(cmd)
+
+    def interrupt(self) -> None:
+        """The session is being deleted: a step in progress stops at its next step."""
+        self._interrupt.set()
 
     def _write(self) -> None:
         while True:
@@ -220,6 +228,7 @@ class SessionHandle:
             self._set_status(msg[1])
             self._end("finished")
         elif kind == "closed":
+            self.status.update(msg[1])
             self._end("closed")
         elif kind == "failed":
             self.error = str(msg[1])
@@ -360,6 +369,7 @@ class SessionManager:
         self._slots: set[str] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
         self._ray: Any = None
+        self.closing = False
 
     async def startup(self) -> None:
         self.loop = asyncio.get_running_loop()
@@ -375,9 +385,14 @@ class SessionManager:
         return len(self._slots)
 
     async def create(self, cfg: dict[str, Any], mode: str, factor: float) -> SessionHandle:
+        if self.closing:
+            raise ServiceError(503, "the service is shutting down")
         if len(self._slots) >= self.max_sessions:
-            raise ServiceError(503, f"all {self.max_sessions} session slots are in use "
-                                    f"({len(self._slots)} sessions running); delete one first")
+            held = Counter(self.sessions[sid].state for sid in self._slots)
+            raise ServiceError(503, f"all {self.max_sessions} session slots are in use ("
+                               + ", ".join(f"{n} {st}" for st, n in sorted(held.items()))
+                               + "); delete one first (a finished session keeps its slot "
+                                 "until it is deleted)")
         sid = uuid.uuid4().hex[:12]
         run_dir = self.runs_dir / sid
         h = SessionHandle(self, sid, cfg, mode, factor, run_dir)
@@ -413,6 +428,8 @@ class SessionManager:
         if h.state in ("closed", "failed"):
             self.release(h)
             return h
+        if h.worker is not None:
+            h.worker.interrupt()  # a lockstep step in progress stops (answered 409)
         try:
             await h.request("close", timeout=CLOSE_TIMEOUT)
         except ServiceError as exc:
@@ -423,7 +440,9 @@ class SessionManager:
         return h
 
     async def shutdown(self) -> None:
-        """Close every session (finalising its run directory) and stop every worker."""
+        """Close every session (finalising its run directory) and stop every worker; new
+        sessions are refused from here on. Safe to call again."""
+        self.closing = True
         live = [h for h in self.sessions.values() if h.state not in ("closed", "failed")]
         await asyncio.gather(*(self.delete(h.id) for h in live), return_exceptions=True)
         for h in self.sessions.values():
@@ -431,6 +450,13 @@ class SessionManager:
                 await self.loop.run_in_executor(None, h.worker.stop, 5.0)
         if self._ray is not None:
             self._ray.shutdown()
+            self._ray = None
+
+    async def streams_ended(self, timeout: float) -> None:
+        """Wait up to ``timeout`` [s] for every stream to have sent its end frame and left."""
+        end = self.loop.time() + timeout
+        while any(h.subs for h in self.sessions.values()) and self.loop.time() < end:
+            await asyncio.sleep(0.02)
 
 
 def default_max_sessions() -> int:

@@ -34,7 +34,9 @@ class _SessionActor:
         self.next = 0
         self.cv = threading.Condition()
         self.out: queue.SimpleQueue = queue.SimpleQueue()
-        self.worker = SessionWorker(cfg, mode, factor, run_dir, self.out.put)
+        self._interrupt = threading.Event()
+        self.worker = SessionWorker(cfg, mode, factor, run_dir, self.out.put,
+                                    interrupted=self._interrupt.is_set)
         self.alive = True
         threading.Thread(target=self._loop, daemon=True).start()
 
@@ -42,6 +44,10 @@ class _SessionActor:
         with self.cv:
             self.inbox[seq] = cmd
             self.cv.notify_all()
+
+    def interrupt(self) -> None:
+        """The session is being deleted (see ``SessionWorker``'s ``interrupted``)."""
+        self._interrupt.set()
 
     def _take(self, timeout: float | None) -> tuple | None:
         with self.cv:
@@ -119,6 +125,9 @@ class RayWorker:
             seq = self._seq
             self._seq += 1
         self.actor.send.remote(seq, cmd)
+
+    def interrupt(self) -> None:
+        self.actor.interrupt.remote()
 
     def recv(self) -> tuple:
         while not self._buf:

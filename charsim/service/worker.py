@@ -65,11 +65,15 @@ class SessionWorker:
         realtime_factor: simulated seconds per wall second in realtime mode (0 = flat out).
         run_dir: the run directory (finalised with the files of ``charsim run``).
         emit: sends one message up to the API.
+        interrupted: True once the session is being deleted (set by the API beside the
+            command queue): a lockstep ``step`` of many steps stops at the next step
+            instead of running them all before the close behind it is read.
     """
 
     def __init__(self, cfg: dict[str, Any], mode: str, realtime_factor: float, run_dir: str,
-                 emit: Emit) -> None:
+                 emit: Emit, interrupted: Callable[[], bool] | None = None) -> None:
         self.cfg_dict = cfg
+        self.interrupted = interrupted or (lambda: False)
         self.mode = mode
         self.factor = float(realtime_factor)
         self.run_dir = Path(run_dir)
@@ -262,6 +266,9 @@ class SessionWorker:
             raise ValueError("step is for lockstep sessions; this one is realtime (use run/pause)")
         out: tuple[dict[str, Any], str] | None = None
         for k in range(n):
+            if self.interrupted():  # DELETE: the close queued behind this request comes next
+                self.flush()
+                raise ValueError(f"the session was deleted after {k} of the {n} steps asked")
             out = self.step_once(frame=k == n - 1 or self.session.finished)
             if self.done:
                 break
@@ -332,7 +339,7 @@ class SessionWorker:
                 self.running = False
                 self.flush()
                 self.close()
-                self.emit(("closed", {"step": int(self.session.world.step_count)}))
+                self.emit(("closed", self.status()))  # where it stopped: the final state
                 self.emit(("reply", req, True, None))
                 return False
             else:
@@ -377,8 +384,9 @@ def _watch_parent(parent: int, grace: float = 10.0) -> None:
 
 
 def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: float,
-                 run_dir: str, parent: int) -> None:
-    """Entry point of a spawned session worker: serve commands from ``conn`` until closed."""
+                 run_dir: str, parent: int, interrupt: Any = None) -> None:
+    """Entry point of a spawned session worker: serve commands from ``conn`` until closed
+    (``interrupt``: a multiprocessing Event the API sets when it deletes the session)."""
     # Ctrl-C in a terminal reaches the whole process group: the server closes its sessions
     # in order, so the worker must not die first. SIGTERM (the server's last resort) stays.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -389,7 +397,8 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
         with lock:
             conn.send(msg)
 
-    worker = SessionWorker(cfg, mode, realtime_factor, run_dir, emit)
+    worker = SessionWorker(cfg, mode, realtime_factor, run_dir, emit,
+                           interrupted=None if interrupt is None else interrupt.is_set)
     try:
         worker.start()
     except Exception as exc:  # anything that stops the session starting is its failure reason

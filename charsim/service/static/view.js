@@ -15,6 +15,10 @@ function fit(bbox) {
   return {s, tx: (x) => pad + (x - x0) * s, ty: (y) => canvas.height - pad - (y - y0) * s};
 }
 
+// every vehicle by its inferred component j (SUMO's drivers and other clients' too: the
+// observer reads them all); grey until it has an estimate
+function fillOf(v, j) { return colour(v.c_mu_hat ? v.c_mu_hat[j] : null); }
+
 function draw() {
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   if (!net) return;
@@ -33,7 +37,7 @@ function draw() {
     ctx.save();
     ctx.translate(view.tx(v.x), view.ty(v.y));
     ctx.rotate((v.angle * Math.PI) / 180);  // SUMO: 0 = north, clockwise
-    ctx.fillStyle = v.kind === "controlled" ? colour(v.c_mu_hat ? v.c_mu_hat[j] : null) : "#78909c";
+    ctx.fillStyle = fillOf(v, j);
     ctx.fillRect(-W / 2, -L / 2, W, L);
     if (v.kind === "controlled") { ctx.lineWidth = 1.5; ctx.strokeStyle = "#000"; ctx.strokeRect(-W / 2, -L / 2, W, L); }
     ctx.restore();
