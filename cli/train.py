@@ -84,7 +84,7 @@ def iin(
     config: Path | None = typer.Option(None, "--config", "-c", help="IIN training YAML (IINTrainConfig fields); options below override it."),
     arch: str | None = typer.Option(None, "--arch", help="Network: lstm (many-to-many) or ff (one pair at a time) [default: lstm]."),
     noise: float | None = typer.Option(None, "--noise", help="sigma_train: observer noise injected while training [normalised units], >= 0 [default: 0]."),
-    length: int | None = typer.Option(None, "--length", "-l", help="Training window l_train [steps], >= 1 [default: 200 lstm, 1 ff]."),
+    length: int | None = typer.Option(None, "--length", "-l", help="Training window l_train [steps], >= 1; past the longest trajectory: whole trajectories [default: 200 lstm, 1 ff]."),
     loss: str | None = typer.Option(None, "--loss", help="ce (cross-entropy, default), kl, or mse."),
     hidden: int | None = typer.Option(None, "--hidden", help="LSTM state / layer width [units] [default: 64]."),
     readout: str | None = typer.Option(None, "--readout", help="Estimate after t steps: mean (running average of the per-step outputs, paper Alg. 3) or last (the latest output; lstm only) [default: mean]."),

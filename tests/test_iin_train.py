@@ -426,3 +426,35 @@ def test_training_with_the_last_readout(trained: dict, tmp_path: Path) -> None:
     make_frame([40] * 20, seed=99, easy=True).to_parquet(test)
     for res in evaluate(net, read_pairs(test), [2, 20], n=200):
         assert res["mse_ratio"] < 0.6, res
+
+
+def test_a_window_longer_than_every_trajectory_trains_the_same_net(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--length past the longest trajectory is padding only: the arrays are cut to the longest
+    trajectory (--length 100000 once filled 24 GB), and the net is the one of --length = the
+    longest, weight for weight."""
+    from tests.procs import pairs_frame
+
+    from charsim.iin.data import TrajectorySet
+
+    widths: list[int] = []
+    sample = TrajectorySet.sample_index
+
+    def recorded(self: TrajectorySet, rng: object, batch: int, length: int, *a: object) -> object:
+        widths.append(length)
+        return sample(self, rng, batch, length, *a)
+
+    monkeypatch.setattr(TrajectorySet, "sample_index", recorded)
+    data = tmp_path / "d.parquet"
+    pairs_frame(n_traj=40, length=30).to_parquet(data)
+    nets = {}
+    for length in (30, 100_000):
+        cfg = IINTrainConfig(hidden=8, length=length, epochs=2, batches_per_epoch=5, batch=8,
+                             val_windows=16)
+        summary = train_iin(data, cfg, tmp_path / f"l{length}")
+        assert summary["epochs_run"] == 2
+        assert max(widths) <= 30  # no window array wider than the longest trajectory
+        nets[length] = torch.load(tmp_path / f"l{length}" / "iin.pt", weights_only=False)
+    a, b = (n["state_dict"] for n in nets.values())
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))

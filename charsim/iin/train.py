@@ -373,7 +373,11 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
     rng = seeding.stream(cfg.seed, "iin-windows")
     gen = torch.Generator().manual_seed(seeding.torch_seed(cfg.seed) % 2**63)
     # validation windows and noise drawn once
-    vidx, vmask, vtraj = val.sample_index(seeding.stream(cfg.seed, "iin-val"), cfg.val_windows, cfg.window)
+    # A window wider than every trajectory is padding past the end (masked): its arrays are
+    # cut to the longest trajectory, the same windows (--length 100000 filled 24 GB before)
+    train_longest = int(train.lengths.max())
+    vidx, vmask, vtraj = val.sample_index(seeding.stream(cfg.seed, "iin-val"), cfg.val_windows,
+                                          min(cfg.window, int(val.lengths.max())))
     vx, vmu, vsig = val.x[vidx], val.mu[vtraj], val.sigma[vtraj]
     tflags = train.decision_flags(repeat) if repeat else None
     vdec_t = torch.from_numpy(val.decision_flags(repeat)[vidx]) if repeat else None
@@ -401,7 +405,7 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
             losses = []
             for b in range(cfg.batches_per_epoch):
                 ln = cfg.window if cfg.length_min is None else int(rng.integers(cfg.length_min, cfg.window + 1))
-                idx, mask, traj = train.sample_index(rng, cfg.batch, ln)
+                idx, mask, traj = train.sample_index(rng, cfg.batch, min(ln, train_longest))
                 x, mu, sig = train.x[idx], train.mu[traj], train.sigma[traj]
                 if relabeller is not None and k_relabel:
                     m2, s2 = space.sample_params(rng, k_relabel)
