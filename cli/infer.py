@@ -38,12 +38,21 @@ def register(app: typer.Typer) -> None:
         from charsim.iin.model import load_iin, shipped_iin_path
         from charsim.io import check_out_file, write_parquet
 
-        if noise < 0 or (noise_action is not None and noise_action < 0):
-            raise ConfigError(f"noise={noise if noise < 0 else noise_action}; need >= 0")
+        if noise < 0:
+            raise ConfigError(f"--noise {noise}; need >= 0")
+        if noise_action is not None and noise_action < 0:
+            raise ConfigError(f"--noise-action {noise_action}; need >= 0")
         if window is not None and window < 1:
-            raise ConfigError(f"window={window}; need >= 1 steps")
+            raise ConfigError(f"--window {window}; need >= 1 steps")
+        if seed < 0:
+            raise ConfigError(f"--seed {seed}; need >= 0")
         check_out_file(out, overwrite, suffix=".parquet")  # before the work: a bad --out loses nothing
         net = load_iin(model if model is not None else shipped_iin_path("lstm"))
+        if window is not None and net.spec.readout == "last":
+            raise ConfigError(f"--window {window} averages the last per-step outputs, but this IIN "
+                              "reads its estimate from its latest output (readout 'last', as the "
+                              "shipped LSTM); leave --window out, or give a --model with readout "
+                              "'mean'")
         ts = read_pairs(data)
         df = infer_frame(net, ts, noise=noise, noise_action=noise_action, seed=seed, window=window)
         write_parquet(out, df)

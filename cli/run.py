@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import os
 from datetime import datetime
 from pathlib import Path
 
 import typer
-from rich.markup import escape
+from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 from rich.console import Group
 from rich.live import Live
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from charsim import schema
-from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
 
 
 def _controller_names() -> list[str]:
@@ -61,6 +62,7 @@ def register(app: typer.Typer) -> None:
         """
         from charsim.config import override, resolve_scenario
         from charsim.controllers import CONTROLLERS
+        from charsim.errors import ConfigError
         from charsim.io import check_out_dir
         from charsim.pipeline import build_session
 
@@ -89,6 +91,15 @@ def register(app: typer.Typer) -> None:
             },
         )
         CONTROLLERS.get(cfg.control.controller)  # fail before SUMO starts
+        if cfg.sim.backend != "traci":  # options that would be ignored in-process
+            given = [o for o, v in (("--port", port), ("--order", order)) if v is not None]
+            if given:
+                raise ConfigError(f"{' and '.join(given)} {'is' if len(given) == 1 else 'are'} "
+                                  "for a TraCI socket: add --backend traci (this run uses "
+                                  "libsumo, in-process)")
+        if cfg.sim.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise ConfigError("--gui opens sumo-gui, which needs a display, and DISPLAY is not "
+                              "set: run on a desktop (or with X forwarding), or without --gui")
         out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up

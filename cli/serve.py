@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
+import warnings
 from pathlib import Path
 
 import typer
-
 from charsim.cli.common import console, errors_to_exit
 
 LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
@@ -83,6 +84,16 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--log-level {log_level!r}; valid: {', '.join(LOG_LEVELS)}")
         if address is not None and backend != "ray":
             raise ConfigError("--address is for --backend ray")
+        if runs_dir.exists() and not runs_dir.is_dir():
+            raise ConfigError(f"--runs-dir '{runs_dir}' is a file; need a directory (created "
+                              "if missing)")
+        try:  # here, not in the app's startup: a failure there is uvicorn's traceback
+            runs_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--runs-dir '{runs_dir}': cannot create it: "
+                              f"{exc.strerror or exc}") from None
+        if not os.access(runs_dir, os.W_OK):
+            raise ConfigError(f"--runs-dir '{runs_dir}' is not writable")
         if token is not None and not token.strip():
             token = None
         if not is_loopback(host) and token is None:
@@ -96,8 +107,8 @@ def register(app: typer.Typer) -> None:
         import uvicorn
 
         from charsim.service.app import ServiceSettings, create_app
-        from charsim.service.server import SessionServer
         from charsim.service.manager import default_max_sessions
+        from charsim.service.server import SessionServer
 
         settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
                                    runs_dir=str(runs_dir), backend=backend, address=address)
@@ -119,6 +130,11 @@ def register(app: typer.Typer) -> None:
         # other, so a stalled subscriber would hide megabytes of stale frames in the kernel's
         # socket buffer instead of having them dropped (and counted) by the service; and
         # compressing every frame for every subscriber costs the server CPU.
+        # uvicorn's legacy `websockets` protocol, kept on purpose: its sends wait for the
+        # socket (a stalled subscriber's frames pile up in the service, where realtime
+        # sessions drop and count them; tests/test_service.py). Its deprecation warning
+        # would greet every start; the switch to `websockets-sansio` needs that re-measured.
+        warnings.filterwarnings("ignore", message="The `websockets` implementation is deprecated")
         config = uvicorn.Config(app_, log_level=log_level, ws="websockets",
                                 ws_per_message_deflate=False, timeout_graceful_shutdown=5,
                                 lifespan="on")

@@ -36,6 +36,8 @@ def policy(
 
     if resume is not None:
         run_dir = resume
+        if not run_dir.is_dir():
+            raise fail(f"cannot resume: '{run_dir}' does not exist (give the --out of a training run)")
         if not (run_dir / "train.yaml").is_file():
             raise fail(f"cannot resume: '{run_dir}' has no train.yaml (not a training run directory)")
         tcfg = load_train_config(run_dir / "train.yaml", steps=steps)
@@ -140,7 +142,10 @@ def iin(
                       f"{escape(str(run_dir / 'iin.pt'))}")
         raise typer.Exit(code=interrupt_code())
     acc = summary["val_accuracy"]
-    console.print(f"trained {summary['epochs_run']} epochs ({summary['stopped']}) in "
+    why = {"epochs": "the last epoch", "max_minutes": "the --max-minutes limit",
+           "early stopping": "early stopping"}.get(summary["stopped"], summary["stopped"])
+    console.print(f"trained {summary['epochs_run']} epoch{'s' * (summary['epochs_run'] != 1)} "
+                  f"(stopped by {why}) in "
                   f"{summary['wall_time_s'] / 60:.1f} min; validation accuracy "
                   f"{acc:.4f} (prior guess {summary['val_prior_accuracy']:.4f}); "
                   f"model: [bold]{escape(str(run_dir / 'iin.pt'))}[/]")

@@ -383,6 +383,10 @@ BAD_CASES: list[BadCase] = [
      lambda f: ["sim.steps", "0"]),
     ("gui-libsumo", lambda f: ["--gui"], lambda t: t / "run",
      lambda f: ["gui", "traci"]),
+    ("port-libsumo", lambda f: ["--port", "8873"], lambda t: t / "run",
+     lambda f: ["--port", "--backend traci", "libsumo"]),
+    ("order-libsumo", lambda f: ["--order", "2", "--port", "8873"], lambda t: t / "run",
+     lambda f: ["--port and --order are", "--backend traci"]),
     ("config-unknown-name", lambda f: ["-c", "no_such_scenario"], lambda t: t / "run",
      lambda f: ["no_such_scenario", "default", "dense", "traci"]),
     ("config-missing-file", lambda f: ["-c", str(f["missing"].with_suffix(".yaml"))],
@@ -417,6 +421,45 @@ def test_bad_input_one_line_exit_2_no_output(
     assert "inserted" not in stdout_of(result)  # no summary table
     # nothing created, nothing touched (existing out content and files included)
     assert _files(tmp_path) == before
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["infer", "--data", "{d}", "--out", "{t}/e.parquet", "--noise-action", "-1"],
+     "error: --noise-action -1.0; need >= 0"),
+    (["infer", "--data", "{d}", "--out", "{t}/e.parquet", "--seed", "-1"],
+     "error: --seed -1; need >= 0"),
+    # the shipped LSTM reads its latest output: there is nothing to average
+    (["infer", "--data", "{d}", "--out", "{t}/e.parquet", "--window", "50"],
+     "leave --window out"),
+    (["net", "build", "--out", "{t}/afile/n.net.xml"], "'{t}/afile' is not a directory"),
+    (["train", "policy", "--resume", "{t}/nowhere"], "'{t}/nowhere' does not exist"),
+    (["train", "policy", "--steps", "10", "--out", "{t}/full"],
+     "choose another --out, or remove it first"),
+])
+def test_more_bad_options_name_the_option(tmp_path: Path, args: list[str], needle: str) -> None:
+    (tmp_path / "afile").write_text("a file\n")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("precious\n")
+    (tmp_path / "d.parquet").write_bytes(b"")  # never read: the options fail first
+    before = _files(tmp_path)
+    fill = {"t": str(tmp_path), "d": str(tmp_path / "d.parquet")}
+    result = invoke(*(a.format(**fill) for a in args))
+    assert result.exit_code == 2, result.output
+    lines = stderr_of(result).strip().splitlines()
+    assert len(lines) == 1 and needle.format(**fill) in lines[0], lines
+    assert _files(tmp_path) == before
+
+
+def test_gui_without_a_display_is_one_line_before_sumo_starts(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    result = invoke("run", "--backend", "traci", "--gui", "--steps", "5",
+                    "--out", str(tmp_path / "run"), "--quiet")
+    assert result.exit_code == 2
+    line = stderr_of(result).strip()
+    assert line.startswith("error: --gui") and "DISPLAY is not set" in line and "\n" not in line
+    assert not (tmp_path / "run").exists()
 
 
 def test_bad_net_leaves_no_parent_directories(tmp_path: Path) -> None:

@@ -555,6 +555,8 @@ def test_service_session_equals_charsim_run(server: Server, tmp_path: Path) -> N
     (["--max-sessions", "0"], ">= 1"),
     (["--backend", "k8s"], "process, ray"),
     (["--log-level", "loud"], "valid"),
+    (["--runs-dir", str(Path(__file__).resolve())], "is a file; need a directory"),
+    (["--runs-dir", str(Path(__file__).resolve() / "runs")], "cannot create it"),
 ])
 def test_bad_serve_options_are_one_error_line(args: list[str], needle: str) -> None:
     res = subprocess.run([sys.executable, "-m", "charsim", "serve", *args], capture_output=True,

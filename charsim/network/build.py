@@ -336,7 +336,8 @@ def build_roundabout(spec: RoundaboutSpec, out: Path, overwrite: bool = True,
 
     out = Path(out).absolute()
     if not out.parent.is_dir():
-        raise ConfigError(f"output directory '{out.parent}' does not exist; create it first")
+        what = "is not a directory" if out.parent.exists() else "does not exist; create it first"
+        raise ConfigError(f"output directory '{out.parent}' {what}")
     targets = [out]
     if sources is not None:
         sources = Path(sources)

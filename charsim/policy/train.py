@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from charsim import seeding
 from charsim.config import ScenarioConfig, load_model, read_yaml_mapping
-from charsim.errors import ConfigError, ModelError
+from charsim.errors import ConfigError, ModelError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -213,6 +213,11 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
             raise ConfigError("train_policy needs a TrainConfig unless resume=True")
         if steps is not None:
             tcfg = tcfg.model_copy(update={"steps": int(steps)})
+        if out.is_dir() and any(out.iterdir()):  # there is no --overwrite: say what to do
+            what = (f"continue it with --resume {out}" if (out / "train.yaml").is_file()
+                    else "remove it first")
+            raise OutputError(f"output directory '{out}' already exists and is not empty; "
+                              f"choose another --out, or {what}")
         check_out_dir(out)  # fails before SUMO starts: a full disk or a read-only --out
     torch.set_num_threads(tcfg.threads)
     torch.manual_seed(seeding.torch_seed(tcfg.seed))
