@@ -7,7 +7,8 @@ charsim has left it runs on alone, slowly, so that a test can see charsim did no
 adds one vehicle ``ext_0`` on a route of its own at step 5 and removes the first of
 charsim's controlled vehicles (``rl_*``) it sees after step 40 and the first background
 vehicle (``bg_*``) after step 60, each mid-route (not on its route's last edge). Writes
-what it saw to LOG.json.
+what it saw to LOG.json (with the most vehicle subscription results it was ever sent: it
+subscribes to nothing itself).
 """
 
 from __future__ import annotations
@@ -42,13 +43,17 @@ def main() -> None:
     port, steps, order, log_path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     connect(port, order, timeout_s=300.0)
     log: dict = {"removed": None, "removed_bg": None, "params": {}, "step_wall_max_s": 0.0,
-                 "steps": 0}
+                 "steps": 0, "subscribed_max": 0}
     route_added = False
     for k in range(steps):
         t0 = time.monotonic()
         traci.simulationStep()
         log["step_wall_max_s"] = max(log["step_wall_max_s"], time.monotonic() - t0)
         log["steps"] = k + 1
+        # this client subscribes to nothing: SUMO shares subscriptions among its clients, so
+        # any result here would be charsim's (and errors for the vehicles removed below)
+        log["subscribed_max"] = max(log["subscribed_max"],
+                                    len(traci.vehicle.getAllSubscriptionResults()))
         ids = traci.vehicle.getIDList()
         if k == 5 and not route_added:
             edges = traci.route.getEdges(traci.route.getIDList()[0])

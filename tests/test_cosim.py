@@ -186,8 +186,9 @@ def _try_connect(traci, port: int, label: str):  # noqa: ANN001, ANN202
 # ---------------------------------------------------------------------------- lockstep
 def test_two_clients_in_lockstep(tmp_path: Path) -> None:
     """charsim + a plain traci client (order 2) that adds a vehicle and removes one of
-    charsim's: correct outcomes and counts, no SUMO error text, estimates reach the other
-    client, and charsim leaves (and exits) without waiting for the other to finish."""
+    charsim's: correct outcomes and counts, no SUMO error text (in either client), none of
+    charsim's subscription results at the other client, estimates reach it, and charsim
+    leaves (and exits) without waiting for the other to finish."""
     port = free_port()
     log = tmp_path / "client.json"
     client = subprocess.Popen([sys.executable, str(CLIENT), str(port), "1400", "2", str(log)],
@@ -210,6 +211,11 @@ def test_two_clients_in_lockstep(tmp_path: Path) -> None:
     assert seen["finished_at"] > charsim_done
     assert "not known" not in out + err and "Error" not in out + err, (out, err)  # no SUMO text
     assert seen["params"], "the other client never read a published estimate"
+    # SUMO shares subscriptions among clients (eclipse-sumo/sumo#4447): charsim subscribes
+    # nothing in a co-simulation, so the other client gets none, and no "not known" errors
+    # for the vehicles it removed
+    assert seen["subscribed_max"] == 0
+    assert b"not known" not in c_out + c_err and b"Error" not in c_out + c_err, (c_out, c_err)
     assert all(0.0 <= v <= 1.0 for v in seen["params"].values())
 
     veh = pd.read_parquet(out_dir / "vehicles.parquet").set_index("vehicle_id")

@@ -302,11 +302,13 @@ def test_junction_guard_prevents_merge_collisions_that_free_control_causes() -> 
     assert guarded["arrived_controlled"] > free["arrived_controlled"]
 
 
-@pytest.mark.parametrize("backend", ["libsumo", "traci", "libsumo_subscriptions"])
+@pytest.mark.parametrize("backend", ["libsumo", "traci", "libsumo_subscriptions",
+                                     "traci_batched_reads"])
 def test_bulk_observations_equal_the_reference(backend: str) -> None:
     """The observation as the world reads it (libsumo: direct calls, or with
     ``World.libsumo_subscriptions`` the subscriptions; traci: subscriptions and batched
-    reads; and the lane facts kept from the last step) equals, bit for bit, the observation
+    reads, or with ``World.traci_subscriptions`` off, as in a co-simulation, every value in
+    one batched message; and the lane facts kept from the last step) equals, bit for bit, the observation
     of every value read by a single call and derived afresh in the same state, at every
     step of a fixed run;
     and the run is the one the per-vehicle loop of 5df726c observed
@@ -334,12 +336,22 @@ def test_bulk_observations_equal_the_reference(backend: str) -> None:
     from charsim.sim.world import World
 
     ref = np.load(Path(__file__).parent / "data" / "observations_d800.npz")
-    subscribed = backend == "libsumo_subscriptions"
-    World.libsumo_subscriptions = subscribed
+    World.libsumo_subscriptions = backend == "libsumo_subscriptions"
+    World.traci_subscriptions = backend != "traci_batched_reads"
+    seen: list[bool] = []
+
+    def each_step(w: object, ob: object) -> None:
+        seen.append(w._batched_reads and not w._observation.subscriptions)  # noqa: SLF001
+        if backend == "traci_batched_reads":
+            assert not w.api.vehicle.getAllSubscriptionResults()  # nothing subscribed
+        single_calls(w, ob)
+
     try:
-        got = reference_run(backend.split("_")[0], each_step=single_calls)
+        got = reference_run(backend.split("_")[0], each_step=each_step)
     finally:
         World.libsumo_subscriptions = False
+        World.traci_subscriptions = True
+    assert seen and all(seen) == (backend == "traci_batched_reads")
     assert compared[0] == len(got["ids"])
     # the pose (raw_x, raw_y, raw_angle, recorded in tracks.parquet) came after the reference
     assert set(ref.files) <= set(got) and set(got) - set(ref.files) == {"raw_x", "raw_y", "raw_angle"}

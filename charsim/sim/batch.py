@@ -59,13 +59,18 @@ class TraciBatch:
         self._add(domain._cmdSetID, var_id, obj_id, fmt, values)
         self._reads.append(None)
 
-    def send(self) -> list[Any]:
+    def send(self, missing_ok: bool = False) -> list[Any]:
         """Send the queued commands as one message; their values in order (``None`` for a
         set). Empties the batch.
 
+        Args:
+            missing_ok: a command SUMO refused (a vehicle another client just removed)
+                gives ``None`` in its place instead of raising.
+
         Raises:
             traci.exceptions.TraCIException: the first command SUMO refused (a vehicle that
-                is not known...), after every command of the message was answered.
+                is not known...), after every command of the message was answered (unless
+                ``missing_ok``).
         """
         from traci import connection as tconn  # its exception classes: what a single call raises
         from traci.domain import _parse
@@ -100,6 +105,6 @@ class TraciBatch:
                 raise tconn.FatalTraCIError(f"Received answer {response},{ret_var},{ret_obj} "
                                             f"for command {domain._cmdGetID},{var_id},{obj_id}.")
             out.append(_parse(domain._retValFunc, var_id, answer))
-        if error is not None:
+        if error is not None and not missing_ok:
             raise error
         return out

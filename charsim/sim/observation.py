@@ -192,6 +192,36 @@ class ObservationBuilder:
         if self.subscriptions:
             veh.subscribe(vid, _SUB_VARS, 0.0, _SUB_END, self._sub_params)
 
+    def read_batched(self, api: Any, ids: list[str]) -> dict[str, dict[int, Any]]:
+        """traci: every value a subscription would bring, for vehicles ``ids``, in one message
+        (the same commands as single calls, so the same values); the result has the form of
+        ``getAllSubscriptionResults()``. A vehicle with a refused read (gone) is left out:
+        :meth:`build` then reads it by single calls, which raise SUMO's error.
+
+        For a co-simulation: SUMO shares every client's subscriptions with all clients
+        (eclipse-sumo/sumo#4447), so subscriptions there would send charsim's reads to the
+        other clients at each step, and errors for the vehicles they remove.
+        """
+        if not ids:
+            return {}
+        batch = TraciBatch(api)
+        veh = api.vehicle
+        gr = spaces.GAP_RANGE
+        for vid in ids:
+            for var in _SUB_VARS:
+                if var in (_LEADER, _FOLLOWER):
+                    batch.get(veh, var, vid, "d", gr)
+                else:
+                    batch.get(veh, var, vid)
+        vals = batch.send(missing_ok=True)
+        k = len(_SUB_VARS)
+        out: dict[str, dict[int, Any]] = {}
+        for i, vid in enumerate(ids):
+            row = vals[i * k:(i + 1) * k]
+            if all(v is not None for v in row):
+                out[vid] = dict(zip(_SUB_VARS, row))
+        return out
+
     def _read(self, veh: Any, vid: str, speed: float | None = None) -> dict[int, Any]:
         """The values :meth:`build` reads of one vehicle, by single calls (no subscription,
         or a vehicle whose subscription has no result, e.g. one that is no longer known:

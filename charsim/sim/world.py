@@ -85,7 +85,14 @@ class World:
     events) as one message each (:class:`~charsim.sim.batch.TraciBatch`) rather than one
     round trip per call; the same commands, the same values. False: a call each (how the
     world read SUMO before; ``bench_world``'s baseline)."""
+    traci_subscriptions = True
+    """traci: read the observed vehicles' values from subscriptions (alone with SUMO, or
+    with ``sim.gui``). In a co-simulation (``sim.num_clients > 1``, or attached) they come
+    in one batched message per step instead: SUMO shares every client's subscriptions with
+    all clients (eclipse-sumo/sumo#4447), so the others would receive charsim's values at
+    every step (and errors for the vehicles they remove). False: batched reads always."""
     libsumo_subscriptions = False
+    _batched_reads = False  # set at start: see traci_subscriptions
     """libsumo: read the observed vehicles' values from subscriptions (one bulk read per
     step) rather than by direct calls. Off: in process a direct call is cheaper than a
     subscribed value, which SUMO fills at every step and libsumo converts in bulk
@@ -263,13 +270,17 @@ class World:
                 raise ConfigError(
                     f"vtypes file '{self.vtypes_path}' does not define vType '{CONTROLLED_TYPE}'"
                 ) from None
+        traci = self.cfg.sim.backend == "traci"
+        batched = traci and self.traci_batches
+        shared = self._cosim or self.attached  # other clients would get charsim's subscriptions
+        subscribe = (traci and (self.traci_subscriptions and not shared or not batched)
+                     or not traci and self.libsumo_subscriptions)
+        self._batched_reads = traci and batched and not subscribe
         self._observation = ObservationBuilder(self._min_gap, self._vmax,
                                                self.cfg.character.mode == "sampled", self.space.n,
                                                backend=self.cfg.sim.backend,
                                                batch=self.traci_batches,
-                                               subscriptions=(self.cfg.sim.backend == "traci"
-                                                              or self.libsumo_subscriptions))
-        batched = self.cfg.sim.backend == "traci" and self.traci_batches
+                                               subscriptions=subscribe)
         self._batch = TraciBatch(self.api) if batched else None
 
     def _route_geom(self, rid: str, edges: tuple[str, ...]) -> RouteGeom:
@@ -424,7 +435,17 @@ class World:
         if self.cfg.sim.backend == "traci":
             # the speeds of every step's subscription results (no round trip each), and the
             # commands in one message (batch) or one call each
-            subs = None if fresh else self._bulk()
+            if fresh:
+                subs = None
+            elif self._batched_reads:  # the speeds alone, one message (not every value)
+                ids = list(self._active)
+                batch = TraciBatch(self.api)
+                for vid in ids:
+                    batch.get(veh, _SPEED_VAR, vid)
+                subs = {vid: {_SPEED_VAR: v} for vid, v in zip(ids, batch.send(missing_ok=True))
+                        if v is not None}
+            else:
+                subs = self._bulk()
             batch = self._batch
             for agent in self._active.values():
                 if subs is None:
@@ -784,11 +805,17 @@ class World:
         return self.conn.fast_vehicle if self.conn is not None else self.api.vehicle
 
     def _bulk(self) -> dict[str, dict[int, object]]:
-        """This step's subscription results of every subscribed vehicle (one read; none
-        when the observation reads by direct calls)."""
+        """This step's values of every observed vehicle in the form of subscription results:
+        one bulk read of the subscriptions, or (a traci co-simulation) one batched message;
+        none when the observation reads by direct calls (libsumo)."""
         if self._subs is None:
-            self._subs = (self.api.vehicle.getAllSubscriptionResults()
-                          if self._observation.subscriptions else {})
+            if self._observation.subscriptions:
+                self._subs = self.api.vehicle.getAllSubscriptionResults()
+            elif self._batched_reads:  # traci co-simulation: one message, no subscription
+                self._subs = self._observation.read_batched(
+                    self.api, [*self._active, *self._watched])
+            else:
+                self._subs = {}
         return self._subs
 
     # ------------------------------------------------------------------ reporting
