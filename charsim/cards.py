@@ -10,6 +10,12 @@ from pathlib import Path
 from charsim.errors import ModelError
 
 
+def num(x: float | None, spec: str) -> str:
+    """``x`` formatted with ``spec``; ``null`` in the evaluation's JSON (a measure that could
+    not be taken: too few trajectories) reads "n/a"."""
+    return "n/a" if x is None else format(x, spec)
+
+
 def cpu_name() -> str:
     """The machine's CPU model, for a card's wall-time figures."""
     try:

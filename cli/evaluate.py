@@ -25,8 +25,9 @@ def policy(
     seeds: str = typer.Option("1001,1002,1003,1004,1005,1006,1007,1008", "--seeds", help="Comma list of simulation seeds (not used in training)."),
     controlled_share: float = typer.Option(0.5, "--controlled-share", help="Share of inserted vehicles driven by the policy [0..1]."),
     steps: int = typer.Option(3000, "--steps", help="Simulation steps per seed [steps]."),
-    min_steps: int = typer.Option(200, "--min-steps", help="Shortest trajectory in the correlations [steps]."),
+    min_steps: int = typer.Option(200, "--min-steps", help="Shortest trajectory in the correlations [steps], >= 0 and < --steps."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Write the report as JSON here."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
 ) -> None:
     """Spearman rho of character vs behaviour, universality (c vs random c'), success rate.
 
@@ -35,11 +36,13 @@ def policy(
     from charsim.config import override, resolve_scenario
     from charsim.io import check_out_file, write_json
     from charsim.policy.controller import PolicyController
+    from charsim.evaluation.metrics import json_safe
     from charsim.evaluation.policy import evaluate_policy
     from charsim.policy.train import training_scenario_of
 
     if out is not None:
-        check_out_file(out, overwrite=True)  # a bad --out fails now, not after the simulations
+        check_out_file(out, overwrite=overwrite)  # a bad --out fails now, not after the simulations
+    _check_steps(steps, min_steps)
     cfg = resolve_scenario(config) if config else training_scenario_of(model)
     cfg = override(cfg, **{"demand.density": density if density is not None else 400.0,
                            "demand.controlled_share": controlled_share,
@@ -74,9 +77,9 @@ def policy(
     console.print(t)
     console.print("bar met" if rep["bar_met"] else "bar NOT met")
     if out is not None:
-        write_json(out, rep)
+        write_json(out, json_safe(rep))  # strict JSON: a measure that could not be taken is null
     else:
-        console.print_json(json.dumps(rep))
+        console.print_json(json.dumps(json_safe(rep)))
 
 
 @app.command("checkpoints")
@@ -87,6 +90,7 @@ def checkpoints(
     density: float = typer.Option(400.0, "--density", help="Arrivals per entry [veh/h per entry]."),
     controlled_share: float = typer.Option(0.5, "--controlled-share", help="Share of inserted vehicles driven by the policy [0..1]."),
     steps: int = typer.Option(3000, "--steps", help="Simulation steps per seed [steps]."),
+    min_steps: int = typer.Option(200, "--min-steps", help="Shortest trajectory in the correlations [steps], >= 0 and < --steps."),
     workers: int = typer.Option(1, "--workers", "-w", help="Candidates evaluated in parallel (processes)."),
     min_transitions: int = typer.Option(0, "--min-transitions", help="Skip snapshots with fewer transitions [-]."),
     finalists: int | None = typer.Option(None, "--finalists", help="Run the universality test (2 sims per seed) only for this many best by behaviour [default: all]."),
@@ -103,6 +107,7 @@ def checkpoints(
         raise ValueError(f"run directory '{run}' does not exist")
     check_out_file(run / "selection.json", overwrite=True)  # RUN must take the results
     seed_list = _seed_list(seeds)
+    _check_steps(steps, min_steps)
     if density <= 0:
         raise ValueError(f"--density {density}; need > 0 veh/h per entry")
     if not 0.0 < controlled_share <= 1.0:
@@ -118,7 +123,8 @@ def checkpoints(
     with progress:
         task = progress.add_task("sel", total=n)
         res = select_checkpoint(run, seed_list, density=density, controlled_share=controlled_share,
-                                steps=steps, workers=workers, min_transitions=min_transitions,
+                                steps=steps, min_steps=min_steps, workers=workers,
+                                min_transitions=min_transitions,
                                 finalists=finalists,
                                 progress=lambda k, tot: progress.update(task, completed=k))
     t = Table(title=f"checkpoints of {escape(str(run))} on validation seeds {res['seeds']}")
@@ -136,6 +142,17 @@ def checkpoints(
     console.print(t)
     console.print(f"chosen: {res['chosen']:,} transitions -> {escape(str(run / 'policy_selected.zip'))} "
                   f"({res['wall_time_s'] / 60:.1f} min)")
+
+
+def _check_steps(steps: int, min_steps: int) -> None:
+    """--steps and --min-steps of the policy evaluations: a trajectory must be able to count."""
+    if steps < 1:
+        raise ValueError(f"--steps {steps}; need an integer >= 1")
+    if min_steps < 0:
+        raise ValueError(f"--min-steps {min_steps}; need an integer >= 0")
+    if steps <= min_steps:
+        raise ValueError(f"--steps {steps} must exceed --min-steps {min_steps}: no trajectory of "
+                         f">= {min_steps} steps fits in a {steps}-step simulation")
 
 
 def _seed_list(seeds: str) -> list[int]:
@@ -160,9 +177,10 @@ def iin(
     n: int = typer.Option(2000, "--n", help="Inferences (random windows) per cell [windows], >= 1."),
     lengths: str = typer.Option("10,100,200", "--lengths", help="Window lengths l [steps], comma list."),
     noises: str = typer.Option("0,0.05,0.1,0.2", "--noises", help="Test noise levels sigma_test [normalised units], comma list."),
-    robust_length: int = typer.Option(100, "--robust-length", help="Window length of the robustness curve [steps]."),
+    robust_length: int = typer.Option(100, "--robust-length", help="Window length of the robustness curve [steps], >= 1."),
     seed: int = typer.Option(0, "--seed", help="Seed of the windows and the test noise."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Write the report as JSON here."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
 ) -> None:
     """Accuracy of an IIN at several l and sigma_test, MSE vs the prior guess, R^2, c_sigma error.
 
@@ -171,17 +189,25 @@ def iin(
     from charsim.iin.data import read_pairs
     from charsim.iin.model import check_compatible, load_iin, shipped_iin_path
     from charsim.evaluation.iin import iin_report
+    from charsim.evaluation.metrics import json_safe
     from charsim.io import check_out_file, write_json
 
     if out is not None:
-        check_out_file(out, overwrite=True)  # a bad --out fails now, not after the evaluation
+        check_out_file(out, overwrite=overwrite)  # a bad --out fails now, not after the evaluation
     ls = _int_list(lengths, "--lengths", low=1)
     ns = _float_list(noises, "--noises")
     if n < 1:
         raise ValueError(f"--n {n}; need >= 1 inferences")
+    if robust_length < 1:
+        raise ValueError(f"--robust-length {robust_length}; need an integer >= 1 [steps]")
     net = load_iin(model if model is not None else shipped_iin_path("lstm"))
     ts = read_pairs(data)
     check_compatible(net, ts.obs_dim, ts.act_dim, source=f"dataset '{data}'")
+    longest = int(ts.lengths.max()) if len(ts) else 0
+    for opt, v in (("--lengths", max(ls)), ("--robust-length", robust_length)):
+        if v > longest:  # windows are full windows: found now, not after the other cells
+            raise ValueError(f"{opt}: no trajectory of dataset '{data}' has >= {v} steps "
+                             f"(the longest has {longest}); need window lengths <= {longest}")
     progress = Progress(TextColumn("[bold]eval iin[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} cells"),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console)
     with progress:
@@ -207,7 +233,7 @@ def iin(
         console.print(f"  {_ok(v)}  {k}")
     console.print("bar met" if rep["bar_met"] else "bar NOT met")
     if out is not None:
-        write_json(out, rep)
+        write_json(out, json_safe(rep))  # strict JSON: a measure that could not be taken is null
 
 
 
@@ -420,7 +446,7 @@ def paper(
     train_minutes: float | None = typer.Option(None, "--train-minutes", help="Budget of each IIN the report trains [min] [default: 10; --quick: 0.5]."),
     iin_config: Path | None = typer.Option(None, "--iin-config", help="YAML base config of the IINs the report trains (as 'charsim train iin --config')."),
     irc_k: int | None = typer.Option(None, "--irc-k", help="IRC gradient-ascent iterations k [default: 100; --quick: 30]."),
-    workers: int | None = typer.Option(None, "--workers", help="Processes generating datasets [default: 1]."),
+    workers: int | None = typer.Option(None, "--workers", "-j", help="Processes generating datasets [default: 1]."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads for training and inference (timings are per this), >= 1."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out (only once the new report is complete)."),
     table1_only: bool = typer.Option(False, "--table1-only", help="Table 1 and Figure 4 only: skip Figures 2, 3, 5 (their IIN trainings)."),

@@ -307,6 +307,10 @@ def test_model_card_is_built_from_recorded_files(tmp_path: Path, trained: Path) 
     assert card["held_out"] == ev and card["seed"] == 0
     md = card_markdown(card)
     assert "0.610" in md and "Bar met: yes" in md and "charsim train policy ..." in md
+    # eval.json writes a measure it could not take as null (strict JSON): the card says n/a
+    nulls = {**card, "held_out": {**ev, "rho_c2_time_gap": None, "universality_ci95": [None, None]}}
+    md = card_markdown(nulls)
+    assert "while moving) | n/a |" in md and "[95% CI n/a, n/a]" in md
     dest = tmp_path / "models"
     dest.mkdir()
     ship(run, dest, "cmd")

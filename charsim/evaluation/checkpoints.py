@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import re
 import shutil
 from collections.abc import Callable
@@ -27,6 +28,7 @@ from typing import Any
 
 from charsim import parallel
 from charsim.errors import ModelError
+from charsim.evaluation.metrics import json_safe
 from charsim.io import atomic_path, write_json
 
 _STEP = re.compile(r"step_(\d+)\.zip$")
@@ -53,6 +55,12 @@ def candidates(run: str | Path) -> list[tuple[int, Path]]:
 def score(rep: dict[str, Any]) -> float:
     """Smallest margin to the three correlation bars (> 0: all three met)."""
     return min(rep["rho_c1_speed"] - 0.5, rep["rho_c2_time_gap"] - 0.3, -0.3 - rep["rho_c3_accel_std"])
+
+
+def _rank(row: dict[str, Any]) -> tuple[float, int]:
+    """Sort key of a candidate: its score (NaN, not measurable: last), then transitions."""
+    s = row["score"]
+    return (s if math.isfinite(s) else -math.inf), row["transitions"]
 
 
 def _eligible(row: dict[str, Any]) -> bool:
@@ -110,7 +118,12 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
     cannot change a finalist's correlations (same seeds), so it only screens them.
 
     Writes ``RUN/selection.json`` (every candidate's measurements, the scores and the
-    choice) and returns it. ``workers`` processes evaluate candidates in parallel.
+    choice; a measure that could not be taken, NaN in the result, is ``null`` there) and
+    returns it. ``workers`` processes evaluate candidates in parallel.
+
+    Raises:
+        ValueError: no candidate could be scored (too few trajectories of >= ``min_steps``
+            in ``steps``-step simulations); nothing is written.
     """
     import time
 
@@ -121,6 +134,8 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
         raise ValueError(f"workers={workers}; need >= 1")
     if finalists is not None and finalists < 1:
         raise ValueError(f"finalists={finalists}; need >= 1 (or None: every candidate)")
+    if min_steps < 0:
+        raise ValueError(f"min_steps={min_steps}; need >= 0")
     every = candidates(run)
     cands = [(n, p) for n, p in every if n >= min_transitions]
     if not cands:
@@ -145,7 +160,13 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
                      **{k: rep[k] for k in ("rho_c1_speed", "rho_c2_time_gap", "rho_c2_time_gap_all",
                                             "rho_c3_accel_std", "success_rate_controlled",
                                             "trajectories")}})
-    top = sorted(rows, key=lambda r: (r["score"], r["transitions"]), reverse=True)[:k_final]
+    if not any(math.isfinite(r["score"]) for r in rows):  # nothing to choose from: choose nothing
+        found = ", ".join(f"{r['transitions']}: {r['trajectories']}" for r in rows)
+        raise ValueError(f"no checkpoint could be scored: the correlations need trajectories of "
+                         f">= {min_steps} steps and the {steps}-step simulations on seeds "
+                         f"{list(seeds)} gave too few (by transitions: {found}); raise --steps, "
+                         "lower --min-steps or add --seeds")
+    top = sorted(rows, key=_rank, reverse=True)[:k_final]
     uni = _map(_universality_one, [(r["path"], *args) for r in top], workers, tick)
     for r, u in zip(top, uni):
         r.update(finalist=True, universality_mean_gain=u["universality_mean_gain"],
@@ -153,7 +174,7 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
     for r in rows:
         r["eligible"] = _eligible(r)
     pool_rows = [r for r in top if r["eligible"]] or top
-    best = max(pool_rows, key=lambda r: (r["score"], r["transitions"]))
+    best = max(pool_rows, key=_rank)
     with atomic_path(run / "policy_selected.zip", suffix=".zip") as tmp:
         shutil.copyfile(best["path"], tmp)
     result = {"seeds": [int(s) for s in seeds], "density": float(density),
@@ -164,5 +185,5 @@ def select_checkpoint(run: str | Path, seeds: list[int], *, density: float = 400
                       f"{k_final}; candidates with >= {min_transitions} transitions",
               "candidates": rows, "chosen": best["transitions"], "chosen_path": best["path"],
               "wall_time_s": time.perf_counter() - t0, "workers": int(workers)}
-    write_json(run / "selection.json", result)
+    write_json(run / "selection.json", json_safe(result))  # strict JSON: NaN as null
     return result

@@ -34,6 +34,7 @@ __all__ = [
     "behaviour_correlations",
     "cell_metrics",
     "json_float",
+    "json_safe",
     "leader_near",
     "quantile_rows",
     "time_gap_counts",
@@ -49,6 +50,23 @@ def json_float(x: Any) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every NaN/inf float (nested in dicts, lists, tuples, arrays) as ``None``.
+
+    ``json.dumps`` writes NaN as a bare ``NaN``, which strict JSON parsers reject; every
+    JSON report of ``charsim eval`` goes through this first (a null: not measured).
+    """
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, float | np.floating):
+        return json_float(obj)
+    return obj
 
 
 def leader_near(steps: pd.DataFrame) -> pd.Series:

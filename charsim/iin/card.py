@@ -18,7 +18,7 @@ import yaml
 from charsim import __version__
 from charsim.errors import ModelError
 from charsim.io import atomic_path, write_json, write_text
-from charsim.cards import cpu_name, ship_main
+from charsim.cards import cpu_name, num, ship_main
 
 
 def build_card(run: Path, command: str) -> dict[str, Any]:
@@ -60,8 +60,8 @@ def card_markdown(card: dict[str, Any]) -> str:
     ev = card["held_out"]
     rows = "\n".join(
         f"| {r['l']} | {r['accuracy_mean']:.4f} ± {3 * r['accuracy_std']:.4f} | {r['prior_accuracy_mean']:.4f} "
-        f"| {r['mse_ratio']:.3f} | {', '.join(f'{v:.2f}' for v in r['r2'])} "
-        f"| {r['sigma_mae']:.3f} ({r['sigma_mae_prior']:.3f}) |" for r in ev["by_length"])
+        f"| {num(r['mse_ratio'], '.3f')} | {', '.join(num(v, '.2f') for v in r['r2'])} "
+        f"| {num(r['sigma_mae'], '.3f')} ({num(r['sigma_mae_prior'], '.3f')}) |" for r in ev["by_length"])
     robust = "\n".join(f"| {r['noise']:g} | {r['accuracy_mean']:.4f} ± {3 * r['accuracy_std']:.4f} |"
                        for r in ev["robustness"])
     bar = "\n".join(f"- {'met' if v else '**not met**'}: `{k}`" for k, v in ev["bar"].items())

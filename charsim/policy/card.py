@@ -20,7 +20,7 @@ import yaml
 
 from charsim import __version__
 from charsim.errors import ModelError
-from charsim.cards import cpu_name, ship_main
+from charsim.cards import cpu_name, num, ship_main
 from charsim.io import atomic_path, write_json, write_text
 
 
@@ -96,12 +96,12 @@ Seeds {ev['seeds']} (never used in training), {ev['density']:g} veh/h per entry,
 
 | measure | value | bar | |
 |---|---|---|---|
-| Spearman rho(c_mu_1 speed weight, mean speed) | {ev['rho_c1_speed']:.3f} | >= 0.5 | {ok('rho_c1_speed>=0.5')} |
-| Spearman rho(c_mu_2 safety weight, mean time gap while moving) | {ev['rho_c2_time_gap']:.3f} | >= 0.3 | {ok('rho_c2_time_gap>=0.3')} |
-{_all_steps_row(ev)}| Spearman rho(c_mu_3 comfort weight, accel std) | {ev['rho_c3_accel_std']:.3f} | <= -0.3 | {ok('rho_c3_accel_std<=-0.3')} |
-| return gain, conditioned on c vs random c' ({ev['universality_pairs']} pairs) | {ev['universality_mean_gain']:.3f} [95% CI {lo:.3f}, {hi:.3f}] | CI > 0 | {ok('universal_ci_above_0')} |
-| controlled vehicles reaching their exit without crash/teleport | {ev['success_rate_controlled']:.3f} | >= 0.95 | {ok('success>=0.95')} |
-| collision rate: policy / SUMO's own drivers | {ev['collision_rate_controlled']:.3f} / {ev['collision_rate_background']:.3f} | | |
+| Spearman rho(c_mu_1 speed weight, mean speed) | {num(ev['rho_c1_speed'], '.3f')} | >= 0.5 | {ok('rho_c1_speed>=0.5')} |
+| Spearman rho(c_mu_2 safety weight, mean time gap while moving) | {num(ev['rho_c2_time_gap'], '.3f')} | >= 0.3 | {ok('rho_c2_time_gap>=0.3')} |
+{_all_steps_row(ev)}| Spearman rho(c_mu_3 comfort weight, accel std) | {num(ev['rho_c3_accel_std'], '.3f')} | <= -0.3 | {ok('rho_c3_accel_std<=-0.3')} |
+| return gain, conditioned on c vs random c' ({ev['universality_pairs']} pairs) | {num(ev['universality_mean_gain'], '.3f')} [95% CI {num(lo, '.3f')}, {num(hi, '.3f')}] | CI > 0 | {ok('universal_ci_above_0')} |
+| controlled vehicles reaching their exit without crash/teleport | {num(ev['success_rate_controlled'], '.3f')} | >= 0.95 | {ok('success>=0.95')} |
+| collision rate: policy / SUMO's own drivers | {num(ev['collision_rate_controlled'], '.3f')} / {num(ev['collision_rate_background'], '.3f')} | | |
 
 Bar met: {'yes' if ev['bar_met'] else 'no'}. Reproduce with `make models`.
 """
@@ -112,14 +112,14 @@ def _all_steps_row(ev: dict[str, Any]) -> str:
     if "rho_c2_time_gap_all" not in ev:
         return ""
     return (f"| same, time gap over every step (stopped too, gap / 0.1 m/s) | "
-            f"{ev['rho_c2_time_gap_all']:.3f} | (reported only) | |\n")
+            f"{num(ev['rho_c2_time_gap_all'], '.3f')} | (reported only) | |\n")
 
 
 def _gain(r: dict[str, Any]) -> str:
     if r.get("universality_ci95") is None:
         return "— (not a finalist)"
     lo, hi = r["universality_ci95"]
-    return f"{r['universality_mean_gain']:.2f} [{lo:.2f}, {hi:.2f}]"
+    return f"{num(r['universality_mean_gain'], '.2f')} [{num(lo, '.2f')}, {num(hi, '.2f')}]"
 
 
 def _selection_md(card: dict[str, Any]) -> str:
@@ -128,9 +128,10 @@ def _selection_md(card: dict[str, Any]) -> str:
         return ""
     rows = "\n".join(
         f"| {r['transitions']:,}{' (chosen)' if r['transitions'] == sel['chosen'] else ''} | "
-        f"{r['rho_c1_speed']:.3f} | {r['rho_c2_time_gap']:.3f} | {r['rho_c3_accel_std']:.3f} | "
+        f"{num(r['rho_c1_speed'], '.3f')} | {num(r['rho_c2_time_gap'], '.3f')} | "
+        f"{num(r['rho_c3_accel_std'], '.3f')} | "
         f"{_gain(r)} | "
-        f"{r['success_rate_controlled']:.3f} | {r['score']:+.3f} |" for r in sel["candidates"])
+        f"{num(r['success_rate_controlled'], '.3f')} | {num(r['score'], '+.3f')} |" for r in sel["candidates"])
     return f"""## Checkpoint selection
 
 `charsim eval checkpoints` measured the checkpoints on validation seeds {sel['seeds']} (neither

@@ -25,7 +25,7 @@ import pandas as pd
 import torch
 import yaml
 
-from charsim.errors import ConfigError
+from charsim.errors import ConfigError, ModelError
 from charsim.estimators import IRC, VI, Estimator, IINEstimator, PolicyLikelihood
 from charsim.evaluation.paper.config import (
     FAMILY_BOX,
@@ -35,6 +35,7 @@ from charsim.evaluation.paper.config import (
     PaperConfig,
     quick_train_config,
 )
+from charsim.evaluation.metrics import json_safe
 from charsim.evaluation.paper.markdown import goals_of, report_markdown
 from charsim.evaluation.paper.scoring import HeldOut, accuracy_stats, binned, estimate_records
 from charsim.evaluation.paper.timing import interleaved_speedup, latency, online_update
@@ -121,7 +122,7 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
     check_out_dir(out, overwrite)
     t0 = time.time()
     torch_threads = torch.get_num_threads()
-    nets, base_train = _check_inputs(cfg, train, held_out, lstm, ff, train_config)
+    nets, base_train = _check_inputs(cfg, train, held_out, lstm, ff, train_config, policy)
 
     # training data is needed by the figures and by a Table 1 IIN that is not given
     need_train = cfg.figures or any(net is None for net in nets.values())
@@ -182,9 +183,12 @@ def paper_report(out: str | Path, cfg: PaperConfig | None = None, *, train: str 
 
 def _check_inputs(cfg: PaperConfig, train: str | Path | None, held_out: str | Path | None,
                   lstm: str | Path | None, ff: str | Path | None,
-                  train_config: IINTrainConfig | None) -> tuple[dict[str, IINNet | None], IINTrainConfig]:
+                  train_config: IINTrainConfig | None, policy: str | Path | None = None
+                  ) -> tuple[dict[str, IINNet | None], IINTrainConfig]:
     """Validate the inputs before the first long job; the main IINs found (``None``: to
     train) and the base training config."""
+    from charsim.policy.controller import load_policy
+
     for p, what in ((train, "training dataset"), (held_out, "held-out dataset")):
         if p is not None and not Path(p).is_file():
             raise ConfigError(f"{what} '{p}' not found; make one with 'charsim data generate'")
@@ -212,6 +216,13 @@ def _check_inputs(cfg: PaperConfig, train: str | Path | None, held_out: str | Pa
                 check_compatible(net, h0.ts.obs_dim, h0.ts.act_dim, source=f"held-out dataset '{held_out}'")
     if train is not None:
         read_pairs(train)
+    if policy is not None:  # loadable and made for these spaces, not only present
+        load_policy(policy)
+    elif held_out is not None:  # the policy that drove the held-out data (its metadata)
+        drove = ((h0.meta.get("config") or {}).get("control") or {}).get("model")
+        if drove and not Path(drove).is_file():
+            raise ModelError(f"policy model '{drove}' of held-out dataset '{held_out}' (its "
+                             "metadata) does not exist; give the policy that drove it with --policy")
     return nets, base_train
 
 
@@ -428,7 +439,7 @@ def _write(run: _Run, tables: dict[str, pd.DataFrame], t1_rows: list[dict[str, A
                "table1": t1_rows,
                "wall_time_s": round(time.time() - t0, 1), "files": files + ["summary.json"],
                "trained": run.trained, "environment": env, "quick": cfg.quick}
-    write_json(tmp / "summary.json", summary)
+    write_json(tmp / "summary.json", json_safe(summary))  # strict JSON: NaN as null
     return summary
 
 
