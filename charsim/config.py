@@ -407,7 +407,11 @@ def load_config(path: str | Path) -> ScenarioConfig:
     Raises:
         ConfigError: missing file, malformed YAML, not a mapping, unknown key or bad value.
     """
-    return build_config(read_yaml_mapping(path, "config file"), source=str(Path(path)))
+    p = Path(path)
+    if not p.exists() and str(path) in example_scenarios():
+        raise ConfigError(f"config file '{path}' does not exist; '{path}' is a shipped scenario's "
+                          f"name: resolve_scenario('{path}') takes names and files")
+    return build_config(read_yaml_mapping(path, "config file"), source=str(p))
 
 
 def override(cfg: ScenarioConfig, **dotted: Any) -> ScenarioConfig:

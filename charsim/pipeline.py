@@ -12,17 +12,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from charsim.config import ScenarioConfig
+from charsim.config import ScenarioConfig, as_config
 from charsim.controllers import Controller
 from charsim.iin.live import LiveInference
 from charsim.session import Session
 from charsim.sim.backend import Connection
 
 
-def build_session(cfg: ScenarioConfig, controller: Controller | None = None,
+def build_session(cfg: ScenarioConfig | dict[str, Any], controller: Controller | None = None,
                   record: bool = True, inference: LiveInference | None = None,
                   connection: Connection | None = None, stride: int = 1) -> Session:
-    """A session for ``cfg``: its controller (or ``controller``) and, when
+    """A session for ``cfg`` (a scenario, or a dict of its fields as the envs take): its
+    controller (or ``controller``) and, when
     ``cfg.inference.enabled`` (or given ``inference``), the observer + online IIN hook
     under the name ``"inference"``. ``connection`` / ``stride``: run on a SUMO someone
     else started (see :class:`~charsim.session.Session`).
@@ -30,6 +31,7 @@ def build_session(cfg: ScenarioConfig, controller: Controller | None = None,
     Raises:
         ConfigError: the IIN model cannot be loaded or does not fit the scenario.
     """
+    cfg = as_config(cfg, source="build_session config")
     session = Session(cfg, controller=controller, record=record, connection=connection,
                       stride=stride)
     if inference is None and cfg.inference.enabled:

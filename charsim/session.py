@@ -31,7 +31,7 @@ import pandas as pd
 from charsim import io, schema, spaces
 from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
-from charsim.errors import ConfigError
+from charsim.errors import ConfigError, SimulationError
 from charsim.parallel import threads_limited
 from charsim.records import CHUNK_STEPS, RecordTable
 from charsim.sim.backend import Connection
@@ -108,6 +108,7 @@ class Session:
         self._index = 0
         self._wall = 0.0
         self._started = False
+        self._closed = False
         self._speed_sum = 0.0
         self._speed_n = 0
         self._return: dict[str, float] = {}
@@ -131,6 +132,9 @@ class Session:
             attach(self)
 
     def start(self) -> Session:
+        if self._closed:  # its SUMO is gone and its records may be saved: no second life
+            raise SimulationError("this session is closed (its SUMO was stopped); build a new "
+                                  "one to run again")
         if not self._started:
             if self.threads is not None and self._threads_cm is None:
                 self._threads_cm = threads_limited(self.threads)
@@ -145,7 +149,9 @@ class Session:
         return self
 
     def close(self) -> None:
-        """Stop SUMO (every exit path; a co-simulation's SUMO too)."""
+        """Stop SUMO (every exit path; a co-simulation's SUMO too). The session cannot run
+        again after it (:meth:`start` and :meth:`step` raise); :meth:`save` still works."""
+        self._closed = True
         try:
             self.world.close()
         finally:
@@ -156,7 +162,8 @@ class Session:
     def leave(self) -> None:
         """End the simulation normally: leave SUMO (in a co-simulation: its lockstep, without
         waiting for the other clients). :meth:`save` does it first, so no other client
-        waits while the run directory is written."""
+        waits while the run directory is written. The session cannot run again after it."""
+        self._closed = True
         self.world.leave()
 
     def __enter__(self) -> Session:

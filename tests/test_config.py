@@ -16,6 +16,7 @@ from charsim.config import (
     example_scenarios,
     load_config,
     override,
+    resolve_scenario,
 )
 from charsim.errors import CharsimError, ConfigError
 
@@ -442,3 +443,10 @@ def test_resolve_scenario_takes_a_file_or_a_shipped_name(tmp_path: Path) -> None
         resolve_scenario("nope")
     with pytest.raises(ConfigError, match="missing.yaml"):
         resolve_scenario(tmp_path / "missing.yaml")  # a path that is not there: named
+
+
+def test_load_config_of_a_shipped_name_points_at_resolve_scenario() -> None:
+    with pytest.raises(ConfigError, match=r"shipped scenario's name: resolve_scenario\('dense'\)"):
+        load_config("dense")
+    assert resolve_scenario("dense").demand.density == load_config(
+        example_scenarios()["dense"]).demand.density

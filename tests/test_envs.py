@@ -67,6 +67,35 @@ def test_episode_ends_with_outcome_and_reward_adds_up(env) -> None:
 def test_bad_character_option_is_rejected(env) -> None:
     with pytest.raises(ConfigError, match="3 values"):
         env.reset(seed=0, options={"character": {"mu": [0.1, 0.2], "sigma": [0, 0]}})
+    # outside the scenario's box [0, 1]^3 x [0, 0.2]^3: the policy would see it clipped
+    for ch in ({"mu": [5, 5, 5], "sigma": [0, 0, 0]}, {"mu": [0.5, 0.5, 0.5], "sigma": [0.3, 0, 0]}):
+        with pytest.raises(ConfigError, match=r"outside the scenario's character space"):
+            env.reset(seed=0, options={"character": ch})
+
+
+def test_step_after_the_end_says_reset_and_every_observation_is_a_new_array(env) -> None:
+    obs0, _ = env.reset(seed=2)
+    seen = [obs0]
+    while True:
+        obs, _, term, trunc, _ = env.step(np.array([0.5, 0.0], np.float32))
+        assert all(obs is not o for o in seen)  # the terminal one too
+        seen.append(obs)
+        if term or trunc:
+            break
+    with pytest.raises(RuntimeError, match=r"episode has ended .* call reset\(\)"):
+        env.step(np.array([0.5, 0.0], np.float32))
+    env.reset(seed=3)  # and a reset starts the next one
+    env.step(np.array([0.0, 0.0], np.float32))
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [
+    ({"max_episode_steps": 0}, "max_episode_steps=0"), ({"warmup_s": -5}, "warmup_s=-5"),
+])
+def test_bad_env_arguments_are_config_errors(kwargs: dict, needle: str) -> None:
+    with pytest.raises(ConfigError, match=needle):
+        RoundaboutEnv({}, **kwargs)
+    with pytest.raises(ConfigError, match="max_agents=0"):
+        RoundaboutParallelEnv({}, max_agents=0)
 
 
 def test_parallel_env_passes_api_test_and_agents_come_and_go() -> None:

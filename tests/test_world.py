@@ -562,3 +562,45 @@ def test_sumo_errors_cover_traci_whichever_module_was_imported_first(first: str)
             "assert c.FatalTraCIError in t\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
+
+
+def test_actions_beyond_the_action_space_are_clipped_and_recorded_so() -> None:
+    """[-1, 1]^2 is the action space: an action of 50 would command ~130 m/s^2 (it drove
+    27 m/s on a 13.9 m/s road); it acts, and is recorded, as 1."""
+
+    class Wild:
+        name, drives = "wild", True
+
+        def reset(self, seed: int) -> None:
+            pass
+
+        def act(self, ob: Observation) -> np.ndarray:
+            return np.tile(np.array([50.0, -7.0], np.float32), (len(ob), 1))
+
+    cfg = make_cfg(sim={"steps": 300}, demand={"density": 600, "controlled_share": 1.0},
+                   control={"guard": "none"})
+    with Session(cfg, controller=Wild()) as s:
+        for _ in s.steps():
+            pass
+        steps = s.steps_frame()
+        vmax = s.world._vmax  # noqa: SLF001
+    assert len(steps) > 100
+    assert steps["act_0"].max() == 1.0 and steps["act_1"].min() == -1.0
+    assert steps["speed"].max() <= vmax + 1e-6
+
+
+def test_a_closed_session_says_so_and_build_session_takes_a_dict() -> None:
+    from charsim.pipeline import build_session
+
+    s = build_session({"sim": {"steps": 20}, "inference": {"enabled": False}})
+    assert s.cfg.sim.steps == 20
+    with s:
+        for _ in s.steps():
+            pass
+    for again in (s.step, s.start):
+        with pytest.raises(SimulationError, match="this session is closed"):
+            again()
+    from charsim.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sim.stepz"):
+        build_session({"sim": {"stepz": 20}})

@@ -26,8 +26,11 @@ from charsim.sim.world import World
 from charsim.types import CharacterParams
 
 
-def parse_character(obj: Any, n: int) -> CharacterParams:
-    """Character from ``{"mu": [...], "sigma": [...]}`` or a ``CharacterParams``."""
+def parse_character(obj: Any, n: int, box: tuple[float, float, float, float] | None = None
+                    ) -> CharacterParams:
+    """Character from ``{"mu": [...], "sigma": [...]}`` or a ``CharacterParams``; with
+    ``box`` = (low, high, sigma_low, sigma_high) each value must lie in the scenario's
+    character space (the policy sees it clipped to that box, the reward would not be)."""
     if isinstance(obj, CharacterParams):
         mu, sigma = obj
     elif isinstance(obj, dict) and "mu" in obj:
@@ -40,6 +43,12 @@ def parse_character(obj: Any, n: int) -> CharacterParams:
         raise ConfigError(f"character needs {n} values for mu and sigma, got {mu.size} and {sigma.size}")
     if not (np.isfinite(mu).all() and np.isfinite(sigma).all()) or (sigma < 0).any():
         raise ConfigError(f"character mu={mu.tolist()} sigma={sigma.tolist()}: need finite, sigma >= 0")
+    if box is not None:
+        lo, hi, slo, shi = box
+        if (mu < lo).any() or (mu > hi).any() or (sigma < slo).any() or (sigma > shi).any():
+            raise ConfigError(f"character mu={mu.tolist()} sigma={sigma.tolist()}: outside the "
+                              f"scenario's character space, mu in [{lo:g}, {hi:g}] and sigma in "
+                              f"[{slo:g}, {shi:g}] (character.low/high/sigma_low/sigma_high)")
     return CharacterParams(mu, sigma)
 
 
@@ -57,6 +66,10 @@ class RoundaboutEnv(gym.Env):
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
                  warmup_s: float = 20.0, max_episode_steps: int = 600) -> None:
+        if not (np.isfinite(warmup_s) and warmup_s >= 0):
+            raise ConfigError(f"warmup_s={warmup_s}; need a number of seconds >= 0")
+        if int(max_episode_steps) != max_episode_steps or max_episode_steps < 1:
+            raise ConfigError(f"max_episode_steps={max_episode_steps}; need an integer >= 1")
         cfg = as_config(config, source="env config")
         demand = cfg.demand.model_copy(update={"controlled_share": 0.0, "controlled_count": None,
                                                "max_controlled": None})
@@ -76,6 +89,7 @@ class RoundaboutEnv(gym.Env):
         self.ego: str | None = None
         self._last_obs: np.ndarray | None = None
         self._t = 0
+        self._over = False
         self._episode = 0
 
     def _ego_obs(self) -> np.ndarray:
@@ -93,7 +107,10 @@ class RoundaboutEnv(gym.Env):
         if seed is None:
             seed = int(self.np_random.integers(2**31 - 1))
         options = options or {}
-        ch = parse_character(options["character"], self.n_char) if "character" in options else None
+        c = self.cfg.character
+        ch = (parse_character(options["character"], self.n_char,
+                              (c.low, c.high, c.sigma_low, c.sigma_high))
+              if "character" in options else None)
         self.world.start(seed=seed)
         self.world.run_to(self.warmup_steps)
         self.ego = self.world.insert(options.get("route"), controlled=True, character=ch)
@@ -105,6 +122,7 @@ class RoundaboutEnv(gym.Env):
         else:
             raise ConfigError("the ego vehicle could not enter within 60 s; lower the density")
         self._t = 0
+        self._over = False
         obs = self._ego_obs()
         return obs, self._info(None)
 
@@ -119,6 +137,9 @@ class RoundaboutEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.ego is None:
             raise RuntimeError("call reset() before step()")
+        if self._over:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset() "
+                               "before step()")
         a = np.asarray(action, dtype=np.float32).reshape(1, spaces.ACTION_DIM)
         self.world.act([self.ego], a)
         tr = self.world.advance()
@@ -127,7 +148,8 @@ class RoundaboutEnv(gym.Env):
             raise RuntimeError("ego vehicle vanished without an outcome")
         terminated = bool(tr.done[0])
         truncated = (not terminated) and self._t >= self.max_episode_steps
-        obs = self._ego_obs()
+        self._over = terminated or truncated
+        obs = self._ego_obs().copy()  # a new array each step, the terminal one too
         return obs, float(tr.reward[0]), terminated, truncated, self._info(tr)
 
     def close(self) -> None:

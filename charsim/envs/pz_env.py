@@ -18,8 +18,8 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from charsim import spaces
-from charsim.config import ScenarioConfig
-from charsim.config import as_config
+from charsim.config import ScenarioConfig, as_config
+from charsim.errors import ConfigError
 from charsim.sim.world import World
 from charsim.types import Observation
 
@@ -37,6 +37,9 @@ class RoundaboutParallelEnv(ParallelEnv):
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
                  max_agents: int = 8, max_cycles: int = 2000) -> None:
+        for name, v in (("max_agents", max_agents), ("max_cycles", max_cycles)):
+            if int(v) != v or v < 1:
+                raise ConfigError(f"{name}={v}; need an integer >= 1")
         cfg = as_config(config, source="env config")
         demand = cfg.demand.model_copy(update={"max_controlled": int(max_agents)})
         self.cfg = cfg.model_copy(update={"demand": demand})

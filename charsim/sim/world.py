@@ -397,10 +397,14 @@ class World:
         self._retired.append(vid)
 
     def act(self, ids: list[str], actions: np.ndarray) -> None:
-        """Set the actions of controlled vehicles (normalised, shape (len(ids), 2))."""
+        """Set the actions of controlled vehicles (normalised, shape (len(ids), 2); values
+        outside [-1, 1] are clipped to it)."""
         actions = np.asarray(actions, dtype=np.float32).reshape(len(ids), spaces.ACTION_DIM)
         if not np.isfinite(actions).all():
             raise ValueError("actions contain NaN or inf")
+        # the action space is [-1, 1]^2: beyond it the acceleration would exceed the vType's
+        # limits (an action of 50 drove 27 m/s on a 13.9 m/s road); clipped, and recorded so
+        actions = np.clip(actions, spaces.ACTION_LOW, spaces.ACTION_HIGH)
         acc = spaces.decode_accel(actions[:, 0], self._accel_max, self._decel_max).tolist()
         lane = spaces.decode_lane(actions[:, 1]).tolist()
         self._act_ids = list(ids)
