@@ -98,9 +98,14 @@ def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path) -> None
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)
+    before = {p.name for p in (run / "checkpoints").glob("step_*.zip")}
     summary = train_policy(None, run, resume=True, steps=600)
     assert summary["steps"] == 600
     assert int((run / "checkpoints" / "steps.txt").read_text()) == 600
+    # every 200 transitions, counted from the run's start: one new snapshot (not one a step
+    # from 400 on, as when the count started again at the resume)
+    made = sorted({p.name for p in (run / "checkpoints").glob("step_*.zip")} - before)
+    assert made == ["step_00000600.zip"], made
     with pytest.raises(ConfigError, match="already has 600"):
         train_policy(None, run, resume=True, steps=500)
 

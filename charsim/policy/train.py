@@ -122,7 +122,8 @@ def load_train_config(path: str | Path | None, **overrides: Any) -> TrainConfig:
 class _Progress:
     """SB3 callback: progress reports, periodic checkpoints, Ctrl-C-safe state."""
 
-    def __init__(self, out: Path, every: int, report: Callable[[dict[str, Any]], None] | None) -> None:
+    def __init__(self, out: Path, every: int, report: Callable[[dict[str, Any]], None] | None,
+                 start: int = 0) -> None:
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -135,7 +136,9 @@ class _Progress:
         self.out = out
         self.every = every
         self.report = report
-        self.next_ckpt = every
+        # the next multiple of ``every`` after ``start`` (a resumed run has transitions already:
+        # counting from ``every`` again saved a snapshot at each step until it caught up)
+        self.next_ckpt = (start // every + 1) * every
         self.returns: list[float] = []
         self.outcomes: dict[str, int] = {}
 
@@ -244,9 +247,9 @@ def train_policy(tcfg: TrainConfig | None, out: str | Path, resume: bool = False
     except BaseException:
         env.close()
         raise
-    prog = _Progress(out, tcfg.checkpoint_every, report)
-    t0 = time.time()
     start_steps = model.num_timesteps
+    prog = _Progress(out, tcfg.checkpoint_every, report, start=start_steps)
+    t0 = time.time()
     interrupted = False
     try:
         if tcfg.steps <= start_steps:
