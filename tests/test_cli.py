@@ -16,16 +16,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
 from pandas.testing import assert_frame_equal
-from typer.testing import CliRunner, Result
+from typer.testing import Result
 
 import charsim
-from charsim.cli.app import app
 from charsim import spaces
 from charsim.config import ScenarioConfig, example_scenarios, load_config, override
 from charsim.controllers import CONTROLLERS
 from charsim.errors import CharsimError
+from tests.cli_helpers import invoke, stderr_of
 
 RUN_FILES = {"config.yaml", "steps.parquet", "vehicles.parquet", "summary.json",
              "estimates.parquet", "estimates.png", "tracks.parquet"}  # the shipped scenarios run the online IIN
@@ -47,19 +46,6 @@ SUMMARY_KEYS = {
     "steps", "sim_time_s", "seed", "controller", "scenario",
 }
 
-runner = CliRunner()
-
-
-def invoke(*args: str) -> Result:
-    return runner.invoke(app, list(args))
-
-
-def stderr_of(result: Result) -> str:
-    """stderr alone where this click version separates it, else the mixed output."""
-    try:
-        return result.stderr
-    except ValueError:  # click < 8.2 without mix_stderr=False
-        return result.output
 
 
 def stdout_of(result: Result) -> str:

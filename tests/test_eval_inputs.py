@@ -17,23 +17,9 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import Result
-from typer.testing import CliRunner
 
-from charsim.cli.app import app
+from tests.cli_helpers import invoke, stderr_of
 from tests.procs import pairs_frame
-
-runner = CliRunner()
-
-
-def invoke(*args: str) -> Result:
-    return runner.invoke(app, list(args))
-
-
-def stderr_of(result: Result) -> str:
-    try:
-        return result.stderr
-    except ValueError:  # click < 8.2 mixes the streams
-        return result.output
 
 
 def error_line(result: Result) -> str:

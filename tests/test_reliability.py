@@ -14,26 +14,13 @@ from pathlib import Path
 
 import pytest
 import typer
-from typer.testing import CliRunner, Result
-
-from charsim.cli.app import app
 from charsim.cli.common import errors_to_exit, fail
+from typer.testing import Result
+
 from charsim.errors import ConfigError, OutputError
 from charsim.io import check_out_dir, check_out_file
+from tests.cli_helpers import invoke, stderr_of
 from tests.procs import pairs_frame
-
-runner = CliRunner()
-
-
-def invoke(*args: str) -> Result:
-    return runner.invoke(app, list(args))
-
-
-def stderr_of(result: Result) -> str:
-    try:
-        return result.stderr
-    except ValueError:  # click < 8.2 mixes the streams
-        return result.output
 
 
 def stdout_of(result: Result) -> str:
