@@ -34,8 +34,7 @@ import numpy as np
 import torch
 
 from charsim.character import CharacterSpace
-from charsim.errors import ConfigError
-from charsim.estimators.base import Estimator, register_estimator
+from charsim.estimators.base import Estimator, check_int, check_number, register_estimator
 from charsim.estimators.likelihood import DecisionGroups, PolicyLikelihood, segment_sum
 from charsim.estimators.reparam import check_reparam, rsample
 
@@ -43,9 +42,7 @@ SIGMA_FLOOR = 1e-3  # [-] smallest c_sigma searched in sampled mode (the samples
 
 
 def _check_int(name: str, v: Any, low: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
-        raise ConfigError(f"{name}={v!r}; need an integer >= {low}")
-    return int(v)
+    return check_int(name, v, low)
 
 
 def policy_fit_setup(est: Estimator, *, k: Any, lr: Any, samples: Any, chunk: Any, seed: Any,
@@ -89,13 +86,7 @@ def ascend_keep_best(th: torch.Tensor, objective: Any, k: int,
 
 
 def _check_pos(name: str, v: Any) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name}={v!r}; need a number > 0") from None
-    if not math.isfinite(f) or f <= 0:
-        raise ConfigError(f"{name}={v!r}; need a finite number > 0")
-    return f
+    return check_number(name, v, 0.0, strict=True)
 
 
 @register_estimator("irc")

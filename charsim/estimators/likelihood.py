@@ -39,6 +39,7 @@ import torch
 from charsim import spaces
 from charsim.character import CharacterSpace
 from charsim.errors import ConfigError
+from charsim.estimators.base import check_number
 
 MODES = ("expected", "sampled")
 
@@ -116,13 +117,13 @@ class PolicyLikelihood:
                  model_noise: float = 0.05, mode: str = "expected") -> None:
         from charsim.policy.controller import load_policy
 
-        noise_act = noise_obs if noise_act is None else noise_act
-        for nm, v in (("noise_obs", noise_obs), ("noise_act", noise_act)):
-            if not math.isfinite(float(v)) or float(v) < 0:
-                raise ConfigError(f"{nm}={v!r}; need a finite noise std >= 0 [normalised units]")
-        if not math.isfinite(float(model_noise)) or float(model_noise) <= 0:
-            raise ConfigError(f"model_noise={model_noise!r}; need a finite std > 0 [normalised action units]")
-        if mode not in MODES:
+        noise_obs = check_number("noise_obs", noise_obs, 0.0, strict=False, what="noise std",
+                                 unit="normalised units")
+        noise_act = noise_obs if noise_act is None else check_number(
+            "noise_act", noise_act, 0.0, strict=False, what="noise std", unit="normalised units")
+        model_noise = check_number("model_noise", model_noise, 0.0, strict=True, what="std",
+                                   unit="normalised action units")
+        if not isinstance(mode, str) or mode not in MODES:
             raise ConfigError(f"mode={mode!r} is unknown; valid: {', '.join(MODES)}")
         model = load_policy(policy) if policy is None or isinstance(policy, str | Path) else policy
         self.model = model

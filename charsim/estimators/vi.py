@@ -173,11 +173,10 @@ class VI(Estimator):
 
     # ---- online (per point) ---------------------------------------------------------------
 
-    def reset(self, batch: int) -> None:
-        if self.per != "point":
-            raise NotImplementedError("VI per='trajectory' is not online; use estimate() or per='point'")
-        if batch < 1:
-            raise ValueError(f"batch={batch}; need >= 1 windows")
+    def _not_online(self) -> str:
+        return "VI per='trajectory' is not online; use estimate() or per='point'"
+
+    def _reset(self, batch: int) -> None:
         n, d = self.space.n, self.in_dim
         self._online = {
             "sum": np.zeros((batch, 2 * n)),   # finished points' (mean, std) sums
@@ -188,22 +187,19 @@ class VI(Estimator):
             "cur": np.zeros((batch, 2 * n)),    # open point's current estimate
         }
 
-    def step(self, x_t: Any, valid: Any = None,
-             decision: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    def _step(self, xt: np.ndarray, valid: np.ndarray | None,
+              decision: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Feed one step; a decision step (or a window's first valid step) opens a new point.
 
-        The open point is re-fitted with the actions seen so far, so after the last step the
-        estimate equals :meth:`estimate` on the same window.
+        ``decision=None``: every step is a decision (as in :meth:`estimate`). The open point
+        is re-fitted with the actions seen so far, so after the last step the estimate
+        equals :meth:`estimate` on the same window.
         """
         st = self._online
-        if st is None:
-            raise RuntimeError("call reset(batch) before step()")
+        assert st is not None  # reset() ran
         b = len(st["done"])
-        xt = np.asarray(x_t, dtype=np.float32)
-        if xt.shape != (b, self.in_dim):
-            raise ValueError(f"step input has shape {xt.shape}; need (B, D) = {(b, self.in_dim)}")
-        v = np.ones(b, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-        dec = np.ones(b, dtype=bool) if decision is None else np.asarray(decision, dtype=bool)
+        v = np.ones(b, dtype=bool) if valid is None else valid
+        dec = np.ones(b, dtype=bool) if decision is None else decision
         opens = v & (dec | (st["cnt"] == 0))
         close = opens & (st["cnt"] > 0)
         st["sum"][close] += st["cur"][close]
