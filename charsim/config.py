@@ -232,7 +232,8 @@ class InferenceConfig(_Model):
     """Online character inference (the IIN) during a run."""
 
     enabled: bool = False
-    """Run the observer and the online IIN for every controlled vehicle each step."""
+    """Run the observer and the online IIN each step for every vehicle ``observer.targets``
+    names (default ``all``: SUMO's drivers and other clients' vehicles too)."""
     model: str | None = None
     """IIN model (a directory from ``charsim train iin`` or its ``iin.pt``); ``None`` = shipped LSTM."""
     window: int | None = Field(None, ge=1)

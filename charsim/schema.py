@@ -11,8 +11,9 @@ Tables (see also ``docs/formats.md``):
 - **dataset** (``charsim data generate``): :func:`dataset_schema` — the step columns plus
   ``traj_id``, ``episode``, ``density``, ``mode`` and ``outcome``, with metadata
   (:func:`read_metadata`).
-- **estimates** (``estimates.parquet`` of a run, ``charsim infer``): ``step``, ``time``,
-  ``vehicle_id``, :func:`mu_hat_cols`, :func:`sigma_hat_cols` (a run's: and ``kind``).
+- **estimates** (``estimates.parquet`` of a run): ``step``, ``time``, ``vehicle_id``,
+  ``kind``, :func:`mu_hat_cols`, :func:`sigma_hat_cols`; ``charsim infer``'s: ``traj_id``,
+  ``vehicle_id``, ``step``, then the same estimate columns.
 - **tracks** (``tracks.parquet`` of a run; one row per observed vehicle and step, every
   kind): :data:`TRACK_COLUMNS`; ``charsim export --format interaction`` reads it.
 - **vehicles** (``vehicles.parquet``): :data:`VEHICLE_COLUMNS`, the true character
@@ -113,9 +114,9 @@ def reward_col(component: str) -> str:
 
 
 def estimate_columns(n: int = N_CHAR, kind: bool = False) -> list[str]:
-    """Columns of an estimates table (a run's has ``kind`` last: controlled / background /
-    external, see :data:`VEHICLE_KINDS`)."""
-    return [*KEY_COLUMNS, *mu_hat_cols(n), *sigma_hat_cols(n), *(("kind",) if kind else ())]
+    """Columns of an estimates table (a run's has ``kind`` after the keys: controlled /
+    background / external, see :data:`VEHICLE_KINDS`), in the order of the written file."""
+    return [*KEY_COLUMNS, *(("kind",) if kind else ()), *mu_hat_cols(n), *sigma_hat_cols(n)]
 
 
 def step_columns(components: Sequence[str] = ("speed", "safety", "comfort"), n: int = N_CHAR,

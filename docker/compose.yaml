@@ -1,5 +1,5 @@
 # docker compose -f docker/compose.yaml build
-# CHARSIM_TOKEN=s3cret docker compose -f docker/compose.yaml up      # service on :8000 + Ray head
+# CHARSIM_TOKEN=s3cret docker compose -f docker/compose.yaml up --build   # service on :8000 + Ray head
 # docker compose -f docker/compose.yaml run --rm charsim run --steps 600 --out /app/runs/long
 #
 # Relative paths here resolve against this file's folder (docker/), hence the `..`.
@@ -16,7 +16,8 @@ services:
         CHARSIM_UID: ${CHARSIM_UID:-1000}
         CHARSIM_GID: ${CHARSIM_GID:-1000}
         CHARSIM_EXTRAS: ray
-    image: charsim:latest
+    # its own tag: `docker build -t charsim` (no Ray) must not stand in for this image
+    image: charsim:ray
     # The service, its sessions as Ray actors on the cluster of the `ray-head` service.
     command: ["serve", "--host", "0.0.0.0", "--port", "8000", "--runs-dir", "/app/runs/service",
               "--backend", "ray", "--address", "ray-head:6379"]
@@ -36,7 +37,7 @@ services:
   # service, as Ray requires); add workers with `ray start --address ray-head:6379`.
   # Ray is an optional extra: the build above adds it (build arg CHARSIM_EXTRAS: ray).
   ray-head:
-    image: charsim:latest
+    image: charsim:ray
     entrypoint: ["ray"]
     command: ["start", "--head", "--port", "6379", "--dashboard-host", "0.0.0.0", "--block"]
     shm_size: "2gb"

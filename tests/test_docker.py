@@ -115,6 +115,9 @@ def test_compose_runs_the_service_on_a_ray_head() -> None:
     assert "CHARSIM_TOKEN" in svc["environment"]
     assert svc["build"]["args"]["CHARSIM_EXTRAS"] in PYPROJECT["project"]["optional-dependencies"]
     assert head["image"] == svc["image"]  # Ray needs the same Python and packages on both
+    # a tag of its own: the plain `docker build -t charsim` image has no Ray in it, and
+    # `compose up` would take an existing charsim:latest for the Ray head as it is
+    assert svc["image"] != "charsim:latest" and svc["image"].startswith("charsim:")
     assert head["entrypoint"] == ["ray"] and "--head" in head["command"]
     port = cmd[cmd.index("--address") + 1].split(":")[1]
     assert head["command"][head["command"].index("--port") + 1] == port
