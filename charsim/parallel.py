@@ -297,6 +297,47 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     ex.shutdown(wait=True)
 
 
+RAY_REACH_S = 5.0
+"""[s] How long :func:`ray_init` tries to reach a cluster's address before it says so."""
+
+
+def ray_init(ray: Any, address: str | None, **kw: Any) -> None:
+    """``ray.init`` the way every charsim command wants it.
+
+    - ``address=None`` starts a new local instance (``address="local"``), even when a
+      local cluster already runs (Ray would join that one and refuse ``num_cpus``).
+    - A ``host:port`` (or ``ray://host:port``) address is first reached over TCP: nothing
+      listening there is one error, not Ray's endless reconnecting.
+    - The SIGINT/SIGTERM handlers in place before (charsim's: Ctrl-C and SIGTERM end the
+      command with its one line) are put back; ``ray.init`` replaces them.
+
+    Raises:
+        ConfigError: the cluster cannot be reached or Ray refuses to start.
+    """
+    import socket
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+    host, sep, port = (address or "").removeprefix("ray://").rpartition(":")
+    if sep and host and port.isdigit():
+        try:
+            socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_REACH_S).close()
+        except OSError as exc:
+            raise ConfigError(f"cannot connect to {where}: nothing answers at {host}:{port} "
+                              f"({exc.strerror or exc}); is the Ray head running there?") from None
+    main = threading.current_thread() is threading.main_thread()
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        ray.init(address=address or "local", **kw)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        text = " ".join(str(exc).split())
+        raise ConfigError(f"cannot connect to {where}: {text or type(exc).__name__}") from None
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+
+
 @contextlib.contextmanager
 def ray_session(workers: int, address: str | None = None) -> Iterator[Any]:
     """Connect to the Ray cluster at ``address``, or start a local instance with ``workers``
@@ -315,19 +356,12 @@ def ray_session(workers: int, address: str | None = None) -> Iterator[Any]:
                           "pip install 'charsim[ray]'") from None
     started = False
     if not ray.is_initialized():
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                               "logging_level": logging.WARNING}
-        try:
-            if address is not None:
-                ray.init(address=address, **kw)
-            else:
-                ray.init(num_cpus=workers, _node_ip_address="127.0.0.1",
-                         object_store_memory=128 * 1024**2, **kw)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ConfigError(f"cannot connect to {where}: {msg}") from None
+        if address is None:
+            kw.update(num_cpus=workers, _node_ip_address="127.0.0.1",
+                      object_store_memory=128 * 1024**2)
+        ray_init(ray, address, **kw)
         started = True
     try:
         yield ray

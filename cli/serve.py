@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 import typer
-from charsim.cli.common import console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, interrupt_code
 
 LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
@@ -148,6 +148,6 @@ def register(app: typer.Typer) -> None:
             server.run(sockets=[sock])
         except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled, after shutdown
             console.print("stopped: every session closed and its run directory finalised")
-            raise typer.Exit(code=130) from None
+            raise typer.Exit(code=interrupt_code()) from None
 
     _ = serve

@@ -231,6 +231,24 @@ def test_data_generate_sigterm_leaves_no_dataset_no_staging_no_worker(tmp_path: 
     wait_for(lambda: not any(alive(p) for p in seen), 15, "the workers to exit")
 
 
+def test_data_generate_on_ray_sigterm_is_one_line_and_exit_143(tmp_path: Path) -> None:
+    """SIGTERM with --backend ray: charsim's own handler ends it (ray.init had replaced it:
+    Ray aborted with a stack dump, exit 1 or 134), and the local Ray instance is gone."""
+    pytest.importorskip("ray", reason="needs Ray (the test extras)")
+    out = tmp_path / "d.parquet"
+    proc = spawn(["data", "generate", "--episodes", "1000", "--seed", "1", "--out", str(out),
+                  "--episode-s", "60", "--backend", "ray", "--workers", "1", "--quiet"])
+    wait_for(lambda: len(children(proc.pid)) >= 3, 120, "the Ray instance", proc)
+    time.sleep(8.0)  # its tasks running
+    seen = children(proc.pid)
+    proc.send_signal(signal.SIGTERM)
+    code, stdout, err = finish(proc, timeout=120)
+    assert code == 143, (stdout, err)
+    assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
+    assert not out.exists()
+    wait_for(lambda: not any(alive(p) for p in seen), 30, "the Ray processes to exit")
+
+
 # ---------------------------------------------------------------------------- eval densities
 
 def test_eval_densities_sigint_keeps_finished_cells_and_the_rerun_resumes(tmp_path: Path) -> None:

@@ -255,3 +255,88 @@ def test_a_worker_dying_mid_result_fails_the_map_instead_of_hanging() -> None:
         _assert_reaped(sid)
     finally:
         _kill_session(sid, proc)
+
+
+# ---------------------------------------------------------------------------- ray_init
+class _FakeRay:
+    """Records ray.init's arguments; like the real one, it installs handlers of its own."""
+
+    def __init__(self) -> None:
+        self.calls: list[dict] = []
+
+    def init(self, **kw: object) -> None:
+        self.calls.append(kw)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def test_ray_init_starts_a_new_local_instance_and_keeps_charsims_signal_handlers() -> None:
+    """No address: a local instance of its own ("local"; None joined a running local cluster
+    and refused num_cpus); the SIGINT/SIGTERM handlers in place before are put back (with
+    Ray's, SIGTERM aborted eval densities / data generate with a stack dump, exit 134)."""
+    def mine(signum: int, frame: object) -> None:  # pragma: no cover - never delivered
+        pass
+
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    fake = _FakeRay()
+    try:
+        signal.signal(signal.SIGINT, mine)
+        signal.signal(signal.SIGTERM, mine)
+        parallel.ray_init(fake, None, num_cpus=2)
+        assert signal.getsignal(signal.SIGINT) is mine
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    assert fake.calls == [{"address": "local", "num_cpus": 2}]
+
+
+@pytest.mark.parametrize("form", ["{h}:{p}", "ray://{h}:{p}"])
+def test_ray_init_with_nothing_at_the_address_is_one_error_at_once(form: str) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    fake = _FakeRay()
+    address = form.format(h="127.0.0.1", p=port)
+    with pytest.raises(parallel.ConfigError, match=rf"nothing answers at 127.0.0.1:{port}"):
+        parallel.ray_init(fake, address)
+    assert fake.calls == []  # Ray was never asked (it would retry for minutes)
+
+
+def test_the_cli_says_an_unreachable_ray_cluster_in_one_line(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "d.parquet"
+    res = subprocess.run([sys.executable, "-m", "charsim", "data", "generate", "-n", "1", "--seed", "1",
+                          "--episode-s", "5", "--backend", "ray", "--address",
+                          f"127.0.0.1:{port}", "-o", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "nothing answers at" in lines[0], res.stderr
+    assert not out.exists()
+
+
+def test_a_ray_session_worker_stops_reading_once_ray_is_shut_down() -> None:
+    """After the backend's shutdown a session's reader thread must not poll its actor again:
+    Ray would start a new local instance for that call (left orphaned)."""
+    import threading
+
+    pytest.importorskip("ray", reason="needs Ray (the test extras)")
+    from charsim.service.ray_backend import RayWorker
+
+    class Actor:
+        class poll:  # noqa: N801 - a Ray actor method's shape
+            @staticmethod
+            def remote(*a: object) -> object:
+                raise AssertionError("polled after the shutdown")
+
+    closed = threading.Event()
+    closed.set()
+    with pytest.raises(EOFError):
+        RayWorker(Actor(), closed).recv()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import os
 import queue
-import signal
 import threading
 import time
 from collections import deque
@@ -108,11 +107,12 @@ class _SessionActor:
 class RayWorker:
     """API-side handle of one session actor (the interface of ProcessWorker)."""
 
-    def __init__(self, actor: Any) -> None:
+    def __init__(self, actor: Any, closed: threading.Event | None = None) -> None:
         import ray
 
         self._ray = ray
         self.actor = actor
+        self._closed = closed or threading.Event()  # the backend shut Ray down
         self._seq = 0
         self._lock = threading.Lock()
         self._buf: deque[tuple] = deque()
@@ -127,11 +127,12 @@ class RayWorker:
         self.actor.send.remote(seq, cmd)
 
     def interrupt(self) -> None:
-        self.actor.interrupt.remote()
+        if not self._closed.is_set():
+            self.actor.interrupt.remote()
 
     def recv(self) -> tuple:
         while not self._buf:
-            if self._done:
+            if self._done or self._closed.is_set():
                 raise EOFError
             try:
                 msgs, alive = self._ray.get(self.actor.poll.remote(POLL_S))
@@ -168,23 +169,24 @@ class RayBackend:
         self.ray = ray
         self._own = not ray.is_initialized()
         if self._own:
+            from charsim.parallel import ray_init
+
             kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                   "configure_logging": False}
             if address is None:
                 kw["num_cpus"] = os.cpu_count() or 1
-            # ray.init replaces the SIGINT/SIGTERM handlers; the server's own (uvicorn's
+            # ray_init puts the SIGINT/SIGTERM handlers back: the server's own (uvicorn's
             # graceful shutdown, which closes every session) must stay in charge
-            saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-            ray.init(address=address, **kw)
-            if threading.current_thread() is threading.main_thread():
-                for sig, handler in saved.items():
-                    if handler is not None:
-                        signal.signal(sig, handler)
+            ray_init(ray, address, **kw)
+        # set before ray.shutdown(): a session's reader thread still polling its actor would
+        # otherwise make Ray start a new local instance (its auto-init), left orphaned
+        self.closed = threading.Event()
         self._cls = ray.remote(num_cpus=1, max_concurrency=4)(_SessionActor)
 
     def start(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> RayWorker:
-        return RayWorker(self._cls.remote(cfg, mode, factor, run_dir))
+        return RayWorker(self._cls.remote(cfg, mode, factor, run_dir), self.closed)
 
     def shutdown(self) -> None:
+        self.closed.set()
         if self._own:
             self.ray.shutdown()
