@@ -92,11 +92,11 @@ class World:
     all clients (eclipse-sumo/sumo#4447), so the others would receive charsim's values at
     every step (and errors for the vehicles they remove). False: batched reads always."""
     libsumo_subscriptions = False
-    _batched_reads = False  # set at start: see traci_subscriptions
     """libsumo: read the observed vehicles' values from subscriptions (one bulk read per
     step) rather than by direct calls. Off: in process a direct call is cheaper than a
     subscribed value, which SUMO fills at every step and libsumo converts in bulk
-    (``bench_world``'s ``direct_vs_subs`` cases measure it). traci always subscribes."""
+    (``bench_world``'s ``direct_vs_subs`` cases measure it)."""
+    _batched_reads = False  # set at start: see traci_subscriptions
 
     def __init__(self, cfg: ScenarioConfig, controller_drives: bool = True,
                  connection: Connection | None = None, stride: int = 1) -> None:
