@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -28,8 +29,20 @@ from rich.text import Text
 
 from charsim.errors import CharsimError
 
-console = Console()
-err_console = Console(stderr=True)
+PIPED_WIDTH = 160
+"""Columns of the tables printed into a pipe or a log file (no terminal, no ``COLUMNS``):
+rich would assume 80 and cut the cells of a wide table ("0.9…")."""
+
+
+def _console(stderr: bool = False) -> Console:
+    c = Console(stderr=stderr)
+    if not c.is_terminal and not os.environ.get("COLUMNS"):
+        c.width = PIPED_WIDTH
+    return c
+
+
+console = _console()
+err_console = _console(stderr=True)
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -136,6 +136,32 @@ def test_console_script_version() -> None:
     assert proc.stdout.strip() == f"charsim {charsim.__version__}"
 
 
+WIDE_TABLE = """
+from rich.table import Table
+from cli.common import console
+t = Table()
+for k in range(11):
+    t.add_column(f"column_{k}")
+t.add_row(*[f"0.{k}2345" for k in range(11)])
+console.print(t)
+"""
+
+
+@pytest.mark.parametrize("columns, cut", [(None, False), ("80", True)])
+def test_tables_into_a_pipe_are_not_cut_at_80_columns(columns: str | None, cut: bool) -> None:
+    """A pipe or a log has no width: the tables get 160 columns (rich assumed 80 and cut a
+    wide table's cells, as in `make demo`'s log); a COLUMNS the user set is kept."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    if columns:
+        env["COLUMNS"] = columns
+    proc = subprocess.run([sys.executable, "-c", WIDE_TABLE], capture_output=True, text=True,
+                          timeout=60, env=env, cwd=Path(charsim.__file__).parents[1])
+    assert proc.returncode == 0, proc.stderr
+    assert ("…" in proc.stdout) is cut, proc.stdout
+    assert ("0.102345" in proc.stdout) is not cut
+
 # ---------------------------------------------------------------------------- happy runs
 
 
