@@ -305,8 +305,19 @@ class ScenarioConfig(_Model):
         return 1 if di is None else int(round(di / self.sim.step_length))
 
     def to_yaml(self) -> str:
-        """The resolved config as YAML (what a run directory stores)."""
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        """The resolved config as YAML (what a run directory stores), its files (``net``,
+        ``vtypes``, ``control.model``, ``inference.model``) as absolute paths: a relative
+        one was relative to the run's working directory, and the YAML reruns from anywhere."""
+        data = self.model_dump(mode="json")
+        for section, key in _PATH_FIELDS:
+            d = data if section is None else data[section]
+            if d.get(key) is not None:
+                d[key] = str(Path(d[key]).absolute())
+        return yaml.safe_dump(data, sort_keys=False)
+
+
+_PATH_FIELDS = ((None, "net"), (None, "vtypes"), ("control", "model"), ("inference", "model"))
+"""(section, key) of the config's file paths."""
 
 
 def format_validation_error(exc: ValidationError, source: str) -> str:

@@ -50,3 +50,18 @@ def sumo_binary(name: str) -> str:
     if found:
         return found
     raise SimulationError(f"SUMO program {name!r} not found in {sumo_home() / 'bin'} or on PATH")
+
+
+def check_sumo_file_name(path: Path | str, what: str) -> None:
+    """Refuse a file SUMO cannot be given by name: it splits a file option at commas
+    (``-n a,b.net.xml`` is the two files ``a`` and ``b.net.xml``) and has no escape.
+
+    Raises:
+        ConfigError: the path has a comma.
+    """
+    if "," in str(path):
+        from charsim.errors import ConfigError
+
+        raise ConfigError(f"{what} '{path}' has a comma in its path, and SUMO reads a comma as "
+                          "the separator of a file list; rename it (or its folder), or use a "
+                          "link without one")

@@ -62,6 +62,12 @@ def set_debug(flag: bool) -> None:
                         format="%(levelname)s %(name)s: %(message)s")
 
 
+def warn(message: str) -> None:
+    """A ``warning: ...`` line on stderr (the command goes on)."""
+    err_console.print(Text.assemble(("warning:", "yellow"), " ", message), highlight=False,
+                      soft_wrap=True)
+
+
 def fail(message: str) -> typer.Exit:
     """Print ``error: message`` on stderr and return the exit (code 2) to raise.
 

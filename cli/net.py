@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from charsim.cli.common import console, err_console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, on_interrupt, warn
 from charsim.network import (
     SOURCE_STEM,
     NetInfo,
@@ -18,7 +18,9 @@ from charsim.network import (
     build_roundabout,
     inspect_net,
     parse_grid,
+    sumo_loads,
 )
+from charsim.sumo_paths import check_sumo_file_name
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Build and check SUMO networks.")
@@ -47,7 +49,7 @@ def build(
     ring_speed: float | None = typer.Option(
         None, help=_h("ring_speed", "Speed limit on the ring if not --speed", "m/s")),
     out: Path = typer.Option(Path("roundabout.net.xml"), "--out", "-o",
-                             help="Network file to write (.net.xml), atomically."),
+                             help="Network file to write (.net.xml; .net.xml.gz compressed), atomically."),
     sources: Path | None = typer.Option(
         None, help="Also write the plain-XML sources (roundabout.nod.xml, roundabout.edg.xml) "
                    "into this existing directory."),
@@ -63,6 +65,7 @@ def build(
     cells = parse_grid(grid) if grid is not None else None
     # every output is checked before netconvert runs: a bad one writes nothing
     path = build_roundabout(spec, out, overwrite=overwrite, sources=sources, grid=cells)
+    on_interrupt(f"the network was written to {path}" + (" (and its sources)" if sources else ""))
     if sources is not None:
         nod, edg = (sources / f"{SOURCE_STEM}.nod.xml", sources / f"{SOURCE_STEM}.edg.xml")
         console.print(Text(f"sources: {nod}, {edg}"), highlight=False, soft_wrap=True)
@@ -91,6 +94,8 @@ def check(
 ) -> None:
     """Check that a SUMO network is usable and summarise it."""
     info = inspect_net(file, allow_uturn=allow_uturn)
+    check_sumo_file_name(file, "network file")
+    sumo_loads(file)
     if as_json:
         typer.echo(json.dumps(info.to_dict(), indent=2))
         _print_warnings(info)
@@ -119,4 +124,4 @@ def check(
 
 def _print_warnings(info: NetInfo) -> None:
     for w in info.warnings:
-        err_console.print(Text.assemble(("warning:", "yellow"), " ", w), highlight=False, soft_wrap=True)
+        warn(w)

@@ -7,7 +7,7 @@ from datetime import datetime
 from pathlib import Path
 
 import typer
-from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt
+from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt, warn
 from rich.console import Group
 from rich.live import Live
 from rich.markup import escape
@@ -109,6 +109,8 @@ def register(app: typer.Typer) -> None:
             console.print(f"co-simulation: SUMO on port {sim.traci_port} waits up to "
                           f"{sim.client_timeout:g} s for {sim.num_clients - 1} other TraCI "
                           f"client(s); charsim is order {sim.order}", highlight=False)
+        for w in session.world.net_info.warnings:  # e.g. no roundabout: the ring features are 0
+            warn(w)
         live_view = session.hooks.get("inference") is not None
         try:
             # records stream into OUT.partial/ as the run goes; moved to OUT when complete

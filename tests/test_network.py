@@ -445,3 +445,132 @@ def test_grid_town_builds_every_roundabout_and_routes_through_several(tmp_path: 
                                            str(tmp_path / "bad.net.xml")])
     assert res.exit_code == 2 and "arms=4" in res.output
     assert not (tmp_path / "bad.net.xml").exists()
+
+
+# ------------------------------------------------ what SUMO refuses, and build's outputs
+
+
+def _broken_nets(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Nets sumolib reads and SUMO refuses (with SUMO's reason), made from the shipped one."""
+    text = default_net().read_text()
+    no_node = tmp_path / "no_node.net.xml"
+    no_node.write_text("\n".join(ln for ln in text.splitlines() if '<junction id="f0"' not in ln))
+    bogus = tmp_path / "bogus_ring.net.xml"
+    bogus.write_text(re.sub(r'<roundabout nodes="r0 r1 r2 r3" edges="[^"]*"',
+                            '<roundabout nodes="r0 r1 r2 r3" edges="ring_0_1 bogus"', text))
+    assert bogus.read_text() != text
+    return {"no_node": (no_node, "Unknown from-node 'f0' for edge 'in_0'"),
+            "bogus": (bogus, "Unknown edge 'bogus' in roundabout")}
+
+
+@pytest.mark.parametrize("case", ["no_node", "bogus"])
+def test_cli_check_runs_sumo_and_gives_its_reason(tmp_path: Path, case: str) -> None:
+    path, reason = _broken_nets(tmp_path)[case]
+    inspect_net(path)  # sumolib alone reads it
+    res = runner.invoke(net_cli.app, ["check", str(path)])
+    assert res.exit_code == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: network file") and reason in lines[0], lines
+
+
+@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+def test_run_on_a_net_sumo_refuses_is_one_line_with_its_reason(tmp_path: Path, backend: str) -> None:
+    path, reason = _broken_nets(tmp_path)["no_node"]
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "charsim", "run", "--net", str(path), "--backend",
+                           backend, "--steps", "20", "-q", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: SUMO") and reason in lines[0], lines
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not out.exists() and not list(tmp_path.glob("run*partial*"))
+
+
+def test_a_path_with_a_comma_is_refused_by_name(tmp_path: Path) -> None:
+    """SUMO splits file options at commas: the run would fail with SUMO's "File 'a' is not
+    accessible" for each half; charsim says why before SUMO starts."""
+    path = tmp_path / "my,net.net.xml"
+    path.write_bytes(default_net().read_bytes())
+    res = runner.invoke(net_cli.app, ["check", str(path)])
+    assert res.exit_code == 2 and "has a comma in its path" in res.stderr
+    from tests.cli_helpers import invoke, stderr_of
+
+    out = tmp_path / "run"
+    res = invoke("run", "--net", str(path), "--steps", "10", "-q", "--out", str(out))
+    assert res.exit_code == 2
+    assert stderr_of(res).strip().startswith("error: network file") and "comma" in stderr_of(res)
+    assert not out.exists()
+
+
+def test_a_negative_edge_length_is_one_error(tmp_path: Path) -> None:
+    bad = tmp_path / "neg.net.xml"
+    bad.write_text(re.sub(r'length="[0-9.]+"', 'length="-5"', default_net().read_text()))
+    with pytest.raises(NetworkError, match="has length -5; lengths are >= 0 m"):
+        inspect_net(bad)
+    res = runner.invoke(net_cli.app, ["check", str(bad)])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_build_gz_out_is_gzip_compressed(tmp_path: Path) -> None:
+    out = tmp_path / "r.net.xml.gz"
+    res = runner.invoke(net_cli.app, ["build", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.read_bytes()[:2] == b"\x1f\x8b"  # gzip's magic
+    info = inspect_net(out)
+    assert len(info.routes) == 12
+
+
+@pytest.mark.parametrize("name", ["roundabout.edg.xml", "roundabout.nod.xml"])
+def test_build_out_that_is_a_sources_file_is_refused_before_writing(tmp_path: Path, name: str) -> None:
+    res = runner.invoke(net_cli.app, ["build", "--sources", str(tmp_path), "--out",
+                                      str(tmp_path / name)])
+    assert res.exit_code == 2
+    assert "is one of the sources' files" in res.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_build_interrupted_after_writing_says_the_net_was_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C during the summary's inspection (seconds on a big town) came after the net
+    was written; the message said "nothing was written"."""
+    def interrupted(*a: object, **k: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(net_cli, "inspect_net", interrupted)
+    out = tmp_path / "r.net.xml"
+    res = runner.invoke(net_cli.app, ["build", "--out", str(out)])
+    assert res.exit_code == 130
+    assert f"the network was written to {out}" in res.stderr
+    assert "nothing was written" not in res.stderr
+    assert inspect_net(out).routes
+
+
+def test_run_says_the_nets_warnings(grid_net: Path, tmp_path: Path) -> None:
+    from tests.cli_helpers import invoke, stderr_of
+
+    res = invoke("run", "--net", str(grid_net), "--steps", "10", "-q", "--out", str(tmp_path / "r"))
+    assert res.exit_code == 0, res.output
+    assert "warning: no <roundabout> in network" in stderr_of(res)
+
+
+def test_config_yaml_reruns_a_relative_net_from_anywhere(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """config.yaml held `net: nets/r.net.xml`, relative to the first run's working
+    directory: rerunning it from elsewhere said the file does not exist."""
+    from charsim.config import load_config
+    from tests.cli_helpers import invoke
+
+    (tmp_path / "nets").mkdir()
+    (tmp_path / "nets" / "r.net.xml").write_bytes(default_net().read_bytes())
+    monkeypatch.chdir(tmp_path)
+    res = invoke("run", "--net", "nets/r.net.xml", "--steps", "10", "-q", "--out", "first")
+    assert res.exit_code == 0, res.output
+    cfg = load_config(tmp_path / "first" / "config.yaml")
+    assert cfg.net == str(tmp_path / "nets" / "r.net.xml")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    res = invoke("run", "--config", str(tmp_path / "first" / "config.yaml"), "-q", "--out", "again")
+    assert res.exit_code == 0, res.output
+    assert load_config(elsewhere / "again" / "config.yaml") == cfg

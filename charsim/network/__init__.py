@@ -35,6 +35,7 @@ from charsim.network.inspect import (
     Route,
     inspect_net,
     load_net,
+    sumo_loads,
 )
 from charsim.network.shipped import DEFAULT_NET, default_net, shipped_file
 
@@ -52,5 +53,6 @@ __all__ = [
     "inspect_net",
     "load_net",
     "shipped_file",
+    "sumo_loads",
     "write_sources",
 ]

@@ -318,7 +318,8 @@ def build_roundabout(spec: RoundaboutSpec, out: Path, overwrite: bool = True,
 
     Args:
         spec: roundabout parameters.
-        out: target ``.net.xml`` path; its directory must exist.
+        out: target ``.net.xml`` path (``.net.xml.gz``: gzip-compressed); its directory
+            must exist.
         overwrite: replace an existing ``out`` (and existing source files).
         sources: also write the plain-XML sources (``roundabout.nod.xml``,
             ``roundabout.edg.xml``) into this existing directory.
@@ -345,12 +346,17 @@ def build_roundabout(spec: RoundaboutSpec, out: Path, overwrite: bool = True,
             what = "is not a directory" if sources.exists() else "does not exist; create it first"
             raise ConfigError(f"sources directory '{sources}' {what}")
         targets += [sources / f"{SOURCE_STEM}.nod.xml", sources / f"{SOURCE_STEM}.edg.xml"]
+        if out.resolve() in {t.resolve() for t in targets[1:]}:
+            raise ConfigError(f"--out '{out}' is one of the sources' files (--sources {sources} "
+                              f"writes {SOURCE_STEM}.nod.xml and {SOURCE_STEM}.edg.xml); "
+                              "need another name")
     for t in targets:
         check_out_file(t, overwrite)
     with tempfile.TemporaryDirectory(prefix="charsim-net-") as tmp:
         tmpdir = Path(tmp)
         nod, edg = write_sources(spec, tmpdir, grid=grid)
-        net_name = f"{SOURCE_STEM}.net.xml"
+        # netconvert compresses an output named .gz (sumolib reads either)
+        net_name = f"{SOURCE_STEM}.net.xml" + (".gz" if out.suffix.lower() == ".gz" else "")
         # Relative names and cwd=tmp keep scratch paths out of the net's header.
         cmd = [sumo_binary("netconvert"), "--node-files", nod.name, "--edge-files", edg.name,
                "--output-file", net_name, *_NETCONVERT_OPTIONS]

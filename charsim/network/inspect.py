@@ -20,7 +20,8 @@ import sumolib
 
 from charsim.errors import NetworkError
 
-__all__ = ["DRIVABLE_VCLASS", "NetInfo", "Roundabout", "Route", "inspect_net", "load_net"]
+__all__ = ["DRIVABLE_VCLASS", "NetInfo", "Roundabout", "Route", "inspect_net", "load_net",
+           "sumo_loads"]
 
 #: Vehicle class whose permissions decide whether a lane is drivable.
 DRIVABLE_VCLASS = "passenger"
@@ -235,6 +236,10 @@ def inspect_net(path: Path | str, *, allow_uturn: bool = False) -> NetInfo:
     net = load_net(path, with_internal=True)
     warnings: list[str] = []
 
+    for e in net.getEdges(withInternal=True):  # the route search below needs lengths >= 0
+        if not e.getLength() >= 0.0:
+            raise NetworkError(f"network file '{path.name}' is not a valid SUMO network: edge "
+                               f"'{e.getID()}' has length {e.getLength():g}; lengths are >= 0 m")
     normal = [e for e in net.getEdges(withInternal=False) if not _is_internal(e)]
     drivable = [e for e in normal if _drivable(e)]
     total_lanes = sum(e.getLaneNumber() for e in normal)
@@ -307,3 +312,38 @@ def inspect_net(path: Path | str, *, allow_uturn: bool = False) -> NetInfo:
         routes=tuple(routes),
         warnings=tuple(warnings),
     )
+
+
+SUMO_LOAD_TIMEOUT_S = 300.0
+"""How long :func:`sumo_loads` lets SUMO load a network [s]."""
+
+
+def sumo_loads(path: Path | str) -> None:
+    """Check that SUMO itself loads the network (``sumo -n FILE --end 0``, a process of its
+    own): sumolib reads some files SUMO refuses (a junction an edge names is missing, a
+    roundabout names an unknown edge).
+
+    Raises:
+        NetworkError: SUMO refused it (its first error line), or could not be run.
+    """
+    import subprocess
+
+    from charsim.sumo_paths import sumo_binary
+
+    path = Path(path)
+    cmd = [sumo_binary("sumo"), "-n", str(path), "--end", "0", "--no-step-log", "true",
+           "--no-warnings", "true", "--duration-log.disable", "true"]
+    try:
+        proc = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                              errors="replace", timeout=SUMO_LOAD_TIMEOUT_S, check=False)
+    except subprocess.TimeoutExpired:
+        raise NetworkError(f"SUMO did not finish loading network file '{path.name}' within "
+                           f"{SUMO_LOAD_TIMEOUT_S:g} s") from None
+    except OSError as exc:
+        raise NetworkError(f"SUMO could not be run to load '{path.name}': "
+                           f"{exc.strerror or exc}") from None
+    if proc.returncode != 0:
+        said = [ln.strip() for ln in (proc.stderr + proc.stdout).splitlines()]
+        errors = [ln for ln in said if ln.startswith("Error")]
+        why = errors[0] if errors else (said[-1] if said else f"exit code {proc.returncode}")
+        raise NetworkError(f"network file '{path.name}' is not one SUMO loads: {why}")

@@ -13,6 +13,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -69,10 +70,7 @@ class Connection:
                     )
                 import libsumo
 
-                try:
-                    libsumo.start(cmd)
-                except Exception as exc:  # libsumo raises its own TraCIException
-                    raise SimulationError(f"SUMO failed to start: {_first_line(exc)}") from None
+                _start_libsumo(libsumo, cmd)
                 _libsumo_owner.append(self)
             self.api: Any = libsumo
             self.fast_vehicle: Any = _raw_libsumo_vehicle()
@@ -293,7 +291,18 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
                                           f"after {_TRACI_CONNECT_S:g} s") from None
                 time.sleep(0.05)
         if handshake:  # a co-simulation's SUMO answers only once every client is there
-            api.getVersion()
+            try:
+                api.getVersion()
+            except Exception as exc:  # SUMO opened the port, then failed to load: its reason
+                if type(exc).__name__ != "FatalTraCIError" and not isinstance(exc, OSError):
+                    raise
+                try:
+                    proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+                raise SimulationError(
+                    f"SUMO (traci) failed to start{sumo_said(proc, first=True) or ': ' + _first_line(exc)}"
+                ) from None
         return api
     except BaseException:  # an error or an interrupt: SUMO must not outlive it
         _stop_process(proc, grace_s=0.0)
@@ -349,8 +358,9 @@ def _stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
             continue
 
 
-def sumo_said(proc: subprocess.Popen) -> str:
-    """``": <SUMO's last error line>"`` from its output file, or ``""``."""
+def sumo_said(proc: subprocess.Popen, first: bool = False) -> str:
+    """``": <SUMO's last error line>"`` (``first``: its first, the cause of a failed load)
+    from its output file, or ``""``."""
     out = getattr(proc, "output", None)
     if out is None:
         return ""
@@ -360,7 +370,52 @@ def sumo_said(proc: subprocess.Popen) -> str:
     except (OSError, ValueError):
         return ""
     errors = [ln for ln in lines if ln.startswith("Error")]
-    return f": {errors[-1]}" if errors else ""
+    return f": {errors[0 if first else -1]}" if errors else ""
+
+
+def _start_libsumo(libsumo: Any, cmd: list[str]) -> None:
+    """``libsumo.start(cmd)``, with SUMO's reason in the error when it fails to load.
+
+    In process, SUMO prints why (``Error: Unknown edge ...``) on the process's stderr and
+    libsumo raises a bare "Process Error". So stderr (file descriptor 2, where SUMO's C++
+    writes) goes to a temporary file while SUMO loads: on failure its first error line is
+    the message (and nothing else is printed); on success what SUMO printed is passed on.
+
+    Raises:
+        SimulationError: SUMO failed to load.
+    """
+    try:
+        sys.stderr.flush()
+        cap = tempfile.TemporaryFile(prefix="charsim-sumo-")
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable stderr: start without capturing
+        cap = saved = None
+    failure: BaseException | None = None
+    try:
+        if saved is not None:
+            os.dup2(cap.fileno(), 2)  # type: ignore[union-attr]
+        try:
+            libsumo.start(cmd)
+        except Exception as exc:  # libsumo raises its own TraCIException
+            failure = exc
+        finally:
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
+        said = b""
+        if cap is not None:
+            cap.seek(0)
+            said = cap.read()
+    finally:
+        if cap is not None:
+            cap.close()
+    if failure is None:
+        if said:
+            os.write(2, said)
+        return
+    lines = [ln.strip() for ln in said.decode(errors="replace").splitlines()]
+    errors = [ln for ln in lines if ln.startswith("Error")]
+    raise SimulationError(f"SUMO failed to start: {errors[0] if errors else _first_line(failure)}")
 
 
 def check_port_free(port: int) -> None:

@@ -47,6 +47,7 @@ from charsim.sim.vehicles import (
     lane_changes,
     route_of,
 )
+from charsim.sumo_paths import check_sumo_file_name
 from charsim.types import (
     CharacterParams,
     Observation,
@@ -119,6 +120,8 @@ class World:
         self.vtypes_path = Path(cfg.vtypes) if cfg.vtypes else shipped_file("vtypes.add.xml")
         if not self.vtypes_path.is_file():
             raise ConfigError(f"vtypes file '{self.vtypes_path}' does not exist")
+        check_sumo_file_name(self.net_path, "network file")
+        check_sumo_file_name(self.vtypes_path, "vtypes file")
         self.space = cfg.character.space()
         self.dt = cfg.sim.step_length
         self.repeat = cfg.action_repeat
