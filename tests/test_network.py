@@ -438,7 +438,8 @@ def test_grid_town_builds_every_roundabout_and_routes_through_several(tmp_path: 
     check = CliRunner().invoke(net_cli.app, ["check", str(out)])
     assert check.exit_code == 0 and check.output.count("roundabout ") >= 6
     assert parse_grid("3X4") == (3, 4)
-    for bad, named in (("2y2", "ROWSxCOLS"), ("0x2", "1..10")):
+    for bad, named in (("2y2", "ROWSxCOLS"), ("0x2", "1..10"), ("2 x 2", "ROWSxCOLS"),
+                       ("+2x2", "ROWSxCOLS"), ("2x\u0662", "ROWSxCOLS")):
         with pytest.raises(ConfigError, match=named):
             parse_grid(bad)
     res = CliRunner().invoke(net_cli.app, ["build", "--grid", "2x2", "--arms", "3", "--out",

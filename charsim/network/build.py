@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -173,11 +174,10 @@ def parse_grid(text: str) -> tuple[int, int]:
     Raises:
         ConfigError: not of that form or out of range.
     """
-    parts = text.lower().split("x")
-    try:
-        rows, cols = (int(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"grid {text!r} is not ROWSxCOLS (e.g. 2x2)") from None
+    m = re.fullmatch(r"([0-9]+)x([0-9]+)", text.strip().lower())  # ASCII digits only
+    if m is None:
+        raise ConfigError(f"grid {text!r} is not ROWSxCOLS (e.g. 2x2)")
+    rows, cols = int(m[1]), int(m[2])
     if not (1 <= rows <= 10 and 1 <= cols <= 10):
         raise ConfigError(f"grid {text!r}: rows and cols must be 1..10")
     return rows, cols
