@@ -91,6 +91,23 @@ def alive(pid: int) -> bool:
     return stat[stat.rindex(")") + 2:].split()[0] != "Z"
 
 
+def sumo_on(port: int) -> list[int]:
+    """Pids of live ``sumo`` processes started with ``--remote-port PORT`` (any parent)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z" and b"--remote-port" in argv and str(port).encode() in argv \
+                and Path(argv[0].decode(errors="replace")).name.startswith("sumo"):
+            found.append(int(d.name))
+    return found
+
+
 def wait_for(pred: Callable[[], object], timeout: float, what: str,
              proc: subprocess.Popen[bytes] | None = None) -> object:
     """Poll ``pred`` until it is truthy; fail naming ``what`` (and ``proc``'s output)."""

@@ -21,7 +21,7 @@ import pytest
 
 from charsim.config import build_config
 from charsim.errors import ConfigError, SimulationError
-from tests.procs import finish, spawn, wait_for
+from tests.procs import finish, spawn, sumo_on, wait_for
 
 CLIENT = Path(__file__).with_name("cosim_client.py")
 LOAD_S = 240.0  # [s] a loaded 2-core CI box takes ~20-60 s to import torch and start SUMO
@@ -31,23 +31,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def sumo_on(port: int) -> list[int]:
-    """Pids of live ``sumo`` processes started with ``--remote-port PORT`` (any parent)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z" and b"--remote-port" in argv and str(port).encode() in argv \
-                and Path(argv[0].decode(errors="replace")).name.startswith("sumo"):
-            found.append(int(d.name))
-    return found
 
 
 def assert_no_sumo(port: int, within_s: float = 15.0) -> None:
@@ -130,6 +113,18 @@ def test_signal_while_waiting_stops_sumo(sig: signal.Signals, code: int, tmp_pat
     assert rc == code, (out, err)
     assert err.strip().splitlines()[-1].startswith(f"interrupted ({sig.name})"), err
     assert_no_sumo(port)
+
+
+def test_sigkill_while_waiting_takes_sumo_with_it(tmp_path: Path) -> None:
+    """SUMO runs in a session of its own and, waiting for its other client, never noticed
+    a SIGKILLed charsim: it stayed on its port (and ignored SIGTERM) until killed by hand."""
+    port = free_port()
+    proc = spawn([*run_args(port), "--out", str(tmp_path / "r")])
+    wait_for(lambda: sumo_on(port), LOAD_S, f"sumo listening on port {port}", proc)
+    time.sleep(1.0)
+    proc.kill()
+    proc.communicate()
+    assert_no_sumo(port, within_s=5.0)
 
 
 def test_sumo_dying_while_waiting_is_one_error_line(tmp_path: Path) -> None:

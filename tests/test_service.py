@@ -27,6 +27,7 @@ import websockets
 
 from charsim import spaces
 from charsim.client import Client, ServiceError
+from tests.procs import sumo_on
 
 pytestmark = pytest.mark.slow  # real servers and session workers (~10 min)
 
@@ -232,6 +233,35 @@ def test_delete_stops_a_long_step_at_its_next_step(server: Server) -> None:
     assert [f["step"] for f in frames] == list(range(1, done + 1))  # every frame up to there
     summary = json.loads((Path(gone["run_dir"]) / "summary.json").read_text())
     assert summary["steps"] == done
+
+
+def _waiting_cosim(c: Client, port: int) -> str:
+    """A session whose SUMO waits (up to 300 s) for a second TraCI client that never comes."""
+    sid = c.create("traci", overrides={"sim.num_clients": 2, "sim.traci_port": port,
+                                       "sim.client_timeout": 300}, wait=False)["id"]
+    end = time.monotonic() + 120
+    while not sumo_on(port) and time.monotonic() < end:
+        time.sleep(0.2)
+    assert sumo_on(port), "the session's SUMO never listened"
+    time.sleep(1.0)  # its worker is now blocked in the start, waiting
+    return sid
+
+
+def test_delete_while_waiting_for_cosim_clients_is_prompt_and_stops_sumo(server: Server) -> None:
+    """The worker, blocked in its start, read no 'close': the DELETE took 70 s (the close
+    timeout), the session ended 'failed', and its SUMO stayed on the port."""
+    port = _free_port()
+    with server.client() as c:
+        sid = _waiting_cosim(c, port)
+        t0 = time.monotonic()
+        gone = c.delete(session=sid)
+        took = time.monotonic() - t0
+    assert gone["state"] == "closed" and gone["error"] is None, gone
+    assert took < 15.0, took
+    end = time.monotonic() + 10
+    while sumo_on(port) and time.monotonic() < end:
+        time.sleep(0.1)
+    assert not sumo_on(port)
 
 
 def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
@@ -614,9 +644,10 @@ def test_ctrl_c_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None
         assert srv.proc.wait(90) == 130, srv.log.read_text()
         assert "every session closed" in srv.log.read_text()
         end = time.monotonic() + 10
-        while any(_alive(k) for k in kids) and time.monotonic() < end:
+        while (any(_alive(k) for k in kids) or sumo_on(port)) and time.monotonic() < end:
             time.sleep(0.2)
         assert not [k for k in kids if _alive(k)]
+        assert not sumo_on(port)
         for sid, steps in ((a, 100), (b, None)):
             d = srv.runs / sid
             assert not (d / "INCOMPLETE").exists(), sid
@@ -654,10 +685,15 @@ def test_shutdown_sends_every_stream_its_end_frame(tmp_path: Path, sig: signal.S
 
 
 def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
-    with serve(tmp_path, "--max-sessions", "1") as srv:
+    """...nor the SUMO of a co-simulation session still waiting for its clients (the worker
+    exited, its SUMO stayed on the port)."""
+    port = _free_port()
+    with serve(tmp_path, "--max-sessions", "2") as srv:
         c = srv.client()
-        c.create("default", overrides={"sim.steps": 100_000}, mode="realtime", realtime_factor=0)
-        c.run()
+        _waiting_cosim(c, port)
+        sid = c.create("default", overrides={"sim.steps": 100_000}, mode="realtime",
+                       realtime_factor=0)["id"]
+        c.run(session=sid)
         c.close(delete=False)
         kids = _descendants(srv.proc.pid)
         assert kids

@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 SUBSCRIBER_QUEUE = 32  # [frames] per subscriber
 REQUEST_TIMEOUT = 600.0  # [s] a command the worker does not answer fails after this
 CLOSE_TIMEOUT = 60.0  # [s] a worker finalising its run directory gets this long at shutdown
+STARTING_STOP_S = 1.0  # [s] a session deleted while it starts: then its worker is stopped
 _END = object()
 TERMINAL = ("finished", "failed", "closed")
 
@@ -430,6 +431,14 @@ class SessionManager:
             return h
         if h.worker is not None:
             h.worker.interrupt()  # a lockstep step in progress stops (answered 409)
+        if h.state == "starting":
+            # still in its start (SUMO loading, or a co-simulation's SUMO waiting for its
+            # other clients for up to sim.client_timeout): it reads no command until then,
+            # and has nothing to finalise yet: stopped (SIGTERM; its SUMO goes with it)
+            h._end("closed")  # first: the worker's end is then no failure
+            await self.loop.run_in_executor(None, h.worker.stop, STARTING_STOP_S)
+            self.release(h)
+            return h
         try:
             await h.request("close", timeout=CLOSE_TIMEOUT)
         except ServiceError as exc:

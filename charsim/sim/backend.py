@@ -271,7 +271,8 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
         # parent reading them would wait for SUMO), nor print into charsim's terminal
         out = tempfile.TemporaryFile(prefix="charsim-sumo-")
         proc = subprocess.Popen([*cmd, "--remote-port", str(port)], start_new_session=True,
-                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                preexec_fn=_die_with_parent())
         proc.output = out  # type: ignore[attr-defined]
     except OSError as exc:
         raise SimulationError(f"SUMO (traci) failed to start: {exc.strerror or exc}") from None
@@ -307,6 +308,35 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
     except BaseException:  # an error or an interrupt: SUMO must not outlive it
         _stop_process(proc, grace_s=0.0)
         raise
+
+
+def _die_with_parent() -> Any:
+    """A ``preexec_fn`` that has the kernel SIGKILL the child when charsim dies (Linux's
+    ``PR_SET_PDEATHSIG``; ``None`` elsewhere).
+
+    SUMO runs in a session of its own (a terminal's Ctrl-C reaches charsim, which stops it),
+    so nothing else would stop it when charsim is killed by SIGKILL (or a session worker
+    exits at once): a SUMO waiting for its co-simulation clients never notices, and stays
+    on its port. The signal comes when the thread that started SUMO ends; charsim starts it
+    from the thread that runs the simulation (the main thread, a service worker's session
+    thread), which outlives it.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # loaded here, not after the fork
+    except (OSError, AttributeError):  # pragma: no cover - no libc prctl
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # charsim died before the line above: not SUMO's turn
+            os._exit(1)
+
+    return preexec
 
 
 def _guard_traci(api: Any, port: int | None) -> None:
