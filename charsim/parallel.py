@@ -30,6 +30,7 @@ Every child has an owner (DESIGN rule 13):
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import multiprocessing
 import os
@@ -327,6 +328,7 @@ def ray_init(ray: Any, address: str | None, **kw: Any) -> None:
                               f"({exc.strerror or exc}); is the Ray head running there?") from None
     main = threading.current_thread() is threading.main_thread()
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    _no_auto_init(ray)
     try:
         ray.init(address=address or "local", **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -336,6 +338,19 @@ def ray_init(ray: Any, address: str | None, **kw: Any) -> None:
         for sig, handler in saved.items():
             if handler is not None:
                 signal.signal(sig, handler)
+
+
+def _no_auto_init(ray: Any) -> None:
+    """Turn off Ray's implicit ``ray.init()`` for this process: charsim connects explicitly
+    (:func:`ray_init`), and a Ray call that comes after ``ray.shutdown()`` (a reader thread
+    polling its actor while the service shuts down) started a new local instance whose
+    agents outlived charsim. Now such a call raises, and its caller stops."""
+    os.environ["RAY_ENABLE_AUTO_CONNECT"] = "0"  # read at import, by processes started later
+    try:
+        hook = importlib.import_module("ray._private.auto_init_hook")
+        hook.enable_auto_connect = False  # read at every call
+    except (ImportError, AttributeError):  # pragma: no cover - another Ray layout
+        log.debug("ray: cannot turn off auto-init in ray %s", getattr(ray, "__version__", "?"))
 
 
 @contextlib.contextmanager

@@ -794,6 +794,8 @@ def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
         assert c.health()["sessions"] == 1
         c.close(delete=False)
         kids = _descendants(srv.proc.pid)
+        ray_dirs = set(Path("/tmp/ray").glob(f"session_*_{srv.proc.pid}"))
+        assert len(ray_dirs) == 1, ray_dirs  # its local Ray instance
         srv.proc.send_signal(signal.SIGTERM)
         # uvicorn (or, on this backend, Ray's driver) may see the signal first: it ends
         # cleanly (0), by the signal, or as charsim's interrupt (130/143)
@@ -805,3 +807,6 @@ def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
         while any(_alive(k) for k in kids) and time.monotonic() < end:
             time.sleep(0.3)
         assert not [k for k in kids if _alive(k)]
+        # no second instance: a reader polling its actor after Ray's shutdown started one
+        # (Ray's auto-init), and its agents outlived the server
+        assert set(Path("/tmp/ray").glob(f"session_*_{srv.proc.pid}")) == ray_dirs
