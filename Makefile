@@ -12,9 +12,12 @@ $(VPY):
 	$(PY) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 
-# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
+# torch first and pinned, the CPU build: PyPI's Linux torch (pinned or not) is the multi-GB
+# CUDA build, so PyTorch's CPU index is searched too (its 2.13.0+cpu is the version pip
+# prefers); where that index cannot be reached, a local wheel (pip's find-links) or PyPI's.
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 $(STAMP): pyproject.toml | $(VPY)
-	$(PIP) install --quiet torch==2.13.0
+	$(PIP) install --quiet torch==2.13.0 --extra-index-url $(TORCH_INDEX)
 	$(PIP) install --quiet -e .
 	touch $@
 

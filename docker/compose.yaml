@@ -18,9 +18,11 @@ services:
         CHARSIM_EXTRAS: ray
     # its own tag: `docker build -t charsim` (no Ray) must not stand in for this image
     image: charsim:ray
-    # The service, its sessions as Ray actors on the cluster of the `ray-head` service.
+    # The service, its sessions as Ray actors on the cluster of the `ray-head` service. This
+    # container is no Ray node, so it connects as a Ray Client (ray://, the head's client
+    # server on 10001): a GCS address (ray-head:6379) needs a raylet on the driver's node.
     command: ["serve", "--host", "0.0.0.0", "--port", "8000", "--runs-dir", "/app/runs/service",
-              "--backend", "ray", "--address", "ray-head:6379"]
+              "--backend", "ray", "--address", "ray://ray-head:10001"]
     environment:
       # required: the service refuses a non-loopback bind without a token
       CHARSIM_TOKEN: ${CHARSIM_TOKEN:?set CHARSIM_TOKEN to the service's bearer token}
@@ -39,7 +41,8 @@ services:
   ray-head:
     image: charsim:ray
     entrypoint: ["ray"]
-    command: ["start", "--head", "--port", "6379", "--dashboard-host", "0.0.0.0", "--block"]
+    command: ["start", "--head", "--port", "6379", "--ray-client-server-port", "10001",
+              "--dashboard-host", "0.0.0.0", "--block"]
     shm_size: "2gb"
     volumes:
       - ../runs:/app/runs

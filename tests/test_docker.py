@@ -42,6 +42,10 @@ def test_torch_pin_is_the_same_in_dockerfile_pyproject_and_makefile() -> None:
     assert pins == [f"torch=={docker}"]
     make = set(re.findall(r"torch==([0-9][0-9.]*)", MAKEFILE))
     assert make == {docker}
+    # PyPI's Linux torch is the CUDA build: the Makefile searches the CPU index too
+    torch_line = next(ln for ln in MAKEFILE.splitlines() if "install" in ln and "torch==" in ln)
+    assert "--extra-index-url $(TORCH_INDEX)" in torch_line
+    assert re.search(r"^TORCH_INDEX \?= https://download\.pytorch\.org/whl/cpu$", MAKEFILE, re.M)
     # torch comes from the CPU index in its own step, before the other dependencies
     torch_step = next(i for i, (k, v) in enumerate(INSTR) if k == "RUN" and "torch==${TORCH_VERSION}" in v)
     assert "download.pytorch.org/whl/cpu" in INSTR[torch_step][1]
@@ -89,9 +93,9 @@ def test_every_package_directory_is_copied_and_installed() -> None:
         assert d in copies, f"{d}/ is a package directory but the Dockerfile does not COPY it"
     assert any(k == "RUN" and "pip install --no-deps ." in v for k, v in INSTR)
     # the web view's files are package data under charsim/ (copied with it)
-    data = PYPROJECT["tool"]["setuptools"]["package-data"]["charsim.service"]
+    data = PYPROJECT["tool"]["setuptools"]["package-data"]["charsim.service.static"]
     for pattern in data:
-        assert list((ROOT / "charsim" / "service").glob(pattern)), pattern
+        assert list((ROOT / "charsim" / "service" / "static").glob(pattern)), pattern
 
 
 def test_default_command_is_the_service_with_a_healthcheck() -> None:
@@ -111,7 +115,8 @@ def test_compose_runs_the_service_on_a_ray_head() -> None:
     cmd = svc["command"]
     assert cmd[:3] == ["serve", "--host", "0.0.0.0"]
     assert cmd[cmd.index("--backend") + 1] == "ray"
-    assert cmd[cmd.index("--address") + 1].startswith("ray-head:")
+    # not a Ray node itself: a Ray Client of the head (a GCS address needs a local raylet)
+    assert cmd[cmd.index("--address") + 1].startswith("ray://ray-head:")
     assert "CHARSIM_TOKEN" in svc["environment"]
     assert svc["build"]["args"]["CHARSIM_EXTRAS"] in PYPROJECT["project"]["optional-dependencies"]
     assert head["image"] == svc["image"]  # Ray needs the same Python and packages on both
@@ -119,5 +124,6 @@ def test_compose_runs_the_service_on_a_ray_head() -> None:
     # `compose up` would take an existing charsim:latest for the Ray head as it is
     assert svc["image"] != "charsim:latest" and svc["image"].startswith("charsim:")
     assert head["entrypoint"] == ["ray"] and "--head" in head["command"]
-    port = cmd[cmd.index("--address") + 1].split(":")[1]
-    assert head["command"][head["command"].index("--port") + 1] == port
+    port = cmd[cmd.index("--address") + 1].rsplit(":", 1)[1]
+    assert head["command"][head["command"].index("--ray-client-server-port") + 1] == port
+    assert any(d.startswith("ray[client]") for d in PYPROJECT["project"]["optional-dependencies"]["ray"])
