@@ -18,6 +18,7 @@ import pandas as pd
 
 from charsim import schema
 from charsim.errors import ConfigError
+from charsim.io import not_there
 
 FRAME_MS = 100
 """[ms] between frames: the 0.1 s cadence the IIN was trained at."""
@@ -110,8 +111,9 @@ def read_tracks(path: str | Path) -> pd.DataFrame:
         ConfigError: the first problem, naming the track and frame (or the columns).
     """
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"tracks file '{p}' does not exist")
+    why = not_there(p)
+    if why:
+        raise ConfigError(f"tracks file '{p}' {why}; give an INTERACTION-format .csv")
     try:
         df = pd.read_csv(p, dtype={"agent_type": str})
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:

@@ -287,3 +287,14 @@ def staged_dir(out: str | Path, overwrite: bool = False) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def not_there(path: str | Path, kind: str = "file") -> str | None:
+    """Why ``path`` is no existing ``kind`` (``file`` or ``directory``), for an input's
+    error message: ``"does not exist"``, ``"is a directory"``, ``"is not a directory"``;
+    ``None`` when it is one."""
+    p = Path(path)
+    if kind == "directory":
+        return None if p.is_dir() else "is not a directory" if p.exists() else "does not exist"
+    return None if p.is_file() else "is a directory" if p.is_dir() else (
+        "is not a regular file" if p.exists() else "does not exist")

@@ -11,6 +11,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from charsim.cli.common import console, errors_to_exit, on_interrupt
+from charsim.io import not_there
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Evaluate models against their measured bars.")
@@ -103,8 +104,10 @@ def checkpoints(
 
     from charsim.io import check_out_file
 
-    if not run.is_dir():
-        raise ValueError(f"run directory '{run}' does not exist")
+    why = not_there(run, "directory")
+    if why:
+        raise ValueError(f"run directory '{run}' {why} (give the --out directory of "
+                         "'charsim train policy')")
     check_out_file(run / "selection.json", overwrite=True)  # RUN must take the results
     seed_list = _seed_list(seeds)
     _check_steps(steps, min_steps)
@@ -156,13 +159,16 @@ def _check_steps(steps: int, min_steps: int) -> None:
 
 
 def _seed_list(seeds: str) -> list[int]:
-    try:
-        out = [int(s) for s in seeds.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds {seeds!r} is not a comma list of integers") from None
-    if not out:
-        raise ValueError(f"--seeds {seeds!r}; need at least one seed")
-    return out
+    return _int_list(seeds, "--seeds", low=0)
+
+
+def _each_once(vals: list, opt: str, text: str) -> list:
+    """``vals`` if no value repeats (a repeated seed would count its simulation twice)."""
+    twice = sorted({v for v in vals if vals.count(v) > 1})
+    if twice:
+        raise ValueError(f"{opt} {text!r} lists {', '.join(f'{v:g}' for v in twice)} more than "
+                         "once; give each value once")
+    return vals
 
 
 def _ok(flag: bool) -> str:
@@ -196,6 +202,8 @@ def iin(
         check_out_file(out, overwrite=overwrite)  # a bad --out fails now, not after the evaluation
     ls = _int_list(lengths, "--lengths", low=1)
     ns = _float_list(noises, "--noises")
+    if seed < 0:
+        raise ValueError(f"--seed {seed}; need an integer >= 0")
     if n < 1:
         raise ValueError(f"--n {n}; need >= 1 inferences")
     if robust_length < 1:
@@ -275,6 +283,9 @@ def drivers(
     for opt, (v, valid, ok) in checks.items():  # name the option, before any work starts
         if not ok:
             raise ValueError(f"{opt} {v}; need {valid}")
+    if min_steps > max_steps:
+        raise ValueError(f"--min-steps {min_steps} exceeds --max-steps {max_steps}: no vehicle "
+                         f"could be observed {min_steps} steps in a {max_steps}-step run")
     cfg = resolve_scenario(config or "default")
     cfg = override(cfg, **{"sim.seed": seed, "demand.density": density,
                            "inference.model": str(iin_) if iin_ is not None else None})
@@ -328,7 +339,7 @@ def _int_list(text: str, opt: str, low: int = 0) -> list[int]:
         raise ValueError(f"{opt} {text!r} is not a comma list of integers") from None
     if not vals or any(v < low for v in vals):
         raise ValueError(f"{opt} {text!r}; need a non-empty list of integers >= {low}")
-    return vals
+    return _each_once(vals, opt, text)
 
 
 def _float_list(text: str, opt: str) -> list[float]:
@@ -340,7 +351,7 @@ def _float_list(text: str, opt: str) -> list[float]:
         raise ValueError(f"{opt} {text!r} is not a comma list of numbers") from None
     if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
         raise ValueError(f"{opt} {text!r}; need a non-empty list of finite numbers >= 0")
-    return vals
+    return _each_once(vals, opt, text)
 
 
 @app.command("densities")

@@ -27,8 +27,10 @@ def register(app: typer.Typer) -> None:
         """Infer every vehicle's character, step by step, from a recorded dataset.
 
         Writes one row per vehicle and step: traj_id, vehicle_id, step, c_mu_hat_1..3,
-        c_sigma_hat_1..3 (running averages from the trajectory's first step, paper
-        Algorithm 3), and prints the accuracy of the final estimates.
+        c_sigma_hat_1..3 (the estimate after that step from the trajectory's first step:
+        the running average of the per-step outputs, paper Algorithm 3, or the latest
+        output for an IIN with readout last, as the shipped LSTM), and prints the accuracy
+        of the final estimates.
         """
         import numpy as np
 

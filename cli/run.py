@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
         gui: bool | None = typer.Option(None, "--gui/--no-gui", help="Open sumo-gui (needs --backend traci and a display)."),
         controller: str | None = typer.Option(None, "--controller", help=f"Who drives the controlled vehicles: {', '.join(_controller_names())}."),
         noise: float | None = typer.Option(None, "--noise", help="Observer noise on observations and actions [normalised units], >= 0."),
-        inference: bool | None = typer.Option(None, "--inference/--no-inference", help="Run the online IIN on every controlled vehicle [default: the scenario's]."),
+        inference: bool | None = typer.Option(None, "--inference/--no-inference", help="Run the observer and the online IIN on every vehicle observer.targets names (default all: SUMO's drivers too) [default: the scenario's]."),
         iin: Path | None = typer.Option(None, "--iin", help="IIN model directory or iin.pt [default: the shipped LSTM IIN]."),
         window: int | None = typer.Option(None, "--window", help="IIN running average over the last WINDOW steps [steps], for IINs with readout mean (the shipped LSTM reads its latest output: none) [default: all]."),
         out: Path | None = typer.Option(None, "--out", "-o", help="Run directory [default: runs/<timestamp>]; must not exist or be empty."),
@@ -155,16 +155,20 @@ def _loop(session, quiet: bool, live_view: bool) -> None:  # noqa: ANN001
         for _ in session.steps():
             pass
         return
-    with Live(_view(session, progress, live_view), console=console,
-              refresh_per_second=4, transient=False) as live:
-        for st in session.steps():
-            progress.advance(task)
-            if st.index % 10 == 0:
-                c = session.world.counts
-                progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
-                                f"ctrl {len(st.observation):3d}  coll {c.collisions}")
-                live.update(_view(session, progress, live_view))
-        live.update(_view(session, progress, live_view))
+    try:
+        with Live(_view(session, progress, live_view), console=console,
+                  refresh_per_second=4, transient=False) as live:
+            for st in session.steps():
+                progress.advance(task)
+                if st.index % 10 == 0:
+                    c = session.world.counts
+                    progress.update(task, info=f"veh {session.world.vehicle_count():3d}  "
+                                    f"ctrl {len(st.observation):3d}  coll {c.collisions}")
+                    live.update(_view(session, progress, live_view))
+            live.update(_view(session, progress, live_view))
+    finally:
+        if not console.is_terminal:  # rich ends the last frame with a newline on a terminal only
+            console.line()
 
 
 def _print_summary(s: dict, out_dir: Path) -> None:

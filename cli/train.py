@@ -9,6 +9,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from charsim.cli.common import console, errors_to_exit, fail, interrupt_code, on_interrupt
+from charsim.io import not_there
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
                   help="Train models: the universal policy and the IIN.")
@@ -36,8 +37,17 @@ def policy(
 
     if resume is not None:
         run_dir = resume
+        # the run goes on as its train.yaml says, in its own directory: --steps only
+        given = [name for name, v in (("--config", config), ("--slots", slots), ("--seed", seed),
+                                      ("--checkpoint-every", checkpoint_every), ("--out", out))
+                 if v is not None]
+        if given:
+            raise fail(f"--resume continues the run in '{run_dir}' as its train.yaml says: "
+                       f"{', '.join(given)} cannot be combined with it (only --steps can)")
         if not run_dir.is_dir():
-            raise fail(f"cannot resume: '{run_dir}' does not exist (give the --out of a training run)")
+            what = "is a file" if run_dir.exists() else "does not exist"
+            raise fail(f"cannot resume: '{run_dir}' {what} (give the --out directory of a "
+                       "training run)")
         if not (run_dir / "train.yaml").is_file():
             raise fail(f"cannot resume: '{run_dir}' has no train.yaml (not a training run directory)")
         tcfg = load_train_config(run_dir / "train.yaml", steps=steps)
@@ -108,8 +118,9 @@ def iin(
 
     cfg = load_iin_train_config(config, arch=arch, noise=noise, length=length, loss=loss,
                                 hidden=hidden, readout=readout, epochs=epochs, max_minutes=max_minutes, seed=seed)
-    if not data.exists():
-        raise fail(f"dataset '{data}' not found; make one with 'charsim data generate'")
+    why = not_there(data)
+    if why:
+        raise fail(f"dataset '{data}' {why}; make one with 'charsim data generate'")
     run_dir = out or Path("runs") / "train-iin"
     total = cfg.epochs * cfg.batches_per_epoch
     progress = Progress(

@@ -277,3 +277,84 @@ def test_iin_card_reads_null_measures_as_n_a() -> None:
                          "inferences_per_cell": 10, "robustness_length": 10, "bar_met": False}}
     md = card_markdown(card)
     assert "| n/a | 0.50, n/a, 0.25 | 0.100 (n/a) |" in md
+
+
+# ------------------------------------- seeds, repeated values, and paths of the wrong kind
+@pytest.mark.parametrize("cmd, named", [
+    (["eval", "iin", "--n", "4", "--lengths", "5", "--robust-length", "5", "--seed", "-1"],
+     "--seed -1; need an integer >= 0"),
+    (["eval", "iin", "--n", "4", "--lengths", "5,5", "--robust-length", "5"],
+     "--lengths '5,5' lists 5 more than once"),
+    (["eval", "iin", "--n", "4", "--lengths", "5", "--robust-length", "5", "--noises", "0,0.1,0"],
+     "--noises '0,0.1,0' lists 0 more than once"),
+    (["eval", "policy", "--seeds", "-1", "--steps", "30", "--min-steps", "20"],
+     "--seeds '-1'; need a non-empty list of integers >= 0"),
+    # a repeated seed ran its simulation twice: twice the trajectories and pairs of the bar
+    (["eval", "policy", "--seeds", "1001,1001", "--steps", "30", "--min-steps", "20"],
+     "--seeds '1001,1001' lists 1001 more than once"),
+])
+def test_seeds_and_lists_are_checked_before_any_work(held: Path, tmp_path: Path, cmd: list[str],
+                                                     named: str) -> None:
+    """A negative seed was numpy's 'expected non-negative integer', after the progress bar."""
+    out = tmp_path / "out.json"
+    args = [*cmd[:2], *(["--data", str(held)] if cmd[1] == "iin" else []), *cmd[2:], "-o", str(out)]
+    res = invoke(*args)
+    assert named in error_line(res)
+    assert "cells" not in res.output and "simulations" not in res.output  # no progress started
+    assert not out.exists()
+
+
+def test_eval_checkpoints_refuses_a_negative_or_repeated_seed(policy_run: Path) -> None:
+    for seeds, named in (("-1", ">= 0"), ("3,3", "3 more than once")):
+        line = error_line(invoke("eval", "checkpoints", str(policy_run), "--seeds", seeds,
+                                 "--steps", "30", "--min-steps", "20"))
+        assert named in line, line
+    assert not (policy_run / "selection.json").exists()
+
+
+def test_paths_of_the_wrong_kind_say_so(tmp_path: Path, held: Path, policy_run: Path) -> None:
+    """They all said 'does not exist'; a policy run directory now points at its model."""
+    from charsim.policy.controller import shipped_policy_path
+
+    shutil.copyfile(shipped_policy_path(), policy_run / "policy.zip")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    line = error_line(invoke("eval", "policy", "--model", str(empty), "--seeds", "1", "--steps",
+                             "30", "--min-steps", "20"))
+    assert f"'{empty}' is a directory; give a policy.zip" in line, line
+    line = error_line(invoke("eval", "policy", "--model", str(policy_run), "--seeds", "1",
+                             "--steps", "30", "--min-steps", "20"))
+    assert f"is a directory; its model is '{policy_run / 'policy.zip'}'" in line, line
+    line = error_line(invoke("eval", "checkpoints", str(held), "--seeds", "1", "--steps", "30",
+                             "--min-steps", "20"))
+    assert f"run directory '{held}' is not a directory" in line, line
+    from charsim.network import default_net
+
+    line = error_line(invoke("replay", "--tracks", str(empty), "--net", str(default_net()),
+                             "--out", str(tmp_path / "r")))
+    assert f"tracks file '{empty}' is a directory" in line, line
+    line = error_line(invoke("train", "policy", "--resume", str(held)))
+    assert f"'{held}' is a file" in line, line
+    line = error_line(invoke("train", "iin", "--data", str(empty), "--out", str(tmp_path / "i")))
+    assert f"dataset '{empty}' is a directory" in line, line
+
+
+def test_train_policy_resume_refuses_the_options_it_would_ignore(tmp_path: Path) -> None:
+    """--resume continued in its own directory with its own train.yaml: -o, -c, --slots,
+    --seed and --checkpoint-every were accepted and silently ignored."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train.yaml").write_text("steps: 100\n")
+    for extra, named in ((["-o", str(tmp_path / "elsewhere")], "--out"), (["--slots", "8"], "--slots"),
+                         (["--seed", "3", "--checkpoint-every", "10"], "--seed, --checkpoint-every")):
+        line = error_line(invoke("train", "policy", "--resume", str(run), *extra))
+        assert f"{named} cannot be combined with it (only --steps can)" in line, line
+    assert not (tmp_path / "elsewhere").exists()
+    assert sorted(p.name for p in run.iterdir()) == ["train.yaml"]
+
+
+def test_eval_drivers_refuses_min_steps_above_max_steps(tmp_path: Path) -> None:
+    line = error_line(invoke("eval", "drivers", "--min-steps", "200", "--max-steps", "100",
+                             "--out", str(tmp_path / "d")))
+    assert "--min-steps 200 exceeds --max-steps 100" in line, line
+    assert list(tmp_path.iterdir()) == []

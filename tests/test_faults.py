@@ -20,6 +20,8 @@ import json
 import os
 import re
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -29,6 +31,7 @@ import yaml
 from tests.procs import (
     alive,
     children,
+    default_signals,
     finish,
     ignore_sigint,
     kill_when,
@@ -95,6 +98,25 @@ def test_run_interrupted_mid_run_says_so_and_keeps_what_it_recorded(tmp_path: Pa
     assert code == EXIT[sig], (stdout, err)
     _assert_run_interrupted(_one_line(err), signal.Signals(sig).name, out)
     assert _hidden(tmp_path) == []
+
+
+def test_run_into_one_log_starts_the_interrupt_line_on_a_line_of_its_own(tmp_path: Path) -> None:
+    """`charsim run > log 2>&1`: the progress bar's last frame had no newline off a terminal,
+    so the interrupt line was glued to it ("... 0:00:13interrupted (SIGINT): ...")."""
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("COLUMNS", None)
+    proc = subprocess.Popen([sys.executable, "-m", "charsim", "run", "--steps", "1000000",
+                             "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, env=env, preexec_fn=default_signals)
+    wait_for(lambda: _libsumo_loaded(proc.pid), 60, "SUMO to start", proc)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGINT)
+    log, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, log
+    lines = log.decode().splitlines()
+    assert lines[-1].startswith("interrupted (SIGINT): stopped at step"), lines[-3:]
+    assert "steps" in lines[-2] and "run" in lines[-2]  # the bar's last frame, above it
 
 
 def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Path) -> None:

@@ -161,6 +161,10 @@ def test_save_load_round_trip(tmp_path: Path, arch: str) -> None:
     # a .pt path is written as given
     assert save_iin(net, tmp_path / "other.pt") == tmp_path / "other.pt"
     assert load_iin(tmp_path / "other.pt").spec == spec
+    # the same net, the same bytes: the archive's records were named after the random
+    # temporary file (`cmp` of two trainings with one seed failed)
+    save_iin(net, tmp_path / "again", extra={"epoch": 4})
+    assert (tmp_path / "again" / "iin.pt").read_bytes() == path.read_bytes()
 
 
 def _one_line_model_error(path: Path, match: str) -> None:

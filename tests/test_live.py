@@ -381,7 +381,8 @@ def test_policy_inputs_are_zero_at_the_true_character_and_live_equals_offline(
         load_iin_train_config(None, policy_inputs=4)
     plain = tmp_path / "plain.parquet"
     pd.read_parquet(dataset).to_parquet(plain)  # no charsim metadata: no decision interval
-    with pytest.raises(ConfigError, match="decision interval"):
+    # named by the field set (it said decision_input, which this config does not set)
+    with pytest.raises(ConfigError, match="^policy_inputs: 9 needs the dataset's decision interval"):
         train_iin(plain, cfg, tmp_path / "m2")
     assert not (tmp_path / "m2").exists()
 

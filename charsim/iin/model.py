@@ -380,8 +380,10 @@ def save_iin(net: IINNet, path: str | Path, extra: dict[str, Any] | None = None)
     spec["policy_layers"] = list(spec["policy_layers"])
     spec["policy_anchors"] = [list(a) for a in spec["policy_anchors"]]
     blob = {"format": FORMAT, "spec": spec, "state_dict": net.state_dict(), "extra": extra or {}}
-    with atomic_path(path, suffix=".pt") as tmp:
-        torch.save(blob, tmp)
+    with atomic_path(path, suffix=".pt") as tmp, open(tmp, "wb") as fh:
+        # a file object, not the path: torch names the archive's records after a path's
+        # file name (here the random temporary one), so the same net made different files
+        torch.save(blob, fh)
     return path
 
 

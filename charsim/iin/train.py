@@ -173,12 +173,14 @@ def character_space_of(data: Path) -> dict[str, Any]:
     return {k: ch[k] for k in ("family", "low", "high", "sigma_low", "sigma_high") if k in ch}
 
 
-def decision_repeat_of(meta: dict[str, Any], data: Path | str = "dataset") -> int:
-    """Simulation steps per decision of a dataset, from its metadata."""
+def decision_repeat_of(meta: dict[str, Any], data: Path | str = "dataset",
+                       field: str = "decision_input") -> int:
+    """Simulation steps per decision of a dataset, from its metadata (``field``: the
+    training field that needs it, named in the error)."""
     try:
         return max(1, int(round(float(meta["decision_interval_s"]) / float(meta["step_length_s"]))))
     except (KeyError, TypeError, ValueError, ZeroDivisionError):
-        raise ConfigError(f"decision_input needs the dataset's decision interval; '{data}' has no "
+        raise ConfigError(f"{field} needs the dataset's decision interval; '{data}' has no "
                           "charsim metadata (decision_interval_s, step_length_s)") from None
 
 
@@ -331,7 +333,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
         meta = {}
     repeat = 0
     if cfg.decision_input or cfg.policy_inputs:
-        repeat = decision_repeat_of(meta, data)
+        repeat = decision_repeat_of(meta, data, "decision_input" if cfg.decision_input
+                                    else f"policy_inputs: {cfg.policy_inputs}")
     pol = None
     anchors: tuple[tuple[float, ...], ...] = ()
     if cfg.policy_inputs:

@@ -10,6 +10,7 @@ import numpy as np
 
 from charsim import spaces
 from charsim.errors import ModelError
+from charsim.io import not_there
 from charsim.types import Observation
 
 SHIPPED_POLICY = "policy.zip"
@@ -29,9 +30,12 @@ def load_policy(path: str | Path | None = None) -> Any:
     from stable_baselines3 import SAC
 
     p = Path(path) if path is not None else shipped_policy_path()
-    if not p.is_file():
+    why = not_there(p)
+    if why:
         hint = "train one with 'charsim train policy'" if path is None else "give a policy.zip"
-        raise ModelError(f"policy model '{p}' does not exist; {hint}")
+        if p.is_dir() and (p / "policy.zip").is_file():
+            hint = f"its model is '{p / 'policy.zip'}'"
+        raise ModelError(f"policy model '{p}' {why}; {hint}")
     try:
         model = SAC.load(p, device="cpu")
     except Exception as exc:  # SB3 raises zipfile/pickle/key errors for foreign files

@@ -42,6 +42,7 @@ from charsim.evaluation.paper.timing import interleaved_speedup, latency, online
 from charsim.iin.data import read_pairs
 from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
 from charsim.iin.train import IINTrainConfig
+from charsim.io import not_there
 
 log = logging.getLogger(__name__)
 
@@ -190,8 +191,9 @@ def _check_inputs(cfg: PaperConfig, train: str | Path | None, held_out: str | Pa
     from charsim.policy.controller import load_policy
 
     for p, what in ((train, "training dataset"), (held_out, "held-out dataset")):
-        if p is not None and not Path(p).is_file():
-            raise ConfigError(f"{what} '{p}' not found; make one with 'charsim data generate'")
+        why = None if p is None else not_there(p)
+        if why:
+            raise ConfigError(f"{what} '{p}' {why}; make one with 'charsim data generate'")
     nets: dict[str, IINNet | None] = {}
     for arch, given in (("lstm", lstm), ("ff", ff)):
         if given is not None:
