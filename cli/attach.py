@@ -12,6 +12,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from charsim.cli.common import (
     console,
+    end_live_line,
     errors_to_exit,
     interrupt_signal_name,
     interrupted,
@@ -116,12 +117,15 @@ def _loop(session, quiet: bool) -> None:  # noqa: ANN001
                         TextColumn("{task.completed} steps"), TextColumn("{task.fields[info]}"),
                         TimeElapsedColumn(), console=console, transient=False)
     task = progress.add_task("attach", total=session.total_steps if bounded else None, info="")
-    with Live(_view(session, progress, True), console=console, refresh_per_second=4,
-              transient=False) as live:
-        for st in session.steps():
-            progress.advance(task)
-            if st.index % 10 == 0:
-                n = len(st.watched.observation) if st.watched is not None else 0
-                progress.update(task, info=f"t {session.world.time:7.1f} s  observed {n:3d}")
-                live.update(_view(session, progress, True))
-        live.update(_view(session, progress, True))
+    try:
+        with Live(_view(session, progress, True), console=console, refresh_per_second=4,
+                  transient=False) as live:
+            for st in session.steps():
+                progress.advance(task)
+                if st.index % 10 == 0:
+                    n = len(st.watched.observation) if st.watched is not None else 0
+                    progress.update(task, info=f"t {session.world.time:7.1f} s  observed {n:3d}")
+                    live.update(_view(session, progress, True))
+            live.update(_view(session, progress, True))
+    finally:
+        end_live_line()

@@ -62,6 +62,13 @@ def set_debug(flag: bool) -> None:
                         format="%(levelname)s %(name)s: %(message)s")
 
 
+def end_live_line() -> None:
+    """After a rich ``Live`` display: off a terminal (a log, a pipe) its last frame has no
+    newline (rich adds one on a terminal only), and the next line would be glued to it."""
+    if not console.is_terminal:
+        console.line()
+
+
 def warn(message: str) -> None:
     """A ``warning: ...`` line on stderr (the command goes on)."""
     err_console.print(Text.assemble(("warning:", "yellow"), " ", message), highlight=False,

@@ -7,7 +7,7 @@ from datetime import datetime
 from pathlib import Path
 
 import typer
-from charsim.cli.common import console, errors_to_exit, interrupted, on_interrupt, warn
+from charsim.cli.common import console, end_live_line, errors_to_exit, interrupted, on_interrupt, warn
 from rich.console import Group
 from rich.live import Live
 from rich.markup import escape
@@ -57,8 +57,9 @@ def register(app: typer.Typer) -> None:
         """Run a scenario: controlled vehicles among SUMO traffic, recorded per step.
 
         Writes OUT/config.yaml (resolved config), OUT/steps.parquet (one row per
-        controlled vehicle and step), OUT/vehicles.parquet and OUT/summary.json
-        (with --no-record: config.yaml and summary.json only).
+        controlled vehicle and step), OUT/tracks.parquet (every observed vehicle's pose),
+        OUT/vehicles.parquet and OUT/summary.json, with inference OUT/estimates.parquet
+        and OUT/estimates.png (with --no-record: config.yaml and summary.json only).
         """
         from charsim.config import override, resolve_scenario
         from charsim.controllers import CONTROLLERS
@@ -167,8 +168,7 @@ def _loop(session, quiet: bool, live_view: bool) -> None:  # noqa: ANN001
                     live.update(_view(session, progress, live_view))
             live.update(_view(session, progress, live_view))
     finally:
-        if not console.is_terminal:  # rich ends the last frame with a newline on a terminal only
-            console.line()
+        end_live_line()
 
 
 def _print_summary(s: dict, out_dir: Path) -> None:

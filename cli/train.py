@@ -149,7 +149,9 @@ def iin(
         if tasks:
             progress.stop()
     if summary["interrupted"]:
-        console.print(f"interrupted after {summary['epochs_run']} epochs; best epoch kept in "
+        kept = ("best epoch kept" if summary["epochs_run"] else
+                "no epoch had finished: the current weights kept")
+        console.print(f"interrupted after {summary['epochs_run']} epochs; {kept} in "
                       f"{escape(str(run_dir / 'iin.pt'))}")
         raise typer.Exit(code=interrupt_code())
     acc = summary["val_accuracy"]

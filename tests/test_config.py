@@ -385,6 +385,25 @@ def test_every_shipped_scenario_loads_and_round_trips(name: str, tmp_path: Path)
     assert load_config(_write(tmp_path, cfg.to_yaml())) == cfg
 
 
+@pytest.mark.parametrize("name", sorted(example_scenarios()))
+def test_every_shipped_scenario_spells_out_every_field(name: str) -> None:
+    """The README: `cp charsim/scenarios/default.yaml my.yaml  # every field spelled out`;
+    four fields added since (sim.order, sim.client_timeout, observer.targets,
+    inference.gui_colour) were missing from all three."""
+    raw = yaml.safe_load(example_scenarios()[name].read_text())
+
+    def missing(have: dict, want: dict, pre: str = "") -> list[str]:
+        out = []
+        for k, v in want.items():
+            if k not in have:
+                out.append(pre + k)
+            elif isinstance(v, dict) and isinstance(have[k], dict) and k != "vtypes":
+                out += missing(have[k], v, f"{pre}{k}.")
+        return out
+
+    assert missing(raw, ScenarioConfig().model_dump(mode="json")) == []
+
+
 def test_shipped_scenarios_hold_their_documented_values() -> None:
     ex = example_scenarios()
     dense = load_config(ex["dense"])

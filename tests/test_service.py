@@ -365,6 +365,11 @@ def test_errors_are_json_4xx(server: Server) -> None:
     assert r.status_code == 422 and "default" in r.json()["error"]
     r = httpx.post(u + "/v1/sessions", json={"overrides": {"net": "/etc/passwd"}})
     assert r.status_code == 422 and r.json()["field"] == "overrides.net"
+    # named where the request set them, like every other field (they were bare keys)
+    r = httpx.post(u + "/v1/sessions", json={"overrides": {"inference.model": "runs/iin"}})
+    assert r.status_code == 422 and r.json()["field"] == "overrides.inference.model", r.text
+    r = httpx.post(u + "/v1/sessions", json={"scenario": {"sim": {"gui": True, "backend": "traci"}}})
+    assert r.status_code == 422 and r.json()["field"] == "scenario.sim.gui", r.text
     r = httpx.post(u + "/v1/sessions/x/step", json={"steps": 0})
     assert r.status_code == 422 and r.json()["field"] == "steps"
     big = json.dumps({"trajectories": [{"id": "a", "pairs": [[0.0] * 22] * 12000}]}).encode()

@@ -20,4 +20,4 @@ supervise: both    # loss on the end-of-window estimate + on the estimate after 
 readout: last      # the estimate is the latest per-step output, not the average of all
 encoder: 1         # one per-step ReLU layer before the LSTM
 length_min: 1      # window lengths drawn per batch from [1, 200]: short windows trained too
-policy_inputs: 9   # residuals of the frozen universal policy at 9 anchor characters (README: Policy inputs)
+policy_inputs: 9   # residuals of the frozen universal policy at 9 anchor characters (docs/scenarios.md: IIN training fields; docs/experiments/iin.md)

@@ -12,6 +12,8 @@ sim:
   collision_action: remove
   traci_port: null
   num_clients: 1
+  order: 1
+  client_timeout: 60.0
 demand:
   density: 400.0
   total_density: null
@@ -50,16 +52,18 @@ reward:
   accel_ref: 2.0
   comfort_clip: 8.0
   standstill_gap: 2.0
-# The observer (meta-agent) and the online IIN: every controlled vehicle's character is
+# The observer (meta-agent) and the online IIN: every vehicle's character (observer.targets) is
 # inferred live from noisy (o, a) pairs and published as SUMO parameters charsim.c_mu.j.
 observer:
   noise: 0.0
   noise_action: null
   sensing_range: null
   position: null
+  targets: all
 inference:
   enabled: true
   model: null
   window: null
   publish: true
   publish_interval: 1.0
+  gui_colour: speed

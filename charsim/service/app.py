@@ -115,16 +115,21 @@ def resolve_scenario(body: m.SessionCreate) -> dict[str, Any]:
             raise ServiceError(422, f"overrides.{key}: unknown field {parts[-1]!r}",
                                field=f"overrides.{key}")
         node[parts[-1]] = value
+    def origin(key: str) -> str:  # where the request set it, as every other field is named
+        return f"overrides.{key}" if key in body.overrides else f"{where}.{key}"
+
     model = merged.get("inference", {}).get("model")
     if model is not None:
         if model not in SHIPPED_IINS:
-            raise ServiceError(422, f"inference.model={model!r}: the service runs the shipped IINs "
-                                    f"only; valid: {', '.join(SHIPPED_IINS)}", field="inference.model")
+            raise ServiceError(422, f"{origin('inference.model')}={model!r}: the service runs the "
+                                    f"shipped IINs only; valid: {', '.join(SHIPPED_IINS)}",
+                               field=origin("inference.model"))
         from charsim.iin.model import shipped_iin_path
 
         merged["inference"]["model"] = str(shipped_iin_path(model))
     if merged.get("sim", {}).get("gui"):
-        raise ServiceError(422, "sim.gui=true: the service runs headless", field="sim.gui")
+        raise ServiceError(422, f"{origin('sim.gui')}=true: the service runs headless",
+                           field=origin("sim.gui"))
     try:
         cfg = ScenarioConfig.model_validate(merged)
     except ValidationError as exc:
