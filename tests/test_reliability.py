@@ -334,7 +334,7 @@ def test_train_iin_input_error_prints_no_progress_bar(tmp_path: Path) -> None:
     assert "c_mu_2" in line, line
     line = one_error(invoke("train", "iin", "--data", str(tmp_path / "missing.parquet"),
                             "--out", str(tmp_path / "o")))
-    assert "not found" in line
+    assert "missing.parquet' does not exist; make one with 'charsim data generate'" in line, line
     assert not (tmp_path / "o").exists()
 
 

@@ -649,10 +649,9 @@ def test_ctrl_c_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None
         assert srv.proc.wait(90) == 130, srv.log.read_text()
         assert "every session closed" in srv.log.read_text()
         end = time.monotonic() + 10
-        while (any(_alive(k) for k in kids) or sumo_on(port)) and time.monotonic() < end:
+        while any(_alive(k) for k in kids) and time.monotonic() < end:
             time.sleep(0.2)
         assert not [k for k in kids if _alive(k)]
-        assert not sumo_on(port)
         for sid, steps in ((a, 100), (b, None)):
             d = srv.runs / sid
             assert not (d / "INCOMPLETE").exists(), sid
@@ -705,9 +704,10 @@ def test_sigkill_of_the_server_leaves_no_worker(tmp_path: Path) -> None:
         srv.proc.kill()
         srv.proc.wait(10)
         end = time.monotonic() + 30
-        while any(_alive(k) for k in kids) and time.monotonic() < end:
+        while (any(_alive(k) for k in kids) or sumo_on(port)) and time.monotonic() < end:
             time.sleep(0.2)
         assert not [k for k in kids if _alive(k)]
+        assert not sumo_on(port)
 
 
 # ---------------------------------------------------------------------- the web view

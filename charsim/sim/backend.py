@@ -92,6 +92,7 @@ class Connection:
             except BaseException:  # an error, a timeout, Ctrl-C, SIGTERM: SUMO must not outlive it
                 _stop_process(self.api._process, grace_s=0.0)
                 raise
+            self.api._process.start_watch.release()  # connected: SUMO ends with its clients
             _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
             import traci.constants as tc
@@ -271,9 +272,9 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
         # parent reading them would wait for SUMO), nor print into charsim's terminal
         out = tempfile.TemporaryFile(prefix="charsim-sumo-")
         proc = subprocess.Popen([*cmd, "--remote-port", str(port)], start_new_session=True,
-                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                preexec_fn=_die_with_parent())
+                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
         proc.output = out  # type: ignore[attr-defined]
+        proc.start_watch = _StartWatch(proc)  # type: ignore[attr-defined]
     except OSError as exc:
         raise SimulationError(f"SUMO (traci) failed to start: {exc.strerror or exc}") from None
     try:
@@ -310,33 +311,48 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
         raise
 
 
-def _die_with_parent() -> Any:
-    """A ``preexec_fn`` that has the kernel SIGKILL the child when charsim dies (Linux's
-    ``PR_SET_PDEATHSIG``; ``None`` elsewhere).
+class _StartWatch:
+    """While charsim connects to the SUMO it started, a watcher that kills SUMO if charsim
+    dies (SIGKILL, the OOM killer: nothing of charsim runs then).
 
-    SUMO runs in a session of its own (a terminal's Ctrl-C reaches charsim, which stops it),
-    so nothing else would stop it when charsim is killed by SIGKILL (or a session worker
-    exits at once): a SUMO waiting for its co-simulation clients never notices, and stays
-    on its port. The signal comes when the thread that started SUMO ends; charsim starts it
-    from the thread that runs the simulation (the main thread, a service worker's session
-    thread), which outlives it.
+    SUMO loading, or waiting for all of a co-simulation's clients, sits in ``accept()``
+    and never notices that charsim is gone: it stayed on its port. The watcher is a shell
+    in a session of its own (a signal to charsim's process group misses it) reading a
+    pipe only charsim holds: end of file without ``release`` kills SUMO's process group.
+    It is released once the connection stands; from then on SUMO ends with its
+    connections, as it always does (alone, when charsim's closes; in a co-simulation it
+    runs on for the other clients, also after charsim has left).
     """
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        import ctypes
 
-        prctl = ctypes.CDLL(None, use_errno=True).prctl  # loaded here, not after the fork
-    except (OSError, AttributeError):  # pragma: no cover - no libc prctl
-        return None
-    parent = os.getpid()
+    _SCRIPT = 'read x; [ "$x" = release ] || kill -KILL "-$1" 2>/dev/null'
 
-    def preexec() -> None:
-        prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # charsim died before the line above: not SUMO's turn
-            os._exit(1)
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self._watch: subprocess.Popen | None = None
+        if os.name != "posix" or not os.path.exists("/bin/sh"):
+            return
+        try:
+            self._watch = subprocess.Popen(
+                ["/bin/sh", "-c", self._SCRIPT, "charsim-sumo-watch", str(proc.pid)],
+                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True)
+        except OSError as exc:  # pragma: no cover - no shell: nothing watches
+            log.debug("no watcher for SUMO: %s", exc)
 
-    return preexec
+    def release(self) -> None:
+        """charsim is connected (or has stopped SUMO itself): the watcher exits."""
+        w, self._watch = self._watch, None
+        if w is None:
+            return
+        try:
+            w.stdin.write(b"release\n")  # type: ignore[union-attr]
+            w.stdin.close()  # type: ignore[union-attr]
+        except OSError:
+            pass
+        try:
+            w.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:  # pragma: no cover
+            w.kill()
+            w.wait()
 
 
 def _guard_traci(api: Any, port: int | None) -> None:
@@ -367,7 +383,17 @@ def _guard_traci(api: Any, port: int | None) -> None:
 
 def _stop_process(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
     """Wait ``grace_s`` for ``proc`` to exit after its close command; then SIGTERM, then
-    SIGKILL its process group (SUMO runs in a group of its own)."""
+    SIGKILL its process group (SUMO runs in a group of its own); then release its start
+    watcher, if it still has one."""
+    try:
+        _stop_group(proc, grace_s)
+    finally:
+        watch = getattr(proc, "start_watch", None)
+        if watch is not None:
+            watch.release()
+
+
+def _stop_group(proc: subprocess.Popen, grace_s: float) -> None:
     try:
         proc.wait(timeout=grace_s)
         return
