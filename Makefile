@@ -15,9 +15,10 @@ $(VPY):
 # torch first and pinned, the CPU build: PyPI's Linux torch (pinned or not) is the multi-GB
 # CUDA build, so PyTorch's CPU index is searched too (its 2.13.0+cpu is the version pip
 # prefers); where that index cannot be reached, a local wheel (pip's find-links) or PyPI's.
+# --no-deps: only torch is looked up there (its dependencies come with the package's).
 TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 $(STAMP): pyproject.toml | $(VPY)
-	$(PIP) install --quiet torch==2.13.0 --extra-index-url $(TORCH_INDEX)
+	$(PIP) install --quiet --no-deps torch==2.13.0 --extra-index-url $(TORCH_INDEX)
 	$(PIP) install --quiet -e .
 	touch $@
 

@@ -422,11 +422,17 @@ def sumo_said(proc: subprocess.Popen, first: bool = False) -> str:
         return ""
     try:
         out.seek(0)
-        lines = [ln.strip() for ln in out.read().decode(errors="replace").splitlines()]
+        line = _error_line(out.read(), first)
     except (OSError, ValueError):
         return ""
+    return f": {line}" if line else ""
+
+
+def _error_line(said: bytes, first: bool = False) -> str | None:
+    """SUMO's first (or last) ``Error...`` line in what it printed."""
+    lines = [ln.strip() for ln in said.decode(errors="replace").splitlines()]
     errors = [ln for ln in lines if ln.startswith("Error")]
-    return f": {errors[0 if first else -1]}" if errors else ""
+    return (errors[0] if first else errors[-1]) if errors else None
 
 
 def _start_libsumo(libsumo: Any, cmd: list[str]) -> None:
@@ -440,11 +446,14 @@ def _start_libsumo(libsumo: Any, cmd: list[str]) -> None:
     Raises:
         SimulationError: SUMO failed to load.
     """
+    cap = saved = None
     try:
         sys.stderr.flush()
-        cap = tempfile.TemporaryFile(prefix="charsim-sumo-")
         saved = os.dup(2)
-    except (OSError, ValueError):  # no usable stderr: start without capturing
+        cap = tempfile.TemporaryFile(prefix="charsim-sumo-")
+    except (OSError, ValueError):  # no usable stderr (or no temporary file): no capture
+        if saved is not None:
+            os.close(saved)
         cap = saved = None
     failure: BaseException | None = None
     try:
@@ -469,9 +478,7 @@ def _start_libsumo(libsumo: Any, cmd: list[str]) -> None:
         if said:
             os.write(2, said)
         return
-    lines = [ln.strip() for ln in said.decode(errors="replace").splitlines()]
-    errors = [ln for ln in lines if ln.startswith("Error")]
-    raise SimulationError(f"SUMO failed to start: {errors[0] if errors else _first_line(failure)}")
+    raise SimulationError(f"SUMO failed to start: {_error_line(said, first=True) or _first_line(failure)}")
 
 
 def check_port_free(port: int) -> None:
