@@ -77,6 +77,19 @@ def children(pid: int) -> list[int]:
     return [p for p, f in proc_stats() if int(f[1]) == pid and f[0] != "Z"]
 
 
+def sumo_children(pid: int) -> list[int]:
+    """The live ``sumo`` children of ``pid`` (while it connects, SUMO's start watcher, a
+    shell, is a child too)."""
+    out = []
+    for p in children(pid):
+        try:
+            if Path(f"/proc/{p}/comm").read_text().startswith("sumo"):
+                out.append(p)
+        except OSError:
+            continue
+    return out
+
+
 def session_pids(sid: int) -> set[int]:
     """Pids of the live (not zombie) processes in session ``sid``."""
     return {p for p, f in proc_stats() if f[0] != "Z" and int(f[3]) == sid}

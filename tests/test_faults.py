@@ -38,6 +38,7 @@ from tests.procs import (
     pairs_frame,
     reaped,
     spawn,
+    sumo_children,
     wait_for,
 )
 
@@ -138,7 +139,7 @@ def test_run_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Pat
 def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "-c", "traci", "--steps", "1000000", "--out", str(out), "--quiet"])
-    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    sumo = wait_for(lambda: sumo_children(proc.pid), 60, "the sumo child", proc)
     assert isinstance(sumo, list) and len(sumo) == 1
     if when == "mid-run":
         time.sleep(2.0)
@@ -153,7 +154,7 @@ def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
 def test_sumo_killed_mid_run_is_one_error_line_exit_2(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "-c", "traci", "--steps", "1000000", "--out", str(out), "--quiet"])
-    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    sumo = wait_for(lambda: sumo_children(proc.pid), 60, "the sumo child", proc)
     assert isinstance(sumo, list)
     time.sleep(2.0)
     signal_pid = sumo[0]
@@ -184,7 +185,10 @@ def test_train_iin_interrupted_keeps_a_loadable_model(tmp_path: Path, sig: int) 
     proc.send_signal(sig)
     code, stdout, err = finish(proc, timeout=60)
     assert code == EXIT[sig], (stdout, err)
-    assert "interrupted after" in stdout and "best epoch kept in" in stdout, stdout
+    # before its first epoch ended there is no best epoch: the current weights are kept
+    kept = ("no epoch had finished: the current weights kept in" if "after 0 epochs" in stdout
+            else "best epoch kept in")
+    assert "interrupted after" in stdout and kept in stdout, stdout
     assert "Traceback" not in err and err.strip() == "", err
     summary = json.loads((out / "training.json").read_text())
     assert summary["interrupted"] is True and summary["stopped"] == "interrupted"
@@ -495,7 +499,7 @@ def test_run_traci_sigkill_mid_run_leaves_no_sumo_and_the_rerun_replaces_the_par
     out = tmp_path / "run"
     args = ["run", "-c", "traci", "--steps", "600", "--out", str(out), "--quiet"]
     proc = spawn(args, new_session=True)
-    sumo = wait_for(lambda: children(proc.pid), 60, "the sumo child", proc)
+    sumo = wait_for(lambda: sumo_children(proc.pid), 60, "the sumo child", proc)
     assert isinstance(sumo, list) and len(sumo) == 1
     time.sleep(2.0)
     proc.kill()
