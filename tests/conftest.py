@@ -11,11 +11,18 @@ from hypothesis import settings
 
 from charsim.config import ScenarioConfig, build_config
 from tests.iin_helpers import make_frame
+from tests.procs import kill_spawned
 
 
 # Property tests must not flake in CI: the same examples on every run.
 settings.register_profile("charsim", derandomize=True)
 settings.load_profile("charsim")
+
+
+@pytest.fixture(autouse=True)
+def _no_spawned_process_outlives_its_test() -> Iterator[None]:
+    yield
+    kill_spawned()
 
 
 def make_cfg(**sections: Any) -> ScenarioConfig:

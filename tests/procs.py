@@ -34,15 +34,35 @@ def ignore_sigint() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+SPAWNED: list[subprocess.Popen[bytes]] = []
+"""Every :func:`spawn`-ed process; ``tests/conftest.py`` kills the ones still running after
+each test (a failed assertion must not leave a million-step run behind, as it did)."""
+
+
 def spawn(args: Sequence[str], preexec: Callable[[], None] = default_signals,
           cwd: Path | None = None, new_session: bool = False) -> subprocess.Popen[bytes]:
     """``python -m charsim ARGS`` with unbuffered output and default signal dispositions;
     with ``new_session`` in a session of its own (its pid is the session id: every process
     it starts can be found with :func:`session_pids`)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
-    return subprocess.Popen([sys.executable, "-m", "charsim", *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "charsim", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, env=env, cwd=cwd, preexec_fn=preexec,
                             start_new_session=new_session)
+    SPAWNED.append(proc)
+    return proc
+
+
+def kill_spawned() -> None:
+    """SIGKILL what :func:`spawn` started and is still running (its SUMO ends with it: its
+    connection closes, or its start watcher kills it)."""
+    while SPAWNED:
+        proc = SPAWNED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            try:
+                proc.communicate(timeout=30)
+            except (subprocess.TimeoutExpired, ValueError, OSError):
+                pass
 
 
 def finish(proc: subprocess.Popen[bytes], timeout: float = 90.0) -> tuple[int, str, str]:
