@@ -95,7 +95,9 @@ def decode_lane(a: np.ndarray) -> np.ndarray:
 
 
 def character_obs_bounds(n: int, low: float, high: float, sigma_high: float) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the character inputs (c_mu, c_sigma) appended to o_t for the policy."""
+    """Bounds of the character inputs (c_mu, c_sigma) appended to o_t for the policy
+    (``sigma_high``: the space's largest c_sigma, ``CharacterSpace.sigma_range()[1]``;
+    poisson's sqrt(high), not the ignored ``character.sigma_high``)."""
     lo = np.concatenate([np.full(n, low), np.zeros(n)]).astype(np.float32)
     hi = np.concatenate([np.full(n, high), np.full(n, max(sigma_high, 1e-6))]).astype(np.float32)
     return lo, hi

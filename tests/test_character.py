@@ -576,3 +576,17 @@ class TestCharacterSpace:
             sp.validate_params([0.2, 0.5], [0.1, 0.1])
         ok = sp.validate_params([0.2, 0.5, 0.5], [0.1, 0.0, 0.1], allow_deterministic=True)
         np.testing.assert_array_equal(ok.sigma, [0.1, 0.0, 0.1])
+
+
+@pytest.mark.parametrize("family", ["truncnorm", "gaussian", "gamma", "poisson"])
+def test_non_finite_parameters_are_refused_by_name(family: str) -> None:
+    from charsim.character import get_family
+
+    fam = get_family(family, 0.1, 1.0) if family == "truncnorm" else get_family(family)
+    rng = np.random.default_rng(0)
+    for mu, sigma, what in (([np.nan], [0.1], "c_mu=nan"), ([0.5], [np.inf], "c_sigma=inf")):
+        if fam.sigma_derived and what.startswith("c_sigma"):
+            continue
+        for call in (lambda: fam.sample(rng, mu, sigma, 2), lambda: fam.mean(mu, sigma)):
+            with pytest.raises(ConfigError, match=rf"{what} .*need a finite number"):
+                call()

@@ -121,3 +121,79 @@ def test_parallel_env_passes_api_test_and_agents_come_and_go() -> None:
         assert max_live >= 2
     finally:
         pz.close()
+
+
+def test_a_poisson_character_reaches_the_policy_with_its_derived_sigma() -> None:
+    """poisson's c_sigma is sqrt(c_mu), up to 1 here: the observation must carry it, not
+    clip it to character.sigma_high (ignored by that family)."""
+    cfg = {"sim": {"steps": 100000}, "character": {"family": "poisson", "low": 0.1, "high": 1.0}}
+    e = RoundaboutEnv(cfg, max_episode_steps=5)
+    try:
+        assert e.observation_space.high[-1] == pytest.approx(1.0)
+        obs, info = e.reset(seed=0)
+        np.testing.assert_allclose(obs[-3:], info["c_sigma"], rtol=1e-6)
+        assert max(info["c_sigma"]) > 0.2
+        mu = [0.9, 0.5, 0.5]
+        obs, info = e.reset(seed=0, options={"character": {"mu": mu}})
+        np.testing.assert_allclose(info["c_sigma"], np.sqrt(mu), rtol=1e-9)
+        np.testing.assert_allclose(obs[-3:], np.sqrt(mu), rtol=1e-6)
+        e.reset(seed=0, options={"character": {"mu": mu, "sigma": np.sqrt(mu).tolist()}})
+        with pytest.raises(ConfigError, match=r"derived from mu .*leave sigma out"):
+            e.reset(seed=0, options={"character": {"mu": mu, "sigma": [0.1, 0.1, 0.1]}})
+    finally:
+        e.close()
+    pz = RoundaboutParallelEnv({**cfg, "demand": {"controlled_share": 1.0}}, max_agents=2)
+    try:
+        obs, _ = pz.reset(seed=1)
+        for _ in range(200):
+            if obs:
+                break
+            obs = pz.step({})[0]
+        for a, o in obs.items():
+            np.testing.assert_allclose(o[-3:], np.sqrt(pz.world.agents[a].params.mu), rtol=1e-6)
+    finally:
+        pz.close()
+
+
+def test_reset_options_and_render_mode_are_checked(env) -> None:
+    with pytest.raises(ConfigError, match=r"reset options \['charcter'\] unknown; valid: character, route"):
+        env.reset(seed=0, options={"charcter": {"mu": [0.5] * 3}})
+    with pytest.raises(ConfigError, match=r"unknown keys \['sigma_'\]"):
+        env.reset(seed=0, options={"character": {"mu": [0.5] * 3, "sigma_": [0.1] * 3}})
+    with pytest.raises(ConfigError, match=r"mu of shape \(1, 3\)"):
+        env.reset(seed=0, options={"character": {"mu": [[0.5] * 3]}})
+    _, info = env.reset(seed=0, options={"character": {"mu": [0.5] * 3, "sigma": None}})
+    np.testing.assert_array_equal(info["c_sigma"], [0.0, 0.0, 0.0])  # no sigma: a Dirac
+    e = gym.make(ENV_ID, config={"sim": {"steps": 100000}}, render_mode=None)
+    e.close()
+    for make in (lambda: RoundaboutEnv({}, render_mode="human"),
+                 lambda: RoundaboutParallelEnv({}, render_mode="rgb_array")):
+        with pytest.raises(ConfigError, match=r"render_mode='(human|rgb_array)'; this env renders nothing"):
+            make()
+
+
+def test_the_parallel_env_ends_at_the_scenarios_horizon_by_default() -> None:
+    pz = RoundaboutParallelEnv({"sim": {"steps": 300}, "demand": {"controlled_share": 0.5,
+                                                                   "density": 800}}, max_agents=50)
+    try:
+        assert pz.max_cycles is None
+        obs, _ = pz.reset(seed=2)
+        truncated: set[str] = set()
+        while pz.agents:
+            obs, _, term, trunc, _ = pz.step({a: np.zeros(2, np.float32) for a in pz.agents})
+            truncated |= {a for a in trunc if trunc[a]}
+        assert pz.world.step_count == 300
+        assert truncated and all(pz.world.agents[a].outcome == "running" for a in truncated)
+    finally:
+        pz.close()
+    pz = RoundaboutParallelEnv({"demand": {"controlled_share": 0.5, "density": 800}},
+                               max_agents=50, max_cycles=40)
+    try:
+        pz.reset(seed=2)
+        n = 0
+        while pz.agents:
+            pz.step({a: np.zeros(2, np.float32) for a in pz.agents})
+            n += 1
+        assert n == 40
+    finally:
+        pz.close()

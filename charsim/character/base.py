@@ -101,11 +101,13 @@ class CharacterFamily(ABC):
     ) -> tuple[FloatArray, FloatArray]:
         """Internal conversion: broadcast, reject negative (or, if ``positive``, zero) sigma."""
         m = np.asarray(mu, dtype=float)
+        require_finite(m, "c_mu")
         if self.sigma_derived:
             return m, m  # placeholder sigma, never used
         if sigma is None:
             raise ConfigError(f"c_sigma is required for the {self.name} family; got None")
         s = np.asarray(sigma, dtype=float)
+        require_finite(s, "c_sigma")
         if positive:
             require(
                 s,

@@ -25,7 +25,7 @@ from charsim.character.numerics import (
     log_phi,
     mills_cf,
 )
-from charsim.character.validation import require
+from charsim.character.validation import require, require_finite
 from charsim.errors import ConfigError
 from charsim.registry import Registry
 
@@ -400,6 +400,7 @@ class PoissonFamily(CharacterFamily):
         self, mu: ArrayLike, sigma: ArrayLike | None, *, positive: bool
     ) -> tuple[FloatArray, FloatArray]:
         m = np.asarray(mu, dtype=float)
+        require_finite(m, "c_mu")
         if positive:
             require(m, m <= 0, "c_mu", "rate c_mu > 0 for the poisson family")
         else:

@@ -98,6 +98,15 @@ class CharacterSpace:
         dist: CharacterFamily = self.__dict__["_dist"]
         return dist
 
+    def sigma_range(self) -> tuple[float, float]:
+        """The range of ``c_sigma`` in this space: ``[sigma_low, sigma_high]``, or for a
+        family whose sigma is derived from mu (poisson: sqrt(mu)) that sigma over
+        ``[low, high]``."""
+        if self.dist.sigma_derived:
+            ends = np.asarray(self.dist.std(np.array([self.low, self.high]), None), dtype=float)
+            return float(ends.min()), float(ends.max())
+        return self.sigma_low, self.sigma_high
+
     @cached_property
     def _centre(self) -> tuple[FloatArray, FloatArray]:
         mu = np.full(self.n, 0.5 * (self.low + self.high))

@@ -23,33 +23,67 @@ from charsim import spaces
 from charsim.config import ScenarioConfig, as_config
 from charsim.errors import ConfigError
 from charsim.sim.world import World
+from charsim.character import CharacterSpace
 from charsim.types import CharacterParams
 
 
-def parse_character(obj: Any, n: int, box: tuple[float, float, float, float] | None = None
-                    ) -> CharacterParams:
-    """Character from ``{"mu": [...], "sigma": [...]}`` or a ``CharacterParams``; with
-    ``box`` = (low, high, sigma_low, sigma_high) each value must lie in the scenario's
-    character space (the policy sees it clipped to that box, the reward would not be)."""
+def parse_character(obj: Any, n: int, space: CharacterSpace | None = None) -> CharacterParams:
+    """Character from ``{"mu": [...], "sigma": [...]}`` or a ``CharacterParams``; with a
+    ``space`` each value must lie in the scenario's character space (the policy sees it
+    clipped to that space, the reward would not be). A family whose sigma is derived
+    (poisson: sqrt(mu)) takes ``mu`` alone; a ``sigma`` given with it must be that one."""
     if isinstance(obj, CharacterParams):
         mu, sigma = obj
     elif isinstance(obj, dict) and "mu" in obj:
-        mu, sigma = obj["mu"], obj.get("sigma", np.zeros(n))
+        extra = sorted(set(obj) - {"mu", "sigma"})
+        if extra:
+            raise ConfigError(f"character option has unknown keys {extra}; valid: mu, sigma")
+        mu, sigma = obj["mu"], obj.get("sigma")
     else:
         raise ConfigError(f"character option must be {{'mu': [..], 'sigma': [..]}}, got {obj!r}")
-    mu = np.asarray(mu, dtype=float).reshape(-1)
-    sigma = np.asarray(sigma, dtype=float).reshape(-1)
-    if mu.shape != (n,) or sigma.shape != (n,):
-        raise ConfigError(f"character needs {n} values for mu and sigma, got {mu.size} and {sigma.size}")
-    if not (np.isfinite(mu).all() and np.isfinite(sigma).all()) or (sigma < 0).any():
-        raise ConfigError(f"character mu={mu.tolist()} sigma={sigma.tolist()}: need finite, sigma >= 0")
-    if box is not None:
-        lo, hi, slo, shi = box
-        if (mu < lo).any() or (mu > hi).any() or (sigma < slo).any() or (sigma > shi).any():
-            raise ConfigError(f"character mu={mu.tolist()} sigma={sigma.tolist()}: outside the "
-                              f"scenario's character space, mu in [{lo:g}, {hi:g}] and sigma in "
-                              f"[{slo:g}, {shi:g}] (character.low/high/sigma_low/sigma_high)")
+    derived = space is not None and space.dist.sigma_derived
+    try:
+        mu = np.asarray(mu, dtype=float)
+        sigma = None if sigma is None else np.asarray(sigma, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"character mu={mu!r} sigma={sigma!r}: need {n} numbers each") from None
+    if mu.shape != (n,) or (sigma is not None and sigma.shape != (n,)):
+        got = "missing" if sigma is None else f"shape {sigma.shape}"
+        raise ConfigError(f"character needs {n} values for mu and sigma, got mu of shape "
+                          f"{mu.shape} and sigma {got}")
+    if not np.isfinite(mu).all() or (sigma is not None and not np.isfinite(sigma).all()):
+        raise ConfigError(f"character mu={mu.tolist()} sigma="
+                          f"{None if sigma is None else sigma.tolist()}: need finite numbers")
+    if derived:
+        assert space is not None
+        want = np.asarray(space.dist.std(mu, None), dtype=float) if (mu > 0).all() else None
+        if sigma is not None and (want is None or not np.allclose(sigma, want, atol=1e-6)):
+            raise ConfigError(f"character sigma={sigma.tolist()}: the {space.family} family's "
+                              "c_sigma is derived from mu (sqrt(mu)); leave sigma out")
+        sigma = want
+    if sigma is None:
+        sigma = np.zeros(n)
+    if (sigma < 0).any():
+        raise ConfigError(f"character sigma={sigma.tolist()}: need sigma >= 0")
+    if space is not None:
+        lo, hi = space.low, space.high
+        slo, shi = space.sigma_range()
+        if (mu < lo).any() or (mu > hi).any():
+            raise ConfigError(f"character mu={mu.tolist()}: outside the scenario's character "
+                              f"space, mu in [{lo:g}, {hi:g}] (character.low/high)")
+        if not derived and ((sigma < slo).any() or (sigma > shi).any()):
+            raise ConfigError(f"character sigma={sigma.tolist()}: outside the scenario's "
+                              f"character space, sigma in [{slo:g}, {shi:g}] "
+                              "(character.sigma_low/sigma_high)")
+    assert sigma is not None
     return CharacterParams(mu, sigma)
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """The envs render nothing themselves: ``render_mode`` must be None."""
+    if render_mode is not None:
+        raise ConfigError(f"render_mode={render_mode!r}; this env renders nothing (valid: None). "
+                          "Watch a run in sumo-gui (sim.gui: true) or the service's web view")
 
 
 class RoundaboutEnv(gym.Env):
@@ -65,7 +99,10 @@ class RoundaboutEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
-                 warmup_s: float = 20.0, max_episode_steps: int = 600) -> None:
+                 warmup_s: float = 20.0, max_episode_steps: int = 600,
+                 render_mode: str | None = None) -> None:
+        check_render_mode(render_mode)
+        self.render_mode = None
         if not (np.isfinite(warmup_s) and warmup_s >= 0):
             raise ConfigError(f"warmup_s={warmup_s}; need a number of seconds >= 0")
         if int(max_episode_steps) != max_episode_steps or max_episode_steps < 1:
@@ -78,7 +115,7 @@ class RoundaboutEnv(gym.Env):
         n = self.world.space.n
         self.n_char = n
         clo, chi = spaces.character_obs_bounds(n, self.cfg.character.low, self.cfg.character.high,
-                                               self.cfg.character.sigma_high)
+                                               self.world.space.sigma_range()[1])
         self.observation_space = gym.spaces.Box(
             np.concatenate([spaces.OBS_LOW, clo]), np.concatenate([spaces.OBS_HIGH, chi]),
             dtype=np.float32,
@@ -107,9 +144,10 @@ class RoundaboutEnv(gym.Env):
         if seed is None:
             seed = int(self.np_random.integers(2**31 - 1))
         options = options or {}
-        c = self.cfg.character
-        ch = (parse_character(options["character"], self.n_char,
-                              (c.low, c.high, c.sigma_low, c.sigma_high))
+        unknown = sorted(set(options) - {"character", "route"})
+        if unknown:
+            raise ConfigError(f"reset options {unknown} unknown; valid: character, route")
+        ch = (parse_character(options["character"], self.n_char, self.world.space)
               if "character" in options else None)
         self.world.start(seed=seed)
         self.world.run_to(self.warmup_steps)

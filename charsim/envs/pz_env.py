@@ -4,8 +4,10 @@ Agents are the RL-controlled vehicles ``rl_0 .. rl_{max_agents-1}``; they come a
 vehicles enter and leave. A vehicle's first observation arrives in the step it enters
 (reward 0); its last in the step it arrives (terminated), collides or is teleported
 (terminated, penalised). When no agent is in the network the env fast-forwards SUMO
-until one enters. The episode ends when all ``max_agents`` have finished, or every
-agent is truncated after ``max_cycles`` decisions.
+until one enters. The episode ends when all ``max_agents`` have finished, or when the
+live agents are truncated: after ``max_cycles`` decisions, or when the simulation reaches
+the scenario's ``sim.steps`` (its horizon; the fast-forward counts too). Agents that never
+entered by then are neither terminated nor truncated.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pettingzoo import ParallelEnv
 
 from charsim import spaces
 from charsim.config import ScenarioConfig, as_config
+from charsim.envs.gym_env import check_render_mode
 from charsim.errors import ConfigError
 from charsim.sim.world import World
 from charsim.types import Observation
@@ -30,14 +33,20 @@ class RoundaboutParallelEnv(ParallelEnv):
     Args:
         config: scenario; ``demand.controlled_share`` decides which vehicles are agents.
         max_agents: controlled vehicles per episode.
-        max_cycles: decision steps before every live agent is truncated.
+        max_cycles: decision steps before every live agent is truncated (None: only the
+            scenario's ``sim.steps`` ends the episode).
     """
 
     metadata = {"name": "charsim_roundabout_v0", "render_modes": []}
 
     def __init__(self, config: ScenarioConfig | dict[str, Any] | None = None,
-                 max_agents: int = 8, max_cycles: int = 2000) -> None:
+                 max_agents: int = 8, max_cycles: int | None = None,
+                 render_mode: str | None = None) -> None:
+        check_render_mode(render_mode)
+        self.render_mode = None
         for name, v in (("max_agents", max_agents), ("max_cycles", max_cycles)):
+            if v is None and name == "max_cycles":
+                continue
             if int(v) != v or v < 1:
                 raise ConfigError(f"{name}={v}; need an integer >= 1")
         cfg = as_config(config, source="env config")
@@ -46,10 +55,10 @@ class RoundaboutParallelEnv(ParallelEnv):
         self.world = World(self.cfg, controller_drives=True)
         self.possible_agents = [f"rl_{i}" for i in range(int(max_agents))]
         self.agents: list[str] = []
-        self.max_cycles = int(max_cycles)
+        self.max_cycles = None if max_cycles is None else int(max_cycles)
         n = self.world.space.n
         clo, chi = spaces.character_obs_bounds(n, self.cfg.character.low, self.cfg.character.high,
-                                               self.cfg.character.sigma_high)
+                                               self.world.space.sigma_range()[1])
         self._obs_space = gym.spaces.Box(np.concatenate([spaces.OBS_LOW, clo]),
                                          np.concatenate([spaces.OBS_HIGH, chi]), dtype=np.float32)
         self._act_space = gym.spaces.Box(spaces.ACTION_LOW, spaces.ACTION_HIGH, dtype=np.float32)
@@ -115,7 +124,8 @@ class RoundaboutParallelEnv(ParallelEnv):
         info: dict[str, dict[str, Any]] = {}
         last = dict(zip(ob.ids, np.clip(np.concatenate([ob.obs, ob.policy_character], axis=1),
                                         self._obs_space.low, self._obs_space.high).astype(np.float32)))
-        timeout = self._cycles >= self.max_cycles or self.world.finished
+        timeout = ((self.max_cycles is not None and self._cycles >= self.max_cycles)
+                   or self.world.finished)
         for i, vid in enumerate(tr.ids):
             obs[vid] = rows.get(vid, last[vid])
             rew[vid] = float(tr.reward[i])

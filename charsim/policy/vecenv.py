@@ -35,7 +35,7 @@ from charsim.sim.world import World
 def policy_spaces(cfg: ScenarioConfig) -> tuple[gym.spaces.Box, gym.spaces.Box]:
     """Observation (o_t followed by the character inputs) and action spaces of the policy."""
     ch = cfg.character
-    clo, chi = spaces.character_obs_bounds(3, ch.low, ch.high, ch.sigma_high)
+    clo, chi = spaces.character_obs_bounds(3, ch.low, ch.high, ch.space().sigma_range()[1])
     obs = gym.spaces.Box(np.concatenate([spaces.OBS_LOW, clo]), np.concatenate([spaces.OBS_HIGH, chi]),
                          dtype=np.float32)
     act = gym.spaces.Box(spaces.ACTION_LOW, spaces.ACTION_HIGH, dtype=np.float32)
