@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from charsim import seeding, spaces
+from charsim.errors import ConfigError
 from charsim.registry import Registry
 from charsim.types import Observation
 
@@ -136,4 +137,12 @@ def make_controller(name: str, model: str | None = None) -> Controller:
         model: model file for controllers that load one (``policy``).
     """
     factory = CONTROLLERS.get(name)
-    return factory(model=model) if name == "policy" else factory()
+    try:
+        return factory(model=model) if name == "policy" else factory()
+    except TypeError as exc:
+        if exc.__traceback__ is not None and exc.__traceback__.tb_next is None:
+            # the call itself failed: the registered factory needs arguments
+            raise ConfigError(f"controller {name!r} cannot be made from its name: {exc}; a "
+                              "registered controller must take no arguments (pass an "
+                              "instance: Session(cfg, controller=...))") from None
+        raise

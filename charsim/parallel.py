@@ -192,7 +192,9 @@ def _stop_live_pools() -> None:
     simulation) -- the Ctrl-C'd program would hang that long.
     """
     for ex in list(_live):
-        log.warning("a parallel map was not closed before exit; stopping its workers")
+        # debug, not a warning: after a Ctrl-C the command has said what it kept, and an
+        # interrupt that lands in the pool's set-up can leave its map for this hook
+        log.debug("a parallel map was not closed before exit; stopping its workers")
         _stop_workers(ex, ORPHAN_GRACE_S)
 
 

@@ -228,5 +228,5 @@ def replay(tracks: pd.DataFrame, net: str | Path, out: str | Path, overwrite: bo
             present = now
             session.step()
         session.leave()
-    session.save(out, overwrite=overwrite, plot=plot)
+    session.save(out, overwrite=overwrite, plot=plot, complete=True)
     return out

@@ -94,6 +94,12 @@ class Session:
         self._threads_cm: contextlib.AbstractContextManager[None] | None = None
         self.controller = (controller if controller is not None
                            else make_controller(cfg.control.controller, cfg.control.model))
+        name = getattr(self.controller, "name", None)
+        if controller is not None and isinstance(name, str) and name != cfg.control.controller:
+            # config.yaml says what drove the run (a given controller object, not cfg's)
+            cfg = cfg.model_copy(update={"control": cfg.control.model_copy(
+                update={"controller": name})})
+            self.cfg = cfg
         self.world = World(cfg, controller_drives=self.controller.drives, connection=connection,
                            stride=stride)
         # vehicles that ended leave the world after each step; their vehicles.parquet rows
@@ -211,13 +217,17 @@ class Session:
                     decided[:] = [v in fresh for v in ob.ids]
             if due is not None:
                 actions = np.asarray(self.controller.act(due), dtype=np.float32)
+                if actions.shape != (len(due), spaces.ACTION_DIM):
+                    raise ValueError(f"controller {self.controller.name!r}: act() returned "
+                                     f"shape {actions.shape} for {len(due)} vehicles; need "
+                                     f"({len(due)}, {spaces.ACTION_DIM}): "
+                                     f"({', '.join(spaces.ACTION_NAMES)}) per vehicle")
                 w.act(due.ids, actions)
                 self._acted.update(due.ids)
         tr = w.advance(steps=1)
         for vid, d in zip(tr.ids, tr.done):
             if d:
                 self._acted.discard(vid)
-        self._wall += time.perf_counter() - t0
         step = SessionStep(self._index, w.time, ob, tr, decided, w.watched_step)
         self._index += 1
         if self.record:
@@ -232,6 +242,7 @@ class Session:
         for hook in self.hooks.values():
             hook(self, step)
         self._release()
+        self._wall += time.perf_counter() - t0  # the whole step: SUMO, control, records, hooks
         return step
 
     def _release(self) -> None:
@@ -299,10 +310,14 @@ class Session:
 
         Raises:
             ConfigError: ``out`` cannot become a run directory, or another live run is
-                writing ``<out>.partial``; ``record_to`` after the first step.
+                writing ``<out>.partial``; ``record_to`` after the first step;
+                ``chunk_steps`` < 1.
         """
         if self._index or any(t.rows for t in self._tables.values()):
             raise ConfigError("record_to must be called before the session's first step")
+        if isinstance(chunk_steps, bool) or int(chunk_steps) != chunk_steps or chunk_steps < 1:
+            raise ConfigError(f"chunk_steps={chunk_steps!r}; need an integer >= 1 (steps per "
+                              "written part)")
         out = io.check_out_dir(out, overwrite)
         staging = out if in_place else out.parent / f"{out.name}.partial"
         if not in_place:
@@ -482,7 +497,7 @@ class Session:
         return out
 
     def save(self, out: str | Path | None = None, overwrite: bool = False, plot: bool = True,
-             complete: bool = True) -> Path:
+             complete: bool | None = None) -> Path:
         """Write the run directory: config.yaml, steps.parquet, vehicles.parquet,
         summary.json, and each hook's tables and files (the online IIN: estimates.parquet,
         its final estimates in vehicles.parquet, estimates.png). A session with
@@ -495,10 +510,15 @@ class Session:
         stays at ``<out>.partial``, readable, with ``"complete": false`` in its summary.
         Returns where the directory is.
 
+        ``complete`` defaults to whether the run reached its end (:attr:`finished`): a
+        loop broken off early saves a run cut short unless ``complete=True`` says otherwise.
+
         SUMO is done with first: a complete run leaves it (:meth:`leave`), a run cut short
         stops it (:meth:`close`), so in a co-simulation the other clients never wait for
         the writing and an aborted charsim leaves no SUMO behind.
         """
+        if complete is None:
+            complete = self.finished
         if complete:
             self.leave()
         else:
@@ -507,10 +527,18 @@ class Session:
         summary["complete"] = bool(complete)
         if self.record:
             vehicles = self.vehicles_frame()
-            for hook in self.hooks.values():
+            for name, hook in self.hooks.items():
                 cols = getattr(hook, "vehicle_columns", None)
                 extra = cols(self) if cols is not None else None
                 if extra is not None and not extra.empty:
+                    if "vehicle_id" not in extra.columns:
+                        raise ValueError(f"hook {name!r}: vehicle_columns() needs a "
+                                         "'vehicle_id' column to join on")
+                    clash = sorted(set(extra.columns) & set(vehicles.columns) - {"vehicle_id"})
+                    if clash:
+                        raise ValueError(f"hook {name!r}: vehicle_columns() gives columns "
+                                         f"{clash} that vehicles.parquet already has; name "
+                                         "them apart (e.g. prefixed with the hook's name)")
                     vehicles = vehicles.merge(extra, on="vehicle_id", how="left")
             self.table("steps")  # every run has its steps table, if empty
             self.table("tracks", columns=list(schema.TRACK_COLUMNS))

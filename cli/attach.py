@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from pathlib import Path
 
 import typer
@@ -12,11 +11,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from charsim.cli.common import (
     console,
+    default_out_dir,
     end_live_line,
     errors_to_exit,
     interrupt_signal_name,
     interrupted,
     on_interrupt,
+    record_to_free,
 )
 
 
@@ -52,7 +53,7 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"port={port}; need 1..65535")
         if client_timeout <= 0:
             raise ConfigError(f"client-timeout={client_timeout:g}; need > 0 seconds")
-        out_dir = out or Path("runs") / datetime.now().strftime("attach-%Y%m%d-%H%M%S")
+        out_dir = out or default_out_dir("attach-")
         check_out_dir(out_dir, overwrite)  # fail before joining, not after
         on_interrupt(f"nothing was written to '{out_dir}'; SUMO on {host}:{port} was not touched")
         if not quiet:
@@ -68,7 +69,7 @@ def register(app: typer.Typer) -> None:
                           highlight=False)
         ended = "steps"
         try:
-            session.record_to(out_dir, overwrite=overwrite)
+            out_dir = record_to_free(session, out_dir, out is not None, overwrite)
             with session:  # leaves (never stops) the other SUMO on every way out
                 try:
                     _loop(session, quiet)
@@ -85,7 +86,7 @@ def register(app: typer.Typer) -> None:
         info["ended"] = ended
         on_interrupt(f"interrupted while writing; what reached disk is in '{out_dir}.partial'")
         try:
-            session.save()
+            session.save(complete=True)  # attached: the run ends where SUMO or the user ends it
         except BaseException:
             session.abandon()
             raise

@@ -14,12 +14,15 @@ Every command body runs inside :func:`errors_to_exit`:
 from __future__ import annotations
 
 import functools
+import itertools
 import logging
 import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
 from types import FrameType
 from typing import Any, TypeVar
 
@@ -183,3 +186,32 @@ def errors_to_exit(fn: F) -> F:
                 raise interrupted() from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def default_out_dir(prefix: str = "") -> Path:
+    """``runs/<prefix><YYYYmmdd-HHMMSS>``: the output of a command given no ``--out``; with
+    ``-2``, ``-3``, ... when another run of the same second has that name."""
+    return next_free_dir(Path("runs") / datetime.now().strftime(f"{prefix}%Y%m%d-%H%M%S"))
+
+
+def next_free_dir(base: Path) -> Path:
+    """``base``, or ``base-2``, ``base-3``, ...: the first that neither exists nor is being
+    written as ``<name>.partial``."""
+    for i in itertools.count(1):
+        p = base if i == 1 else base.with_name(f"{base.name}-{i}")
+        if not p.exists() and not p.with_name(p.name + ".partial").exists():
+            return p
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def record_to_free(session: Any, out_dir: Path, given: bool, overwrite: bool) -> Path:
+    """``session.record_to(out_dir)``; a default ``out_dir`` (``given`` False) that another
+    run started in the same second took meanwhile becomes the next free name."""
+    while True:
+        try:
+            session.record_to(out_dir, overwrite=overwrite)
+            return out_dir
+        except CharsimError as exc:
+            if given or "being written by a running process" not in str(exc):
+                raise
+            out_dir = next_free_dir(out_dir)

@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from charsim.cli.common import console, errors_to_exit, on_interrupt
+from charsim.cli.common import console, default_out_dir, errors_to_exit, on_interrupt
 from charsim.io import not_there
 
 app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, add_completion=False,
@@ -267,7 +267,6 @@ def drivers(
     online IIN; writes OUT/REPORT.md, drivers.png, types.csv, vehicles.csv, summary.json.
     """
     import math
-    from datetime import datetime
 
     from charsim.config import override, resolve_scenario
     from charsim.evaluation.drivers import driver_types, drivers_report
@@ -290,7 +289,7 @@ def drivers(
     cfg = override(cfg, **{"sim.seed": seed, "demand.density": density,
                            "inference.model": str(iin_) if iin_ is not None else None})
     chosen = driver_types(types.split(",") if types is not None else None, cfg.vtypes)
-    out_dir = out or Path("runs") / datetime.now().strftime("drivers-%Y%m%d-%H%M%S")
+    out_dir = out or default_out_dir("drivers-")
     check_out_dir(out_dir, overwrite)
     on_interrupt(f"workers and SUMO stopped; nothing was written to '{out_dir}'")
     progress = Progress(TextColumn("[bold]eval drivers[/]"), BarColumn(),
@@ -382,7 +381,6 @@ def densities(
     cell is written at once to OUT/cells/; the end combines them into OUT/results.parquet
     (+ .csv), OUT/quantiles.parquet, OUT/vehicles.parquet, OUT/SUMMARY.md and plots.
     """
-    from datetime import datetime
 
     from charsim.evaluation.sweep import run_sweep, sweep_from
 
@@ -400,7 +398,7 @@ def densities(
         min_steps=min_steps, quantiles=quantiles,
         warmup_s=float(warmup) if warmup is not None else None,
     )
-    out_dir = out or Path("runs") / datetime.now().strftime("densities-%Y%m%d-%H%M%S")
+    out_dir = out or default_out_dir("densities-")
     on_interrupt(f"finished cells are kept in '{out_dir / 'cells'}'; rerun the same command "
                  "to resume")
     progress = Progress(TextColumn("[bold]eval densities[/]"), BarColumn(),

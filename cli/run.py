@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import os
-from datetime import datetime
 from pathlib import Path
 
 import typer
-from charsim.cli.common import console, end_live_line, errors_to_exit, interrupted, on_interrupt, warn
+from charsim.cli.common import (
+    console,
+    default_out_dir,
+    end_live_line,
+    errors_to_exit,
+    interrupted,
+    on_interrupt,
+    record_to_free,
+    warn,
+)
 from rich.console import Group
 from rich.live import Live
 from rich.markup import escape
@@ -101,7 +109,7 @@ def register(app: typer.Typer) -> None:
         if cfg.sim.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise ConfigError("--gui opens sumo-gui, which needs a display, and DISPLAY is not "
                               "set: run on a desktop (or with X forwarding), or without --gui")
-        out_dir = out or Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+        out_dir = out or default_out_dir()
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
         on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
         session = build_session(cfg, record=record)
@@ -115,7 +123,7 @@ def register(app: typer.Typer) -> None:
         live_view = session.hooks.get("inference") is not None
         try:
             # records stream into OUT.partial/ as the run goes; moved to OUT when complete
-            session.record_to(out_dir, overwrite=overwrite)
+            out_dir = record_to_free(session, out_dir, out is not None, overwrite)
             with session:  # SUMO is stopped on every way out (a timeout, Ctrl-C, SIGTERM...)
                 _loop(session, quiet, live_view)
                 # done: leave SUMO (a co-simulation's lockstep) before writing anything, so
@@ -134,7 +142,7 @@ def register(app: typer.Typer) -> None:
             session.abandon()  # an error: keep the streamed parts, if any, marked incomplete
             raise
         try:
-            session.save()
+            session.save(complete=True)
         except BaseException:
             session.abandon()
             raise

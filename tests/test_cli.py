@@ -531,3 +531,25 @@ def test_error_without_debug_in_subprocess(tmp_path: Path) -> None:
     assert len(lines) == 1 and lines[0].startswith("error: ") and "bogus" in lines[0]
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_two_runs_started_in_the_same_second_get_their_own_default_directories(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "charsim", "run", "--steps", "30", "-q"]
+    procs = [subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    made = sorted(d.name for d in (tmp_path / "runs").iterdir())
+    assert len(made) == 2 and not [d for d in made if d.endswith(".partial")], made
+    for d in made:
+        assert (tmp_path / "runs" / d / "summary.json").is_file()
+
+
+def test_the_next_free_default_name_skips_taken_and_partial_ones(tmp_path: Path) -> None:
+    from charsim.cli.common import next_free_dir
+
+    base = tmp_path / "20261222-010203"
+    assert next_free_dir(base) == base
+    base.mkdir()
+    (tmp_path / "20261222-010203-2.partial").mkdir()
+    assert next_free_dir(base) == tmp_path / "20261222-010203-3"

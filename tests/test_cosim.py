@@ -359,3 +359,22 @@ def test_attach_with_nobody_listening_is_a_clear_error() -> None:
     port = free_port()
     with pytest.raises(SimulationError, match=rf"no SUMO listens on localhost:{port}"):
         Connection.attach(port, timeout_s=0.5)
+
+
+def test_a_gui_without_a_display_says_sumos_reason(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from charsim.sim.backend import _error_line
+
+    assert _error_line(b"Warning: x\nFXApp::openDisplay: unable to open display :99\n") == \
+        "FXApp::openDisplay: unable to open display :99"
+    assert _error_line(b"Loading net\nError: Unknown edge 'e'\nQuitting (on error).\n") == \
+        "Error: Unknown edge 'e'"
+    port = free_port()
+    monkeypatch.setenv("DISPLAY", ":99")  # set, but no X server behind it
+    code, out, err = finish(spawn(["run", "--backend", "traci", "--gui", "--port", str(port),
+                                   "--steps", "10", "-q", "--out", str(tmp_path / "r")]),
+                            timeout=LOAD_S)
+    assert code == 2, (out, err)
+    lines = error_lines(err)
+    assert len(lines) == 1 and "unable to open display :99" in lines[0], err
+    assert not (tmp_path / "r").exists()
+    assert_no_sumo(port, within_s=0.0)

@@ -148,3 +148,48 @@ def test_cli_run_interrupted_keeps_what_it_recorded(tmp_path: Path, sig: int, co
     summary = json.loads((partial / "summary.json").read_text())
     assert summary["complete"] is False and summary["steps"] >= 500
     assert len(pd.read_parquet(partial / "steps.parquet")) > 0 and not out.exists()
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True])
+def test_record_to_refuses_a_chunk_size_below_one_before_anything_is_written(tmp_path: Path, bad) -> None:
+    with build_session(_cfg(20)) as s:
+        with pytest.raises(ConfigError, match=rf"chunk_steps={bad!r}; need an integer >= 1"):
+            s.record_to(tmp_path / "x", chunk_steps=bad)
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_loop_broken_off_early_saves_a_run_cut_short_unless_told_otherwise(tmp_path: Path) -> None:
+    for complete, where in ((None, "a.partial"), (True, "b")):
+        with build_session(_cfg(300)) as s:
+            out = tmp_path / where.split(".")[0]
+            s.record_to(out, chunk_steps=40)
+            for st in s.steps():
+                if st.index == 49:
+                    break
+            assert not s.finished
+            assert s.save(plot=False, complete=complete) == tmp_path / where
+        summary = json.loads((tmp_path / where / "summary.json").read_text())
+        assert summary["steps"] == 50 and summary["complete"] is (complete is True)
+    with build_session(_cfg(30)) as s:  # run to its end: complete by default
+        s.run()
+        s.save(tmp_path / "c", plot=False)
+    assert json.loads((tmp_path / "c" / "summary.json").read_text())["complete"] is True
+
+
+def test_a_hooks_vehicle_column_that_clashes_is_refused_not_mangled(tmp_path: Path) -> None:
+    class Outcomes:
+        def __call__(self, session, step) -> None:  # noqa: ANN001
+            pass
+
+        def vehicle_columns(self, session) -> pd.DataFrame:  # noqa: ANN001
+            ids = session.vehicles_frame()["vehicle_id"]
+            return pd.DataFrame({"vehicle_id": ids, "outcome": "mine", "mine_x": 1.0})
+
+    cfg = make_cfg(sim={"steps": 200, "seed": 3}, demand={"density": 600})
+    with build_session(cfg) as s:
+        s.add_hook(Outcomes(), "mine")
+        s.run()
+        with pytest.raises(ValueError, match=r"hook 'mine': vehicle_columns\(\) gives columns "
+                                             r"\['outcome'\] that vehicles.parquet already has"):
+            s.save(tmp_path / "x", plot=False)
+    assert not (tmp_path / "x").exists()

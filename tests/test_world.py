@@ -604,3 +604,66 @@ def test_a_closed_session_says_so_and_build_session_takes_a_dict() -> None:
 
     with pytest.raises(ConfigError, match="sim.stepz"):
         build_session({"sim": {"stepz": 20}})
+
+
+def test_a_controllers_mistakes_are_named() -> None:
+    from charsim.errors import ConfigError
+
+    class Needy:
+        name, drives = "test-needy", True
+
+        def __init__(self, gain: float) -> None:
+            self.gain = gain
+
+    class Flat(IdmController):
+        name = "test-flat"
+
+        def act(self, ob: Observation) -> np.ndarray:
+            return np.zeros(3 * len(ob), dtype=np.float32)
+
+    CONTROLLERS.register("test-needy", Needy)
+    try:
+        with pytest.raises(ConfigError, match=r"controller 'test-needy' cannot be made from its "
+                                              r"name: .*gain.*must take no arguments"):
+            Session(make_cfg(control={"controller": "test-needy"}))
+    finally:
+        CONTROLLERS._items.pop("test-needy")  # noqa: SLF001
+    with Session(make_cfg(sim={"steps": 200}, demand={"controlled_share": 1.0}),
+                 controller=Flat()) as s:
+        assert s.cfg.control.controller == "test-flat"  # config.yaml names what drove it
+        with pytest.raises(ValueError, match=r"controller 'test-flat': act\(\) returned shape "
+                                             r"\(\d+,\) for \d+ vehicles; need \(\d+, 2\)"):
+            s.run()
+
+
+def test_a_session_dropped_unclosed_stops_its_sumo_when_collected() -> None:
+    import gc
+    import os
+
+    from charsim.pipeline import build_session
+    from tests.procs import sumo_children
+
+    cfg = {"sim": {"steps": 1000}, "inference": {"enabled": False}}
+    s = build_session(cfg)
+    s.step()
+    del s  # libsumo: the next session may start; no "one per process" error
+    s = build_session(cfg)
+    s.step()
+    s.close()
+    s = build_session({**cfg, "sim": {"steps": 1000, "backend": "traci"}})
+    s.step()
+    assert len(sumo_children(os.getpid())) == 1
+    del s
+    gc.collect()
+    assert sumo_children(os.getpid()) == []
+
+
+def test_the_wall_time_counts_the_whole_step_hooks_too() -> None:
+    import time
+
+    from charsim.pipeline import build_session
+
+    with build_session({"sim": {"steps": 20}, "inference": {"enabled": False}}) as s:
+        s.add_hook(lambda session, step: time.sleep(0.02), "slow")
+        s.run()
+        assert s.summary()["wall_time_s"] >= 20 * 0.02

@@ -8,6 +8,7 @@ silently sharing state.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -17,6 +18,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 from types import ModuleType
 from typing import Any
 
@@ -26,7 +28,7 @@ from charsim.sumo_paths import sumo_binary, sumo_home
 log = logging.getLogger(__name__)
 
 _libsumo_lock = threading.Lock()
-_libsumo_owner: list[object] = []
+_libsumo_owner: list[weakref.ref[Any]] = []  # the live libsumo Connection, weakly
 _label_counter = [0]
 
 
@@ -62,8 +64,10 @@ class Connection:
             if num_clients > 1:  # config validation refuses it; a direct caller gets this
                 raise SimulationError(f"num_clients={num_clients} needs backend 'traci': other "
                                       "clients connect over a TraCI socket, libsumo opens none")
+            if _libsumo_running():
+                gc.collect()  # a dropped, unclosed session in a reference cycle ends here
             with _libsumo_lock:
-                if _libsumo_owner:
+                if _libsumo_running():
                     raise SimulationError(
                         "a libsumo simulation is already running in this process "
                         "(libsumo allows one per process); close it first or use backend 'traci'"
@@ -71,7 +75,10 @@ class Connection:
                 import libsumo
 
                 _start_libsumo(libsumo, cmd)
-                _libsumo_owner.append(self)
+                _libsumo_owner[:] = [weakref.ref(self)]
+            # a connection dropped without close() (a session forgotten in a notebook)
+            # stops its simulation when it is collected, or at the interpreter's exit
+            self._finalizer = weakref.finalize(self, _close_libsumo, libsumo)
             self.api: Any = libsumo
             self.fast_vehicle: Any = _raw_libsumo_vehicle()
             import traci.constants as tc  # the same numbers serve libsumo
@@ -93,6 +100,7 @@ class Connection:
                 _stop_process(self.api._process, grace_s=0.0)
                 raise
             self.api._process.start_watch.release()  # connected: SUMO ends with its clients
+            self._finalizer = weakref.finalize(self, _close_traci, self.api, self.api._process)
             _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
             import traci.constants as tc
@@ -164,6 +172,7 @@ class Connection:
             self.leave()
             return
         self._closed = True
+        self._detach_finalizer()
         proc = getattr(self.api, "_process", None) if self.backend == "traci" else None
         try:
             if proc is not None:
@@ -177,8 +186,7 @@ class Connection:
                 _stop_process(proc, grace_s=5.0 if self.num_clients == 1 else 0.0)
             if self.backend == "libsumo":
                 with _libsumo_lock:
-                    if self in _libsumo_owner:
-                        _libsumo_owner.remove(self)
+                    _libsumo_owner[:] = [r for r in _libsumo_owner if r() not in (None, self)]
 
     def leave(self) -> None:
         """End this client's part normally: close the connection without waiting.
@@ -193,6 +201,7 @@ class Connection:
             self.close()
             return
         self._closed = True
+        self._detach_finalizer()  # SUMO runs on for the other clients
         # An exchange cut short (Ctrl-C or SIGTERM between traci's send and its reply)
         # leaves its command in traci's outgoing buffer, and close() would send it again in
         # front of the close command: a second simulationStep in a co-simulation makes SUMO
@@ -218,6 +227,33 @@ class Connection:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def _detach_finalizer(self) -> None:
+        fin = getattr(self, "_finalizer", None)
+        if fin is not None:
+            fin.detach()
+
+
+def _libsumo_running() -> bool:
+    return any(r() is not None for r in _libsumo_owner)
+
+
+def _close_libsumo(libsumo: Any) -> None:
+    """Finalizer of a libsumo connection nobody closed. Takes no lock: it may run inside
+    any allocation (the cyclic collector), also while this thread holds one."""
+    try:
+        libsumo.close()
+    except Exception:  # noqa: BLE001 - nothing to report to: its owner is gone
+        pass
+
+
+def _close_traci(api: Any, proc: subprocess.Popen) -> None:
+    """Finalizer of a traci connection nobody closed: close it, stop its SUMO."""
+    try:
+        api.close(wait=False)
+    except Exception:  # noqa: BLE001 - nothing to report to: its owner is gone
+        pass
+    _stop_process(proc, grace_s=1.0)
 
 
 _HOT_VEHICLE_CALLS = ("getSpeed", "getAcceleration", "getRoadID", "getLaneID", "getLanePosition",
@@ -429,10 +465,14 @@ def sumo_said(proc: subprocess.Popen, first: bool = False) -> str:
 
 
 def _error_line(said: bytes, first: bool = False) -> str | None:
-    """SUMO's first (or last) ``Error...`` line in what it printed."""
+    """SUMO's first (or last) ``Error...`` line in what it printed; without one, its last
+    line that is no warning (sumo-gui's ``FXApp::openDisplay: unable to open display``)."""
     lines = [ln.strip() for ln in said.decode(errors="replace").splitlines()]
     errors = [ln for ln in lines if ln.startswith("Error")]
-    return (errors[0] if first else errors[-1]) if errors else None
+    if errors:
+        return errors[0] if first else errors[-1]
+    rest = [ln for ln in lines if ln and not ln.startswith(("Warning", "Loading", "Retrying"))]
+    return rest[-1] if rest else None
 
 
 def _start_libsumo(libsumo: Any, cmd: list[str]) -> None:
