@@ -39,7 +39,8 @@ def register(app: typer.Typer) -> None:
         """Join someone else's SUMO (sumo-gui, another co-simulation) as one more TraCI
         client: drive nothing, observe and infer every vehicle there every 0.1 s, publish
         the estimates as vehicle parameters charsim.c_mu.<j>, and write the run directory
-        (estimates.parquet, vehicles.parquet, tracks.parquet, summary.json, estimates.png)
+        (config.yaml, steps.parquet, estimates.parquet, vehicles.parquet, tracks.parquet,
+        summary.json, estimates.png)
         when leaving: at --steps, when SUMO has no vehicles left (running or pending) or
         closes the connection, or on Ctrl-C / SIGTERM. The other SUMO is never stopped.
         """

@@ -171,6 +171,9 @@ def _each_once(vals: list, opt: str, text: str) -> list:
     return vals
 
 
+INFORMATIVE_IIN_CHECKS = ("c1_best_r2",)  # reported beside the bar, not in it (bar_met)
+
+
 def _ok(flag: bool) -> str:
     return "ok" if flag else "NO"
 
@@ -238,7 +241,8 @@ def iin(
         t2.add_row(f"{r['noise']:g}", f"{r['accuracy_mean']:.4f} ± {3 * r['accuracy_std']:.4f}")
     console.print(t2)
     for k, v in rep["bar"].items():
-        console.print(f"  {_ok(v)}  {k}")
+        aside = "  (informative, not part of the bar)" if k in INFORMATIVE_IIN_CHECKS else ""
+        console.print(f"  {_ok(v)}  {k}{aside}")
     console.print("bar met" if rep["bar_met"] else "bar NOT met")
     if out is not None:
         write_json(out, json_safe(rep))  # strict JSON: a measure that could not be taken is null

@@ -458,3 +458,12 @@ def test_a_window_longer_than_every_trajectory_trains_the_same_net(
     a, b = (n["state_dict"] for n in nets.values())
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+
+
+def test_the_stop_reason_is_the_max_minutes_limit_only_when_epochs_were_left(tmp_path: Path) -> None:
+    data = tmp_path / "train.parquet"
+    make_frame([20] * 12, seed=0, easy=True).to_parquet(data)
+    for epochs, stopped, ran in ((1, "epochs", 1), (3, "max_minutes", 1)):
+        cfg = TINY.model_copy(update={"epochs": epochs, "max_minutes": 1e-9})
+        summary = train_iin(data, cfg, tmp_path / f"out{epochs}")
+        assert (summary["stopped"], summary["epochs_run"]) == (stopped, ran), summary["stopped"]

@@ -64,7 +64,9 @@ def card_markdown(card: dict[str, Any]) -> str:
         f"| {num(r['sigma_mae'], '.3f')} ({num(r['sigma_mae_prior'], '.3f')}) |" for r in ev["by_length"])
     robust = "\n".join(f"| {r['noise']:g} | {r['accuracy_mean']:.4f} ± {3 * r['accuracy_std']:.4f} |"
                        for r in ev["robustness"])
-    bar = "\n".join(f"- {'met' if v else '**not met**'}: `{k}`" for k, v in ev["bar"].items())
+    bar = "\n".join(f"- {'met' if v else '**not met**'}: `{k}`"
+                    + (" (informative, not part of the bar)" if k == "c1_best_r2" else "")
+                    for k, v in ev["bar"].items())
     dm = card["data_meta"]
     return f"""# Model card: shipped IIN ({card['train_config']['arch']})
 

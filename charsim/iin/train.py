@@ -451,6 +451,8 @@ def train_iin(data: str | Path, cfg: IINTrainConfig, out: str | Path,
                 stale += 1
             if report is not None:
                 report({**rec, "best": best})
+            if epoch + 1 == cfg.epochs:  # every epoch ran: nothing else stopped it
+                break
             if stale >= cfg.patience:
                 stopped = "early stopping"
                 break
