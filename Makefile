@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-iin paper-noise sumo-drivers
+.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-policy-remeasure models-iin paper-noise sumo-drivers
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -39,9 +39,10 @@ test: $(TSTAMP)
 check: $(TSTAMP)
 	$(VPY) -m pytest -q -m "not slow"
 
-# Rebuild the shipped default network from its plain-XML sources.
+# Rebuild the shipped default network from its spec (charsim net build's defaults), and
+# rewrite its plain-XML sources beside it (they are written from the spec, not read).
 nets: $(STAMP)
-	$(VENV)/bin/charsim net build --out sumo_nets/roundabout.net.xml --overwrite
+	$(VENV)/bin/charsim net build --out sumo_nets/roundabout.net.xml --sources sumo_nets --overwrite
 
 # Retrain the shipped policy with the project's own commands, measure it on held-out
 # seeds and ship it with its model card (about an hour on 2 cores).
@@ -50,6 +51,12 @@ POLICY_CMD := charsim train policy --config charsim/models/policy.train.yaml --o
 # validation seeds for choosing among the checkpoints (the card's held-out seeds are others)
 SELECT_SEEDS := 2001,2002,2003,2004,2005,2006,2007,2008
 models: models-policy models-iin
+
+# the shipped policy measured again on its held-out seeds by today's charsim, beside the
+# card's figures from when it shipped (the simulator's code moves; the file does not)
+models-policy-remeasure: $(STAMP)
+	$(VENV)/bin/charsim eval policy --model charsim/models/policy.zip --out runs/models/policy-remeasure.json --overwrite
+	$(VPY) -m charsim.policy.card --remeasure runs/models/policy-remeasure.json charsim/models "charsim eval policy --model charsim/models/policy.zip"
 
 models-policy: $(STAMP)
 	rm -rf $(POLICY_RUN)

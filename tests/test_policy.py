@@ -321,6 +321,23 @@ def test_model_card_is_built_from_recorded_files(tmp_path: Path, trained: Path) 
     ship(run, dest, "cmd")
     assert (dest / "policy.zip").read_bytes() == (run / "policy.zip").read_bytes()
     assert json.loads((dest / "policy.card.json").read_text())["held_out"]["rho_c1_speed"] == 0.61
+    # measured again later: beside the card's figures, never instead of them
+    from charsim.policy.card import remeasure
+
+    again = {**ev, "rho_c1_speed": 0.655, "model": str(dest / "policy.zip")}
+    (tmp_path / "again.json").write_text(json.dumps(again))
+    remeasure(tmp_path / "again.json", dest, "charsim eval policy --model X")
+    card2 = json.loads((dest / "policy.card.json").read_text())
+    assert card2["held_out"]["rho_c1_speed"] == 0.61
+    assert card2["remeasured"]["held_out"]["rho_c1_speed"] == 0.655
+    md = (dest / "policy.card.md").read_text()
+    assert "## Held-out evaluation, measured again" in md
+    assert "| rho c1 speed | 0.610 | 0.655 |" in md and "charsim eval policy --model X" in md
+    for bad, needle in (({"model": str(run / "policy.zip")}, "not the shipped"),
+                        ({"seeds": [1002]}, "seeds=")):
+        (tmp_path / "bad.json").write_text(json.dumps({**again, **bad}))
+        with pytest.raises(ModelError, match=needle):
+            remeasure(tmp_path / "bad.json", dest, "cmd")
 
 
 def test_eval_uses_the_models_own_training_scenario(trained: Path, tmp_path: Path) -> None:

@@ -104,7 +104,63 @@ Seeds {ev['seeds']} (never used in training), {ev['density']:g} veh/h per entry,
 | collision rate: policy / SUMO's own drivers | {num(ev['collision_rate_controlled'], '.3f')} / {num(ev['collision_rate_background'], '.3f')} | | |
 
 Bar met: {'yes' if ev['bar_met'] else 'no'}. Reproduce with `make models`.
+{_remeasured_md(card)}"""
+
+
+REMEASURED_KEYS = (("rho_c1_speed", "rho c1 speed"), ("rho_c2_time_gap", "rho c2 time gap"),
+                   ("rho_c2_time_gap_all", "rho c2, every step"),
+                   ("rho_c3_accel_std", "rho c3 accel std"),
+                   ("universality_mean_gain", "return gain c vs c'"),
+                   ("success_rate_controlled", "success"),
+                   ("collision_rate_controlled", "collision rate, policy"),
+                   ("collision_rate_background", "collision rate, SUMO's drivers"))
+
+
+def _remeasured_md(card: dict[str, Any]) -> str:
+    """The held-out evaluation of the shipped file run again by a later charsim, beside
+    the one made when it shipped (the simulator's code moves; the file does not)."""
+    again = card.get("remeasured")
+    if not again:
+        return ""
+    ev, ev2 = card["held_out"], again["held_out"]
+    rows = "\n".join(f"| {label} | {num(ev.get(k), '.3f')} | {num(ev2.get(k), '.3f')} |"
+                      for k, label in REMEASURED_KEYS if k in ev2)
+    return f"""
+## Held-out evaluation, measured again
+
+The same file on the same seeds, measured by charsim {again['charsim']} on {again['date']}
+(`{again['command']}`; {ev2['trajectories']} trajectories). The simulator's code has
+changed since the card was written, so the traffic differs in detail. The bar is
+{'met' if ev2['bar_met'] else '**not met**'} again.
+
+| measure | when shipped | measured again |
+|---|---|---|
+{rows}
 """
+
+
+def remeasure(eval_json: str | Path, dest: str | Path, command: str) -> Path:
+    """Add ``charsim eval policy``'s measurement of the shipped ``dest/policy.zip`` (by
+    today's charsim) to its card, beside the one made when it shipped."""
+    import datetime
+
+    dest = Path(dest)
+    ev = json.loads(Path(eval_json).read_text())
+    shipped = dest / "policy.zip"
+    if ev.get("model") is None or Path(ev["model"]).resolve() != shipped.resolve():
+        raise ModelError(f"'{eval_json}' measured {ev.get('model')!r}, not the shipped "
+                         f"'{shipped}'; run charsim eval policy --model {shipped}")
+    card = json.loads((dest / "policy.card.json").read_text())
+    ref = card["held_out"]
+    for k in ("seeds", "density", "min_steps"):
+        if ev.get(k) != ref.get(k):
+            raise ModelError(f"'{eval_json}' used {k}={ev.get(k)!r}, the card's evaluation "
+                             f"{ref.get(k)!r}: measure it again with the card's settings")
+    card["remeasured"] = {"charsim": __version__, "date": datetime.date.today().isoformat(),
+                          "command": command, "held_out": ev}
+    write_json(dest / "policy.card.json", card)
+    write_text(dest / "policy.card.md", card_markdown(card))
+    return dest / "policy.card.md"
 
 
 def _all_steps_row(ev: dict[str, Any]) -> str:
@@ -157,4 +213,10 @@ def ship(run: str | Path, dest: str | Path, command: str) -> Path:
 
 
 if __name__ == "__main__":  # pragma: no cover - exercised by `make models`
-    ship_main(ship, "charsim.policy.card")
+    import sys
+
+    if sys.argv[1:2] == ["--remeasure"]:  # make models-policy-remeasure
+        del sys.argv[1]
+        ship_main(remeasure, "charsim.policy.card --remeasure")
+    else:
+        ship_main(ship, "charsim.policy.card")
