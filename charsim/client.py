@@ -176,8 +176,8 @@ class Client:
 
         url = self._ws_url(f"/v1/sessions/{self._sid(session)}/stream", every=every)
         n = 0
-        with connect(url, additional_headers=self._ws_headers(), max_size=None,
-                     max_queue=max_queue, open_timeout=30) as ws:
+        with _ws_connect(connect, url, additional_headers=self._ws_headers(), max_size=None,
+                         max_queue=max_queue, open_timeout=30) as ws:
             for text in ws:
                 fr = json.loads(text)
                 if fr.get("end"):
@@ -232,7 +232,8 @@ class InferStream:
     def __init__(self, url: str, headers: dict[str, str] | None) -> None:
         from websockets.sync.client import connect
 
-        self._conn = connect(url, additional_headers=headers, max_size=None, open_timeout=30)
+        self._conn = _ws_connect(connect, url, additional_headers=headers, max_size=None,
+                                 open_timeout=30)
         self._ws = self._conn.__enter__()
 
     def push(self, step: int, rows: list[dict[str, Any]], done: list[str] | None = None) -> list[dict[str, Any]]:
@@ -252,6 +253,22 @@ class InferStream:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _ws_connect(connect: Any, url: str, **kw: Any) -> Any:
+    """``websockets`` connect; a refused handshake (401: a missing or wrong token) is the
+    :class:`ServiceError` the HTTP calls raise."""
+    from websockets.exceptions import InvalidStatus
+
+    try:
+        return connect(url, **kw)
+    except InvalidStatus as exc:
+        status = exc.response.status_code
+        try:
+            msg = json.loads(exc.response.body or b"{}").get("error") or str(exc)
+        except (ValueError, AttributeError):
+            msg = str(exc)
+        raise ServiceError(status, msg) from None
 
 
 def _floats(v: Any) -> list[float]:

@@ -32,13 +32,13 @@ class SimConfig(_Model):
     """SUMO connection: in-process libsumo (fast, default) or a TraCI socket (GUI, co-simulation)."""
     gui: bool = False
     """Start ``sumo-gui`` instead of ``sumo`` (needs ``backend: traci`` and a display)."""
-    step_length: float = Field(0.1, gt=0.0, le=1.0)
+    step_length: float = Field(0.1, ge=0.001, le=1.0)
     """Simulation step [s]."""
     steps: int = Field(1200, ge=1)
     """Number of simulation steps a run lasts [steps]."""
     seed: int = Field(0, ge=0, le=2**31 - 1)
     """Root seed: derives the numpy Generator, SUMO's ``--seed`` and the torch seed."""
-    time_to_teleport: float = 120.0
+    time_to_teleport: float = Field(120.0, ge=-1.0, le=1e9)
     """SUMO ``--time-to-teleport`` [s]: a vehicle stuck this long is teleported (and recorded); -1 disables."""
     collision_action: Literal["remove", "warn", "teleport", "none"] = "remove"
     """SUMO ``--collision.action`` on a collision (both vehicles are recorded in every case)."""
@@ -51,7 +51,7 @@ class SimConfig(_Model):
     order: int = Field(1, ge=-(2**31), le=2**31 - 1)
     """charsim's TraCI client order [-] with ``num_clients > 1``: in every step SUMO serves
     the clients in increasing order (unique per client, need not be consecutive)."""
-    client_timeout: float = Field(60.0, gt=0.0)
+    client_timeout: float = Field(60.0, gt=0.0, le=1e6)
     """Longest wait for the other ``num_clients - 1`` clients to connect [s]; then the run
     stops with an error (and the SUMO charsim started is stopped)."""
 
@@ -211,7 +211,7 @@ class ObserverConfig(_Model):
     """sigma of the Gaussian noise added to each observation feature [normalised units]."""
     noise_action: float | None = Field(None, ge=0.0)
     """sigma of the noise on each action component [normalised units]; ``None`` = ``noise``."""
-    sensing_range: float | None = Field(None, gt=0.0)
+    sensing_range: float | None = Field(None, gt=0.0, le=1e7)
     """The observer sees vehicles within this distance of ``position`` [m]; ``None`` = all."""
     position: tuple[float, float] | None = None
     """Observer position (x, y) [m] in network coordinates; ``None`` = centre of the network."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import math
 import os
 import socket
 import warnings
@@ -64,6 +65,8 @@ def register(app: typer.Typer) -> None:
         runs_dir: Path = typer.Option(Path("runs/service"), "--runs-dir", help="Parent of the sessions' run directories."),
         backend: str = typer.Option("process", "--backend", help="process (a spawned worker per session) or ray (a Ray actor per session)."),
         address: str | None = typer.Option(None, "--address", help="Ray cluster address for --backend ray [default: a local instance]."),
+        stream_timeout: float = typer.Option(30.0, "--stream-timeout", help="[s] How long a lockstep session waits for a stream client that reads nothing; then that client is dropped."),
+        allow_cosim: bool = typer.Option(False, "--allow-cosim", help="On a non-loopback --host, take co-simulation sessions (sim.num_clients > 1): their SUMO waits for TraCI clients on every interface, without auth. Always on for a loopback host."),
         log_level: str = typer.Option("warning", "--log-level", help="uvicorn log level (debug, info, warning, error)."),
     ) -> None:
         """Serve scenario sessions over HTTP + WebSocket, with a live web view.
@@ -80,6 +83,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--max-sessions {max_sessions}; need >= 1")
         if backend not in ("process", "ray"):
             raise ConfigError(f"--backend {backend!r}; valid: process, ray")
+        if not (math.isfinite(stream_timeout) and stream_timeout > 0):
+            raise ConfigError(f"--stream-timeout {stream_timeout:g}; need a number of seconds > 0")
         if log_level not in LOG_LEVELS:
             raise ConfigError(f"--log-level {log_level!r}; valid: {', '.join(LOG_LEVELS)}")
         if address is not None and backend != "ray":
@@ -111,7 +116,9 @@ def register(app: typer.Typer) -> None:
         from charsim.service.server import SessionServer
 
         settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
-                                   runs_dir=str(runs_dir), backend=backend, address=address)
+                                   runs_dir=str(runs_dir), backend=backend, address=address,
+                                   stream_timeout=stream_timeout,
+                                   allow_cosim=allow_cosim or is_loopback(host))
         app_ = create_app(settings)
         try:
             sock = listen_socket(host, port)
@@ -147,7 +154,12 @@ def register(app: typer.Typer) -> None:
         try:
             server.run(sockets=[sock])
         except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it handled, after shutdown
-            console.print("stopped: every session closed and its run directory finalised")
+            left = app_.state.manager.unfinalised
+            if left:
+                console.print(f"stopped: every session closed; not finalised (their records so "
+                              f"far stay in chunks): {', '.join(left)} under '{runs_dir}'")
+            else:
+                console.print("stopped: every session closed and its run directory finalised")
             raise typer.Exit(code=interrupt_code()) from None
 
     _ = serve

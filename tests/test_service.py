@@ -393,6 +393,57 @@ def test_errors_are_json_4xx(server: Server) -> None:
     assert httpx.get(u + "/v1/health").json()["sessions"] == 0  # nothing was started
 
 
+@pytest.mark.parametrize(("body", "field", "needle"), [
+    # a whole section overridden may not reach a file on the server either
+    ({"overrides": {"control": {"model": "/etc/passwd", "controller": "policy"}}},
+     "overrides.control", "sets control.model"),
+    ({"overrides": {"sim": {"gui": True, "backend": "traci"}}}, "overrides.sim", "sim.gui=true"),
+    ({"overrides": {"sim": 5}}, "overrides.sim", "valid dictionary"),
+    ({"overrides": {"inference": None}}, "overrides.inference", "valid dictionary"),
+    # refused here, not by a worker started for nothing
+    ({"overrides": {"control.controller": "nope"}}, "overrides.control.controller", "valid: idm"),
+    ({"overrides": {"sim.step_length": 1e-300}}, "overrides.sim.step_length", "0.001"),
+    ({"overrides": {"sim.time_to_teleport": 1e300}}, "overrides.sim.time_to_teleport", "less than"),
+    ({"overrides": {"sim.client_timeout": 1e300}}, "overrides.sim.client_timeout", "less than"),
+    ({"overrides": {"observer.sensing_range": 1e308}}, "overrides.observer.sensing_range", "less than"),
+    ({"overrides": {"inference.window": 50}}, "overrides.inference.window", "latest output"),
+    ({"realtime_factor": "NaN"}, "realtime_factor", "need a finite number"),
+    ({"scenario": 5}, "scenario", "valid"),
+])
+def test_more_bad_sessions_are_422_naming_the_field(server: Server, body: dict, field: str,
+                                                    needle: str) -> None:
+    with httpx.Client(timeout=60) as h:
+        r = h.post(server.url + "/v1/sessions", json=body)
+        assert r.status_code == 422 and r.json()["field"] == field, r.text
+        assert needle in r.json()["error"], r.text
+        assert h.get(server.url + "/v1/health").json()["status"] == "ok"  # the connection lives
+    r = httpx.post(server.url + "/v1/sessions", content=b"", headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "needs a JSON body" in r.json()["error"]
+
+
+def test_bad_inference_input_is_422_and_a_binary_frame_is_told_why(server: Server) -> None:
+    from websockets.sync.client import connect
+
+    with httpx.Client(timeout=60) as h:
+        for steps in ([2**63], [10**30], [-1]):
+            r = h.post(server.url + "/v1/infer", json={"trajectories": [
+                {"id": "a", "pairs": [[0.1] * 22], "steps": steps}]})
+            assert r.status_code == 422 and r.json()["field"] == "trajectories.0.steps.0", r.text
+        r = h.post(server.url + "/v1/sessions/x/step", json={"steps": True})
+        assert r.status_code == 422 and r.json()["field"] == "steps", r.text
+    ws_url = server.url.replace("http", "ws", 1)
+    with connect(ws_url + "/v1/infer/stream", open_timeout=30) as ws:
+        ws.send(b'{"step": 5, "rows": []}')
+        assert "binary frame" in json.loads(ws.recv(timeout=60))["error"]
+        ws.send(json.dumps({"step": 5, "rows": []}))  # and the connection goes on
+        assert json.loads(ws.recv(timeout=60)) == {"step": 5, "estimates": []}
+    with server.client() as c:
+        sid = c.create("default", overrides={"sim.steps": 50})["id"]
+        with connect(ws_url + f"/v1/sessions/{sid}/stream?every=%C2%B2", open_timeout=30) as ws:
+            end = json.loads(ws.recv(timeout=30))
+        assert end["end"] is True and end["field"] == "every", end
+
+
 def test_a_bad_stream_request_is_told_why(server: Server) -> None:
     """A refused stream is accepted, told why in its end frame (naming the field) and closed
     with 1008, not refused at the handshake with a bare 403."""
@@ -629,6 +680,38 @@ def test_token_is_required_everywhere(tmp_path: Path) -> None:
         with Client(u) as c, pytest.raises(ServiceError) as e:
             c.health()
         assert e.value.status == 401
+        with Client(u, token="wrong") as c:  # the WebSockets say it as the HTTP calls do
+            for opened in (lambda: next(c.stream(session="none")), lambda: c.infer_stream()):
+                with pytest.raises(ServiceError) as e:
+                    opened()
+                assert e.value.status == 401 and "token" in e.value.message
+        # reachable from other machines: no co-simulation session without --allow-cosim
+        r = httpx.post(u + "/v1/sessions", headers={"Authorization": "Bearer s3cret"},
+                       json={"overrides": {"sim.backend": "traci", "sim.num_clients": 2,
+                                           "sim.traci_port": _free_port()}})
+        assert r.status_code == 200 or r.status_code == 201, r.text  # loopback: allowed
+        httpx.delete(u + f"/v1/sessions/{r.json()['id']}", headers={"Authorization": "Bearer s3cret"},
+                     timeout=60)
+
+
+def test_a_server_for_other_machines_takes_no_cosim_session_unless_allowed(tmp_path: Path) -> None:
+    from charsim.service import models as m
+    from charsim.service.app import resolve_scenario
+    from charsim.service.manager import ServiceError as Refused
+
+    body = m.SessionCreate.model_validate({"overrides": {"sim": {
+        "backend": "traci", "num_clients": 2, "traci_port": 30011}}})
+    with pytest.raises(Refused) as err:
+        resolve_scenario(body, allow_cosim=False)
+    assert err.value.status == 422 and err.value.field == "overrides.sim"
+    assert "overrides.sim: sim.num_clients=2: this server takes no co-simulation sessions" in str(err.value)
+    assert "--allow-cosim" in str(err.value)
+    assert resolve_scenario(body, allow_cosim=True)["sim"]["num_clients"] == 2
+    # and charsim serve decides it from --host: a non-loopback host needs the flag
+    env = _env("s3cret")
+    out = subprocess.run([sys.executable, "-m", "charsim", "serve", "--help"], env=env,
+                         capture_output=True, text=True, timeout=60).stdout
+    assert "--allow-cosim" in out
 
 
 # ---------------------------------------------------------------------- nothing left behind
@@ -660,6 +743,83 @@ def test_ctrl_c_closes_every_session_and_leaves_no_child(tmp_path: Path) -> None
             rows = pd.read_parquet(d / "steps.parquet")
             assert rows.empty or rows["step"].max() < summary["steps"]
         assert len(pd.read_parquet(srv.runs / a / "steps.parquet")) > 0
+
+
+def _reads_nothing(c: Client, sid: str, port: int):  # noqa: ANN202
+    """A stream client that never reads (4 KiB receive buffer): lockstep frames pile up."""
+    from websockets.sync.client import connect
+
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    ws = connect(c._ws_url(f"/v1/sessions/{sid}/stream"), sock=sock, max_queue=1,
+                 max_size=None, ping_interval=None)
+    return ws.__enter__()  # closed by the test (entered: no legacy-use warning)
+
+
+def test_a_stream_client_that_reads_nothing_holds_up_neither_steps_nor_delete_nor_shutdown(
+        tmp_path: Path) -> None:
+    with serve(tmp_path, "--max-sessions", "2", "--stream-timeout", "15") as srv:
+        port = int(srv.url.rsplit(":", 1)[1])
+        c = srv.client()
+        # 1. the stepping waits for it at most --stream-timeout, then drops it
+        a = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
+        ws = _reads_nothing(c, a, port)
+        c.wait(lambda st: st["subscribers"] == 1, session=a)
+        t0 = time.monotonic()
+        assert c.step(600, session=a)["step"] == 600
+        assert time.monotonic() - t0 >= 14.0  # it did wait for the subscriber
+        assert c.state(session=a)["subscribers"] == 0
+        assert srv.log.read_text().count("read no frame for 15 s: dropped") == 1
+        ws.close()
+        # 2. a delete frees the stalled step at once and finalises the run directory
+        b = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
+        ws = _reads_nothing(c, b, port)
+        c.wait(lambda st: st["subscribers"] == 1, session=b)
+        stepper = threading.Thread(target=lambda: _step_quietly(srv, b), daemon=True)
+        stepper.start()
+        c.wait(lambda st: st["step"] > 0, session=b)
+        time.sleep(1.0)  # stalled on the subscriber by now
+        t0 = time.monotonic()
+        c.delete(session=b)
+        took = time.monotonic() - t0
+        assert took < 14.0, took  # not the stream timeout's drop: the delete itself
+        stepper.join(30)
+        assert not stepper.is_alive()
+        assert (srv.runs / b / "summary.json").is_file()
+        assert not (srv.runs / b / "INCOMPLETE").exists()
+        assert srv.log.read_text().count("dropped") == 1
+        ws.close()
+        # 3. Ctrl-C with such a client on a stalled session: prompt, and finalised
+        d = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
+        ws = _reads_nothing(c, d, port)
+        c.wait(lambda st: st["subscribers"] == 1, session=d)
+        stepper = threading.Thread(target=lambda: _step_quietly(srv, d), daemon=True)
+        stepper.start()
+        c.wait(lambda st: st["step"] > 0, session=d)
+        time.sleep(1.0)
+        c.close(delete=False)
+        t0 = time.monotonic()
+        os.killpg(srv.proc.pid, signal.SIGINT)
+        assert srv.proc.wait(60) == 130, srv.log.read_text()
+        assert time.monotonic() - t0 < 14.0, srv.log.read_text()
+        assert "every session closed and its run directory finalised" in srv.log.read_text()
+        assert (srv.runs / d / "summary.json").is_file()
+        assert not (srv.runs / d / "INCOMPLETE").exists()
+        try:
+            ws.close()
+        except Exception:  # noqa: BLE001 - the server is gone
+            pass
+
+
+def _step_quietly(srv: Server, sid: str) -> None:
+    """A long lockstep step (its 409 when the session is deleted under it is expected)."""
+    with srv.client() as c2:
+        try:
+            c2.step(2500, session=sid)
+        except (ServiceError, OSError):
+            pass
+        except Exception:  # noqa: BLE001 - the server stopping under the request
+            pass
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

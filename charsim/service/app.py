@@ -15,6 +15,7 @@ import asyncio
 import hmac
 import json
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -32,7 +33,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from charsim import __version__, spaces
 from charsim.service import models as m
-from charsim.service.manager import ServiceError, SessionManager, default_max_sessions
+from charsim.service.manager import (
+    SLOW_SUBSCRIBER_S,
+    ServiceError,
+    SessionManager,
+    default_max_sessions,
+)
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +59,10 @@ class ServiceSettings:
         max_sessions: sessions at once (each holds a worker and a CPU).
         runs_dir: parent of the sessions' run directories.
         backend: ``process`` or ``ray``; ``address``: the Ray cluster for ``ray``.
+        stream_timeout: how long a lockstep session waits for room at a stream client
+            that reads nothing before it drops that client [s].
+        allow_cosim: take sessions with ``sim.num_clients`` > 1 (their SUMO listens for
+            TraCI clients on every interface, without auth; SUMO has no bind address).
     """
 
     token: str | None = None
@@ -60,6 +70,8 @@ class ServiceSettings:
     runs_dir: str = "runs/service"
     backend: str = "process"
     address: str | None = None
+    stream_timeout: float = SLOW_SUBSCRIBER_S
+    allow_cosim: bool = True
 
 
 # ---------------------------------------------------------------------- scenario resolution
@@ -67,8 +79,19 @@ def _field_of(loc: tuple[Any, ...] | list[Any]) -> str:
     return ".".join(str(p) for p in loc)
 
 
-def resolve_scenario(body: m.SessionCreate) -> dict[str, Any]:
+def _at(tree: Any, key: str) -> Any:
+    """``tree[a][b]`` for ``key`` = ``"a.b"``; None where the path is missing or not a dict."""
+    for part in key.split("."):
+        tree = tree.get(part) if isinstance(tree, dict) else None
+    return tree
+
+
+def resolve_scenario(body: m.SessionCreate, allow_cosim: bool = True) -> dict[str, Any]:
     """The validated scenario (plain dict) of a create request.
+
+    Args:
+        allow_cosim: accept ``sim.num_clients`` > 1 (SUMO's TraCI port then waits for
+            other clients on every interface, without auth).
 
     Raises:
         ServiceError: 422 naming the field (``scenario.<path>`` or ``overrides.<key>``).
@@ -98,6 +121,7 @@ def resolve_scenario(body: m.SessionCreate) -> dict[str, Any]:
             raise ServiceError(422, f"{where}.{key}: the service runs shipped networks and models "
                                     "only; files on the server cannot be chosen", field=f"{where}.{key}")
     merged = base.model_dump(mode="json")
+    fixed = {key: _at(merged, key) for key in SERVER_PATHS}
     for key, value in body.overrides.items():
         parts = key.split(".")
         if key in SERVER_PATHS:
@@ -115,26 +139,64 @@ def resolve_scenario(body: m.SessionCreate) -> dict[str, Any]:
             raise ServiceError(422, f"overrides.{key}: unknown field {parts[-1]!r}",
                                field=f"overrides.{key}")
         node[parts[-1]] = value
-    def origin(key: str) -> str:  # where the request set it, as every other field is named
-        return f"overrides.{key}" if key in body.overrides else f"{where}.{key}"
+    for path, was in fixed.items():  # also when a whole section was overridden
+        if _at(merged, path) != was:
+            key = next(k for k in body.overrides if path == k or path.startswith(k + "."))
+            raise ServiceError(422, f"overrides.{key}: sets {path}; the service runs shipped "
+                                    "networks and models only; files on the server cannot be "
+                                    "chosen", field=f"overrides.{key}")
 
-    model = merged.get("inference", {}).get("model")
+    def origin(key: str) -> str:  # where the request set it, as every other field is named
+        given = next((k for k in body.overrides if key == k or key.startswith(k + ".")), None)
+        return f"overrides.{given}" if given else f"{where}.{key}"
+
+    def shown(key: str) -> str:  # the field, and the key of the request that set it
+        o = origin(key)
+        return o if o.endswith("." + key) else f"{o}: {key}"
+
+    model = _at(merged, "inference.model")
     if model is not None:
         if model not in SHIPPED_IINS:
-            raise ServiceError(422, f"{origin('inference.model')}={model!r}: the service runs the "
+            raise ServiceError(422, f"{shown('inference.model')}={model!r}: the service runs the "
                                     f"shipped IINs only; valid: {', '.join(SHIPPED_IINS)}",
                                field=origin("inference.model"))
         from charsim.iin.model import shipped_iin_path
 
         merged["inference"]["model"] = str(shipped_iin_path(model))
-    if merged.get("sim", {}).get("gui"):
-        raise ServiceError(422, f"{origin('sim.gui')}=true: the service runs headless",
+    if _at(merged, "sim.gui") is True:
+        raise ServiceError(422, f"{shown('sim.gui')}=true: the service runs headless",
                            field=origin("sim.gui"))
     try:
         cfg = ScenarioConfig.model_validate(merged)
     except ValidationError as exc:
         raise _config_error(exc, "overrides" if body.overrides else where) from None
+    from charsim.controllers import CONTROLLERS
+
+    if cfg.control.controller not in CONTROLLERS:
+        raise ServiceError(422, f"{shown('control.controller')}={cfg.control.controller!r}: "
+                                f"unknown controller; valid: {', '.join(CONTROLLERS.names())}",
+                           field=origin("control.controller"))
+    if cfg.inference.enabled and cfg.inference.window is not None and \
+            _shipped_readout(model or "lstm") == "last":
+        raise ServiceError(422, f"{shown('inference.window')}={cfg.inference.window}: the "
+                                f"{model or 'lstm'} IIN reads its estimate from its latest "
+                                "output, not an average; leave inference.window unset (a "
+                                "window is for inference.model 'ff')",
+                           field=origin("inference.window"))
+    if cfg.sim.num_clients > 1 and not allow_cosim:
+        raise ServiceError(422, f"{shown('sim.num_clients')}={cfg.sim.num_clients}: this server "
+                                "takes no co-simulation sessions (SUMO would wait for TraCI "
+                                "clients on every interface, without auth); start it with "
+                                "--allow-cosim to allow them", field=origin("sim.num_clients"))
     return cfg.model_dump(mode="json")
+
+
+def _shipped_readout(name: str) -> str | None:
+    """The readout of a shipped IIN (``last``: no ``inference.window``), from its card."""
+    from charsim.iin.model import shipped_iin_path
+
+    card = json.loads((shipped_iin_path(name).parent / "card.json").read_text())  # type: ignore[arg-type]
+    return card.get("train_config", {}).get("readout")
 
 
 def _config_error(exc: ValidationError, where: str) -> ServiceError:
@@ -333,7 +395,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the service app (its sessions start with the app's lifespan)."""
     settings = settings or ServiceSettings()
     manager = SessionManager(settings.max_sessions, settings.runs_dir, settings.backend,
-                             settings.address)
+                             settings.address, settings.stream_timeout)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -357,13 +419,22 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         err = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
-        loc = [p for p in err.get("loc", ()) if p != "body"]
+        # pydantic names the member of a union it tried ("scenario.str"): not a field
+        loc = [p for p in err.get("loc", ()) if p != "body" and not (
+            isinstance(p, str) and ("[" in p or p in ("str", "int", "float", "bool", "dict")))]
         field = _field_of(loc) or None
-        if err.get("type") == "json_invalid":
+        kind = err.get("type")
+        if kind == "json_invalid":
             return JSONResponse({"error": "request body is not valid JSON", "field": None},
                                 status_code=422)
-        if err.get("type") == "extra_forbidden":
+        if kind == "missing" and not loc:
+            return JSONResponse({"error": "the request needs a JSON body (an object; {} for the "
+                                          "defaults)", "field": None}, status_code=422)
+        if kind == "extra_forbidden":
             msg = f"{field}: unknown field"
+        elif kind == "finite_number" or (kind and "input" in err and isinstance(
+                err["input"], float) and not math.isfinite(err["input"])):
+            msg = f"{field}={err['input']!r}: need a finite number"
         else:
             msg = f"{field}: {err.get('msg')}" if field else str(err.get("msg"))
         return JSONResponse({"error": msg, "field": field}, status_code=422)
@@ -398,7 +469,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.post("/v1/sessions", status_code=201, response_model=m.SessionOut, tags=["sessions"])
     async def create_session(body: m.SessionCreate) -> dict[str, Any]:
         """Start a session (state ``starting`` until its worker has SUMO running)."""
-        cfg = resolve_scenario(body)
+        cfg = resolve_scenario(body, allow_cosim=settings.allow_cosim)
         h = await manager.create(cfg, body.mode, body.realtime_factor)
         return h.describe()
 
@@ -454,7 +525,10 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         await ws.accept()
         # checked here, not by FastAPI: a refused handshake is a bare HTTP 403 that names
         # nothing; after the accept the client reads why, as for an unknown session
-        n = int(every) if every.strip().isdigit() else 0
+        try:
+            n = int(every)
+        except ValueError:  # "x", "2.5", "²" (a digit to str.isdigit, not to int)
+            n = 0
         error = (f"no session {sid!r}" if h is None else
                  None if 1 <= n <= MAX_EVERY else
                  f"every={every!r}: need a whole number of steps from 1 to {MAX_EVERY}")
@@ -464,6 +538,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             await ws.close(code=1008)
             return
         sub = h.subscribe(n)
+        sub.task = asyncio.current_task()
         gone = asyncio.ensure_future(_until_disconnect(ws))
 
         def hang_up(_: asyncio.Future) -> None:  # the client left: wake the loop below
@@ -485,6 +560,15 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                 await ws.send_text(h.encode(sub, item))
         except (WebSocketDisconnect, RuntimeError, OSError):
             pass
+        except asyncio.CancelledError:
+            if not sub.closed:  # the server's own cancellation: let it go on
+                raise
+            # dropped (its client read nothing): the connection is cut at once (a close
+            # handshake would wait on the full socket for uvicorn's close timeout)
+            task = asyncio.current_task()
+            if task is not None:
+                task.uncancel()
+            _abort_connection(ws)
         finally:
             gone.cancel()
             h.unsubscribe(sub)
@@ -514,7 +598,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         state = await asyncio.get_running_loop().run_in_executor(None, StreamInference, model)
         try:
             while True:
-                text = await ws.receive_text()
+                frame = await ws.receive()
+                if frame["type"] == "websocket.disconnect":
+                    break
+                text = frame.get("text")
+                if text is None:
+                    await ws.send_json({"error": "a binary frame: send each message as JSON in "
+                                                 "a text frame", "field": None})
+                    continue
                 if len(text) > MAX_WS_MESSAGE:
                     await ws.send_json({"error": f"message over {MAX_WS_MESSAGE} bytes",
                                         "field": None})
@@ -559,6 +650,35 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.add_middleware(LockstepFastPath, manager=manager)
     app.add_middleware(LimitsAndAuth, token=settings.token)  # the outer one: runs first
     return app
+
+
+def _abort_connection(ws: WebSocket) -> None:
+    """Cut a WebSocket's TCP connection without a close handshake.
+
+    ASGI has no way to say it: the transport is the server's. uvicorn's protocol object
+    holds it, and ``send`` reaches it through Starlette's wrappers (closures) as a bound
+    method of that object; it is looked for there, a few links deep. Under another server,
+    or if it is not found, nothing is done (the server's own close timeout applies).
+    """
+    seen: set[int] = set()
+    todo: list[tuple[Any, int]] = [(ws._send, 0)]  # noqa: SLF001
+    while todo:
+        obj, depth = todo.pop()
+        if id(obj) in seen or depth > 6:
+            continue
+        seen.add(id(obj))
+        transport = getattr(obj, "transport", None)
+        if callable(getattr(transport, "abort", None)) and hasattr(transport, "get_extra_info"):
+            transport.abort()  # asyncio's or uvloop's (not an asyncio.Transport subclass)
+            return
+        owner = getattr(obj, "__self__", None)
+        if owner is not None:
+            todo.append((owner, depth + 1))
+        for cell in getattr(obj, "__closure__", None) or ():
+            try:
+                todo.append((cell.cell_contents, depth + 1))
+            except ValueError:  # an empty cell
+                continue
 
 
 async def _until_disconnect(ws: WebSocket) -> None:

@@ -35,6 +35,7 @@ SUBSCRIBER_QUEUE = 32  # [frames] per subscriber
 REQUEST_TIMEOUT = 600.0  # [s] a command the worker does not answer fails after this
 CLOSE_TIMEOUT = 60.0  # [s] a worker finalising its run directory gets this long at shutdown
 STARTING_STOP_S = 1.0  # [s] a session deleted while it starts: then its worker is stopped
+SLOW_SUBSCRIBER_S = 30.0  # [s] a lockstep subscriber with no room for a frame this long is dropped
 _END = object()
 TERMINAL = ("finished", "failed", "closed")
 
@@ -56,6 +57,9 @@ class Subscriber:
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SUBSCRIBER_QUEUE))
     dropped: int = 0
     closed: bool = False
+    #: the stream handler's task, cancelled when the subscriber is dropped: a client that
+    #: reads nothing leaves its handler waiting on the socket for good
+    task: asyncio.Task | None = None
 
 
 def _signal_name(code: int | None) -> str:
@@ -153,6 +157,7 @@ class SessionHandle:
         self.status: dict[str, Any] = {"step": 0, "time": 0.0, "counts": {}, "lag_s": None,
                                        "steps_per_s": None}
         self.subs: list[Subscriber] = []
+        self.closing = False  # being deleted: the lockstep fan-out waits for nobody
         self._pending: dict[int, asyncio.Future] = {}
         self._req = itertools.count(1)
         self.ended = asyncio.Event()
@@ -264,10 +269,27 @@ class SessionHandle:
 
     # ------------------------------------------------------------------ fan-out
     async def _fanout_wait(self, frames: list[tuple[str, int]]) -> None:
+        """Lockstep: every frame to every subscriber, waiting for room; a subscriber with
+        no room for the manager's ``stream_timeout`` is dropped (its client reads nothing), and once
+        the session is closing nobody is waited for (frames are dropped and counted)."""
         for body, step in frames:
             for sub in list(self.subs):
-                if not sub.closed and step % sub.every == 0:
-                    await sub.queue.put(body)
+                if sub.closed or step % sub.every:
+                    continue
+                q = sub.queue
+                if not q.full():
+                    q.put_nowait(body)
+                elif self.closing:
+                    q.get_nowait()
+                    sub.dropped += 1
+                    q.put_nowait(body)
+                else:
+                    try:
+                        await asyncio.wait_for(q.put(body), self.manager.stream_timeout)
+                    except TimeoutError:
+                        log.warning("session %s: a stream subscriber read no frame for %g s: "
+                                    "dropped", self.id, self.manager.stream_timeout)
+                        self.drop_subscriber(sub)
 
     def _fanout_drop(self, frames: list[tuple[str, int]]) -> None:
         for body, step in frames:
@@ -279,6 +301,21 @@ class SessionHandle:
                     q.get_nowait()
                     sub.dropped += 1
                 q.put_nowait(body)
+
+    def drop_subscriber(self, sub: Subscriber) -> None:
+        """End a subscriber that does not read: unsubscribed, its handler cancelled."""
+        self.unsubscribe(sub)
+        if sub.task is not None and not sub.task.done():
+            sub.task.cancel()
+
+    def stop_waiting(self) -> None:
+        """The session is closing: its lockstep fan-out waits for no subscriber any more
+        (a fan-out waiting for room now gets it, the oldest frame is dropped)."""
+        self.closing = True
+        for sub in self.subs:
+            if sub.queue.full():
+                sub.queue.get_nowait()
+                sub.dropped += 1
 
     def _push_end(self, sub: Subscriber) -> None:
         q = sub.queue
@@ -357,9 +394,12 @@ class SessionManager:
     """
 
     def __init__(self, max_sessions: int, runs_dir: str | Path, backend: str = "process",
-                 address: str | None = None) -> None:
+                 address: str | None = None, stream_timeout: float = SLOW_SUBSCRIBER_S) -> None:
         if max_sessions < 1:
             raise ValueError(f"max_sessions={max_sessions}; need >= 1")
+        if not stream_timeout > 0:
+            raise ValueError(f"stream_timeout={stream_timeout}; need > 0 s")
+        self.stream_timeout = float(stream_timeout)
         if backend not in ("process", "ray"):
             raise ValueError(f"backend {backend!r}; valid: process, ray")
         self.max_sessions = int(max_sessions)
@@ -371,6 +411,7 @@ class SessionManager:
         self.loop: asyncio.AbstractEventLoop | None = None
         self._ray: Any = None
         self.closing = False
+        self.unfinalised: list[str] = []  # sessions whose close was not answered
 
     async def startup(self) -> None:
         self.loop = asyncio.get_running_loop()
@@ -429,6 +470,7 @@ class SessionManager:
         if h.state in ("closed", "failed"):
             self.release(h)
             return h
+        h.stop_waiting()  # a stream client that reads nothing cannot hold the close up
         if h.worker is not None:
             h.worker.interrupt()  # a lockstep step in progress stops (answered 409)
         if h.state == "starting":
@@ -443,6 +485,7 @@ class SessionManager:
             await h.request("close", timeout=CLOSE_TIMEOUT)
         except ServiceError as exc:
             log.warning("session %s: close: %s", sid, exc)
+            self.unfinalised.append(sid)
         await self.loop.run_in_executor(None, h.worker.stop, 10.0)
         h._end("closed")
         self.release(h)
@@ -462,10 +505,14 @@ class SessionManager:
             self._ray = None
 
     async def streams_ended(self, timeout: float) -> None:
-        """Wait up to ``timeout`` [s] for every stream to have sent its end frame and left."""
+        """Wait up to ``timeout`` [s] for every stream to have sent its end frame and left;
+        then drop those still there (their clients read nothing)."""
         end = self.loop.time() + timeout
         while any(h.subs for h in self.sessions.values()) and self.loop.time() < end:
             await asyncio.sleep(0.02)
+        for h in self.sessions.values():
+            for sub in list(h.subs):
+                h.drop_subscriber(sub)
 
 
 def default_max_sessions() -> int:

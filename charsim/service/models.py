@@ -5,9 +5,9 @@ Bodies forbid unknown fields (a typo is a 422 naming it, never silently ignored)
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from charsim import spaces
 
@@ -21,7 +21,7 @@ Kind = Literal["controlled", "background", "external"]
 
 
 class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class _Out(BaseModel):
@@ -94,6 +94,13 @@ class SessionOut(_Out):
 class StepRequest(_Body):
     steps: int = Field(1, ge=1, le=MAX_STEPS_PER_REQUEST,
                        description=f"simulation steps to run (1..{MAX_STEPS_PER_REQUEST})")
+
+    @field_validator("steps", mode="before")
+    @classmethod
+    def _no_bool(cls, v: Any) -> Any:  # "3" and 3.0 are read as 3; true is no count
+        if isinstance(v, bool):
+            raise ValueError(f"{v!r} is no number of steps; need an integer")
+        return v
 
 
 # ------------------------------------------------------------------ frames and vehicles
@@ -189,7 +196,7 @@ class Trajectory(_Body):
         min_length=1,
         description=f"one (o_1..o_{spaces.OBS_DIM}, a_1..a_{spaces.ACTION_DIM}) row per step, "
         "the layout of charsim.spaces (OBS_NAMES then ACTION_NAMES)")
-    steps: list[int] | None = Field(
+    steps: list[Annotated[int, Field(ge=0, lt=2**62)]] | None = Field(
         None, description="simulation step of each pair (decides the driver-decision flags for "
         "an IIN that takes them); default 0, 1, 2, ...")
 
@@ -228,7 +235,7 @@ class InferRow(_Body):
 class InferStreamIn(_Body):
     """One message on ``WS /v1/infer/stream``; ``done`` ids free their state."""
 
-    step: int = Field(ge=0)
+    step: int = Field(ge=0, lt=2**62)
     rows: list[InferRow] = Field(default_factory=list)
     done: list[str] = Field(default_factory=list)
 

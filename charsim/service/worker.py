@@ -113,7 +113,7 @@ class SessionWorker:
             return
         # what the API may still ask once SUMO is left (save leaves it first)
         self._final = (self.status(), self.frame(), self.vehicles())
-        self.session.save()
+        self.session.save(complete=True)  # a session ends where its client ends it
         self.done = True
 
     def close(self) -> None:

@@ -1,5 +1,6 @@
 // Shared helpers of the web view: the token (from ?token=) on every API call.
 "use strict";
+const TERMINAL = ["finished", "failed", "closed"];  // a session in these states runs no more steps
 const TOKEN = new URLSearchParams(location.search).get("token");
 
 function withToken(url) {
@@ -12,7 +13,11 @@ async function api(method, path, body) {
   if (TOKEN) headers["Authorization"] = "Bearer " + TOKEN;
   const res = await fetch(path, {method, headers, body: body === undefined ? undefined : JSON.stringify(body)});
   const data = await res.json().catch(() => ({error: res.statusText}));
-  if (!res.ok) throw new Error(data.error || res.statusText);
+  if (!res.ok) {  // the error keeps the HTTP status: 404/409 on a session say it has ended
+    const err = new Error(data.error || res.statusText);
+    err.status = res.status;
+    throw err;
+  }
   return data;
 }
 

@@ -1,13 +1,46 @@
 // Live view of one session: lanes from /network, vehicles from the stream, coloured by the
-// inferred character component chosen; controlled vehicles outlined; a vehicle table.
+// inferred character component chosen; controlled vehicles outlined; a vehicle table. Once
+// the session ends (its stream's end frame, or a poll answered 404/409 for an ended session)
+// nothing is polled or streamed any more and the last picture stays.
 "use strict";
 const SID = location.pathname.split("/")[2];
 const params = new URLSearchParams(location.search);
 const canvas = document.getElementById("canvas");
 const ctx = canvas.getContext("2d");
 let net = null, frame = null, truth = {}, view = null;
+let ws = null, poller = null, ended = null;  // ended: the session's final state, once it has one
+const CONTROLS = {realtime: ["run", "pause"], lockstep: ["step"]};  // the buttons each mode takes
 
 function setMsg(t) { document.getElementById("msg").textContent = t || ""; }
+function setState(t) { document.getElementById("state").textContent = t; }
+
+// the session ended (finished, failed, closed, or unknown to the server): stop the poll and
+// the stream, show its final state; called again when a finished session is deleted
+function end(state, error) {
+  ended = state;
+  document.body.dataset.ended = state;
+  if (poller !== null) { clearInterval(poller); poller = null; }
+  if (ws && ws.readyState <= WebSocket.OPEN) ws.close();
+  setState(state + (error ? ": " + error : ""));
+  for (const id of ["run", "pause", "step"]) document.getElementById(id).disabled = true;
+  document.getElementById("delete").disabled = state === "closed" || state === "failed";
+}
+
+async function checkEnded() {  // a poll got 404/409: has the session ended?
+  try {
+    const s = await api("GET", "/v1/sessions/" + SID);
+    if (TERMINAL.includes(s.state)) end(s.state, s.error);
+  } catch (e) { if (e.status === 404) end("closed", e.message); }
+}
+
+// one button press: an error is shown until the next press that succeeds
+async function act(method, op, body) {
+  try {
+    const out = await api(method, "/v1/sessions/" + SID + (op ? "/" + op : ""), body);
+    setMsg("");
+    return out;
+  } catch (e) { setMsg(e.message); return null; }
+}
 
 function fit(bbox) {
   const [x0, y0, x1, y1] = bbox, pad = 10;
@@ -74,22 +107,25 @@ function show(fr) {
 }
 
 async function truths() {  // true characters of the controlled vehicles (not on the stream)
+  if (ended) return;
   try {
     const vs = await api("GET", "/v1/sessions/" + SID + "/vehicles");
     for (const v of vs.vehicles) if (v.character) truth[v.id] = v.character.c_mu;
     if (!frame || frame.step === 0) { show({...vs, vehicles: vs.vehicles.map((v) => ({...v, c_mu_hat: v.estimate ? v.estimate.c_mu : null, steps_seen: v.estimate ? v.estimate.steps : 0})), events: [], dropped: 0}); }
-  } catch (e) { /* finished or closed: keep the last picture */ }
+  } catch (e) {  // finished or closed: keep the last picture, poll no more
+    if (e.status === 404 || e.status === 409) await checkEnded();
+  }
 }
 
 function connect() {
-  const ws = new WebSocket(wsUrl("/v1/sessions/" + SID + "/stream"));
-  ws.onopen = () => { document.getElementById("state").textContent = "connected"; document.body.dataset.connected = "1"; };
+  ws = new WebSocket(wsUrl("/v1/sessions/" + SID + "/stream"));
+  ws.onopen = () => { if (!ended) setState("connected"); document.body.dataset.connected = "1"; };
   ws.onmessage = (ev) => {
     const fr = JSON.parse(ev.data);
-    if (fr.end) { document.getElementById("state").textContent = fr.state + (fr.error ? ": " + fr.error : ""); return; }
+    if (fr.end) { end(fr.state, fr.error); return; }
     show(fr);
   };
-  ws.onclose = () => { if (document.getElementById("state").textContent === "connected") document.getElementById("state").textContent = "disconnected"; };
+  ws.onclose = () => { if (!ended && document.getElementById("state").textContent === "connected") setState("disconnected"); };
 }
 
 async function waitReady() {
@@ -97,27 +133,40 @@ async function waitReady() {
     const s = await api("GET", "/v1/sessions/" + SID);
     document.getElementById("title").textContent = s.id + " (" + s.scenario + ", " + s.mode + ")";
     if (s.state !== "starting") return s;
-    document.getElementById("state").textContent = "starting…";
+    setState("starting…");
     await new Promise((r) => setTimeout(r, 300));
   }
 }
 
 async function main() {
   document.getElementById("home").href = withToken("/");
+  for (const op of ["run", "pause"]) document.getElementById(op).onclick = () => act("POST", op);
+  document.getElementById("step").onclick = () => act("POST", "step", {steps: 10});
+  document.getElementById("delete").onclick = async (ev) => {
+    ev.target.disabled = true;  // one request at a time; end() leaves it off
+    const s = await act("DELETE", "");
+    if (s) end(s.state, s.error); else ev.target.disabled = false;
+  };
   try {
     const s = await waitReady();
-    net = await api("GET", "/v1/sessions/" + SID + "/network");
-    view = fit(net.bbox);
-    draw();
-    connect();
+    for (const id of CONTROLS[s.mode] || []) document.getElementById(id).hidden = false;
+    if (TERMINAL.includes(s.state)) {  // ended before the page opened: its last state only
+      end(s.state, s.error);
+      document.getElementById("stepno").textContent = s.step;
+      document.getElementById("time").textContent = s.time.toFixed(1);
+    }
+    if (ended !== "closed" && ended !== "failed") {  // their worker is gone: no network to draw
+      try {
+        net = await api("GET", "/v1/sessions/" + SID + "/network");
+        view = fit(net.bbox);
+        draw();
+      } catch (e) { if (!ended) throw e; }
+    }
+    if (!ended) connect();
     await truths();
-    if (params.get("autorun") && s.mode === "realtime") await api("POST", "/v1/sessions/" + SID + "/run");
+    if (params.get("autorun") && s.mode === "realtime" && !ended) await act("POST", "run");
   } catch (e) { setMsg(e.message); }
-  for (const [id, op] of [["run", "run"], ["pause", "pause"]]) {
-    document.getElementById(id).onclick = () => api("POST", "/v1/sessions/" + SID + "/" + op).catch((e) => setMsg(e.message));
-  }
-  document.getElementById("step").onclick = () => api("POST", "/v1/sessions/" + SID + "/step", {steps: 10}).catch((e) => setMsg(e.message));
-  setInterval(truths, 1000);
+  if (!ended) poller = setInterval(truths, 1000);
   let last = -1;
   const loop = () => {
     if (frame && frame.step !== last) { last = frame.step; draw(); table(); }
