@@ -772,13 +772,7 @@ def test_a_stream_client_that_reads_nothing_holds_up_neither_steps_nor_delete_no
         assert srv.log.read_text().count("read no frame for 15 s: dropped") == 1
         ws.close()
         # 2. a delete frees the stalled step at once and finalises the run directory
-        b = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
-        ws = _reads_nothing(c, b, port)
-        c.wait(lambda st: st["subscribers"] == 1, session=b)
-        stepper = threading.Thread(target=lambda: _step_quietly(srv, b), daemon=True)
-        stepper.start()
-        c.wait(lambda st: st["step"] > 0, session=b)
-        time.sleep(1.0)  # stalled on the subscriber by now
+        b, ws, stepper = _a_stalled_step(c, srv, port)
         t0 = time.monotonic()
         c.delete(session=b)
         took = time.monotonic() - t0
@@ -790,13 +784,7 @@ def test_a_stream_client_that_reads_nothing_holds_up_neither_steps_nor_delete_no
         assert srv.log.read_text().count("dropped") == 1
         ws.close()
         # 3. Ctrl-C with such a client on a stalled session: prompt, and finalised
-        d = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
-        ws = _reads_nothing(c, d, port)
-        c.wait(lambda st: st["subscribers"] == 1, session=d)
-        stepper = threading.Thread(target=lambda: _step_quietly(srv, d), daemon=True)
-        stepper.start()
-        c.wait(lambda st: st["step"] > 0, session=d)
-        time.sleep(1.0)
+        d, ws, stepper = _a_stalled_step(c, srv, port)
         c.close(delete=False)
         t0 = time.monotonic()
         os.killpg(srv.proc.pid, signal.SIGINT)
@@ -809,6 +797,19 @@ def test_a_stream_client_that_reads_nothing_holds_up_neither_steps_nor_delete_no
             ws.close()
         except Exception:  # noqa: BLE001 - the server is gone
             pass
+
+
+def _a_stalled_step(c: Client, srv: Server, port: int):  # noqa: ANN202
+    """A lockstep session, a stream client on it that reads nothing, and a long step (in a
+    thread) stalled on that client by the time this returns."""
+    sid = c.create("default", overrides={**BUSY, "sim.steps": 3000})["id"]
+    ws = _reads_nothing(c, sid, port)
+    c.wait(lambda st: st["subscribers"] == 1, session=sid)
+    stepper = threading.Thread(target=lambda: _step_quietly(srv, sid), daemon=True)
+    stepper.start()
+    c.wait(lambda st: st["step"] > 0, session=sid)
+    time.sleep(1.0)  # stalled on the subscriber by now
+    return sid, ws, stepper
 
 
 def _step_quietly(srv: Server, sid: str) -> None:
