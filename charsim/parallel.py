@@ -192,9 +192,7 @@ def _stop_live_pools() -> None:
     simulation) -- the Ctrl-C'd program would hang that long.
     """
     for ex in list(_live):
-        # debug, not a warning: after a Ctrl-C the command has said what it kept, and an
-        # interrupt that lands in the pool's set-up can leave its map for this hook
-        log.debug("a parallel map was not closed before exit; stopping its workers")
+        log.warning("a parallel map was not closed before exit; stopping its workers")
         _stop_workers(ex, ORPHAN_GRACE_S)
 
 
@@ -294,7 +292,10 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
             yielded += 1
             yield nxt, res
     except BaseException:  # an error, Ctrl-C or the caller closing the generator
-        _stop_workers(ex, grace_s)
+        try:
+            _stop_workers(ex, grace_s)
+        except KeyboardInterrupt:  # a second one while stopping (timeout(1) signals the
+            _stop_workers(ex, 0.0)  # process, then its group): the workers still go now
         raise
     _live.discard(ex)
     ex.shutdown(wait=True)

@@ -50,6 +50,26 @@ def test_closing_the_generator_early_stops_the_workers() -> None:
     assert multiprocessing.active_children() == []
 
 
+def test_a_second_interrupt_while_stopping_still_stops_and_forgets_the_pool(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """timeout(1) signals the process and then its group: charsim's main process gets a
+    second SIGINT while the first one's clean-up stops the workers."""
+    real, calls = parallel._stop_workers, []
+
+    def interrupted_once(ex, grace_s):  # noqa: ANN001, ANN202
+        calls.append(grace_s)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return real(ex, grace_s)
+
+    monkeypatch.setattr(parallel, "_stop_workers", interrupted_once)
+    with pytest.raises(TypeError):
+        list(parallel.imap(time.sleep, [60, "x"], 2))
+    assert len(calls) == 2 and calls[1] == 0.0
+    assert not parallel._live  # the exit hook has nothing left to warn about
+    assert multiprocessing.active_children() == []
+
+
 def test_imap_rejects_a_bad_window() -> None:
     with pytest.raises(ValueError, match="window=0"):
         list(parallel.imap(math.sqrt, [1.0], 2, window=0))
