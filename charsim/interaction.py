@@ -130,8 +130,8 @@ def read_tracks(path: str | Path) -> pd.DataFrame:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ConfigError(f"tracks file '{p}': track {df['track_id'].iloc[i]} frame "
-                              f"{df['frame_id'].iloc[i]} (line {i + 2}): {c}={df[c].iloc[i]!r} "
-                              "is not a finite number")
+                              f"{df['frame_id'].iloc[i]} (line {i + 2}): {c}="
+                              f"{_shown(df[c].iloc[i])} is not a finite number")
         df[c] = num
     for c in ("track_id", "frame_id", "timestamp_ms"):
         frac = df[c].to_numpy(dtype=float) % 1 != 0
@@ -179,3 +179,9 @@ def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
 
+
+def _shown(v: object) -> str:
+    """A CSV cell as the file has it: 'abc' quoted, a number (numpy's too) as a number."""
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return str(float(v)) if isinstance(v, (float, np.floating)) else str(int(v))
+    return repr(v)

@@ -111,6 +111,10 @@ def register(app: typer.Typer) -> None:
                               "set: run on a desktop (or with X forwarding), or without --gui")
         out_dir = out or default_out_dir()
         check_out_dir(out_dir, overwrite)  # fail before the run, not after it
+        if cfg.sim.num_clients > 1 and cfg.sim.traci_port is not None:
+            from charsim.sim.backend import check_port_free
+
+            check_port_free(cfg.sim.traci_port)  # refused before SUMO is announced as waiting
         on_interrupt(f"SUMO stopped; nothing was written to '{out_dir}'")  # while setting up
         session = build_session(cfg, record=record)
         sim = cfg.sim

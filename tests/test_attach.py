@@ -27,8 +27,8 @@ DRIVER = Path(__file__).with_name("attach_driver.py")
 
 
 def own_sumo(tmp_path: Path, port: int, step_length: float,
-             flow_end: float = 200.0) -> subprocess.Popen:
-    """``sumo --num-clients 2`` on the shipped net with its own vType and route file."""
+             flow_end: float = 200.0, clients: int = 2) -> subprocess.Popen:
+    """``sumo --num-clients CLIENTS`` on the shipped net with its own vType and route file."""
     from charsim.network import default_net, inspect_net
     from charsim.sim.backend import sumo_command
 
@@ -44,7 +44,7 @@ def own_sumo(tmp_path: Path, port: int, step_length: float,
   <flow id="fast" type="quick" route="other_route" begin="1" end="{flow_end}" period="4"/>
 </routes>""")
     cmd = [sumo_command(), "-n", str(default_net()), "-r", str(routes),
-           "--step-length", f"{step_length}", "--remote-port", str(port), "--num-clients", "2",
+           "--step-length", f"{step_length}", "--remote-port", str(port), "--num-clients", str(clients),
            "--no-step-log", "true", "--no-warnings", "true"]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -256,3 +256,47 @@ def test_attach_with_nothing_listening_is_one_error_line(tmp_path: Path) -> None
     lines = error_lines(e)
     assert len(lines) == 1 and f"no SUMO listens on localhost:{port}" in lines[0], e
     assert "Traceback" not in e and not out.exists()
+
+
+def _sockets_of(pid: int) -> int:
+    import os
+
+    try:
+        return sum(os.readlink(f"/proc/{pid}/fd/{fd}").startswith("socket:")
+                   for fd in os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return 0
+
+
+def test_attach_to_a_sumo_still_waiting_for_its_clients(tmp_path: Path) -> None:
+    """SUMO waits for 3 clients; its owner and charsim come. The wait ends at
+    --client-timeout with a line that fits attach, and Ctrl-C ends it at once (a close
+    command that SUMO would never answer hung it)."""
+    for case in ("timeout", "sigint"):
+        port = free_port()
+        sumo = own_sumo(tmp_path, port, 0.1, clients=3)
+        drv = driver(port, 100, tmp_path / f"{case}.json")
+        out = tmp_path / case
+        try:
+            timeout = "4" if case == "timeout" else "120"
+            proc = spawn(attach_args(port, out, "--client-timeout", timeout))
+            if case == "timeout":
+                rc, o, e = finish(proc, timeout=LOAD_S)
+                assert rc == 2, (o, e)
+                lines = error_lines(e)
+                assert len(lines) == 1 and "not all came" in lines[0], e
+                assert "--client-timeout" in lines[0] and "--num-clients 2" not in lines[0], e
+            else:
+                # listening socket + the owner + charsim: charsim waits in the join
+                wait_for(lambda: _sockets_of(sumo.pid) >= 3, LOAD_S, "charsim connected", proc)
+                time.sleep(1.0)
+                proc.send_signal(signal.SIGINT)
+                t0 = time.monotonic()
+                rc, o, e = finish(proc, timeout=60)
+                assert rc == 130, (o, e)
+                assert time.monotonic() - t0 < 15.0
+                assert e.strip().splitlines()[-1].startswith("interrupted (SIGINT)"), e
+            assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+        finally:
+            stop(drv, sumo)
+        assert_no_sumo(port)

@@ -85,7 +85,7 @@ def test_busy_port_is_one_error_line_and_no_sumo(tmp_path: Path) -> None:
     assert code == 2, (out, err)
     lines = error_lines(err)
     assert len(lines) == 1 and f"port {port} is in use" in lines[0], err
-    assert "Traceback" not in err
+    assert "Traceback" not in err and "waits up to" not in out, out  # not announced first
     assert_no_sumo(port, within_s=0.0)
 
 
@@ -113,6 +113,35 @@ def test_signal_while_waiting_stops_sumo(sig: signal.Signals, code: int, tmp_pat
     assert rc == code, (out, err)
     assert err.strip().splitlines()[-1].startswith(f"interrupted ({sig.name})"), err
     assert_no_sumo(port)
+
+
+def test_ctrl_c_mid_cosimulation_stops_sumo_before_the_other_client_runs_on_alone(
+        tmp_path: Path) -> None:
+    """SUMO serving a TraCI client takes SIGTERM as "exit gracefully" and goes on serving
+    the other one (for thousands of steps, 5 s before charsim's SIGKILL came)."""
+    port = free_port()
+    log = tmp_path / "client.json"
+    client = subprocess.Popen([sys.executable, str(CLIENT), str(port), "100000", "2", str(log)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        proc = spawn([*run_args(port, steps=100_000), "--out", str(tmp_path / "r")])
+        wait_for(lambda: sumo_on(port), LOAD_S, f"sumo listening on port {port}", proc)
+        time.sleep(4.0)  # in lockstep by now, stepping
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        while sumo_on(port) and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        gone_after = time.monotonic() - t0
+        rc, out, err = finish(proc, timeout=60)
+        assert rc == 130, (out, err)
+        assert "SUMO stopped" in err.strip().splitlines()[-1], err
+        assert gone_after < 3.0, gone_after
+        client.wait(timeout=30)  # its connection was closed by SUMO's end
+    finally:
+        if client.poll() is None:
+            client.kill()
+        client.communicate()
+    assert_no_sumo(port, within_s=0.0)
 
 
 def test_sigkill_while_waiting_takes_sumo_with_it(tmp_path: Path) -> None:

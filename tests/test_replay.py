@@ -60,6 +60,7 @@ def _rows(track: int = 1, frames: range = range(1, 6), x0: float = 10.0) -> list
     (lambda r: [*r[:2], {**r[2], "timestamp_ms": 350}, *r[3:]],
      r"track 1 frame 3 is 150 ms after frame 2"),
     (lambda r: [*r[:3], {**r[3], "x": "far"}, r[4]], r"track 1 frame 4 .*x='far' is not a finite"),
+    (lambda r: [*r[:3], {**r[3], "vx": float("inf")}, r[4]], r"track 1 frame 4 .*: vx=inf is not a finite"),
     (lambda r: [{**r[0], "length": 0.0}, *r[1:]], r"track 1 frame 1: length=0 must be > 0"),
 ])
 def test_bad_track_files_are_refused_naming_track_and_frame(tmp_path: Path, edit, match: str) -> None:  # noqa: ANN001

@@ -142,9 +142,12 @@ class Connection:
                 time.sleep(0.1)
         self.api = api
         try:
-            _join_lockstep(api, int(port), 2, order, timeout_s)
-        except BaseException:
+            _join_lockstep(api, int(port), None, order, timeout_s)
+        except BaseException:  # an error, a timeout, Ctrl-C, SIGTERM: leave at once
             try:
+                # SUMO answers nothing before all its clients are there: a close command
+                # would wait for good (Ctrl-C while joining hung attach)
+                api._socket.settimeout(1.0)
                 api.close(wait=False)
             except Exception:  # noqa: BLE001 - the connection is already broken
                 pass
@@ -436,7 +439,11 @@ def _stop_group(proc: subprocess.Popen, grace_s: float) -> None:
     except subprocess.TimeoutExpired:
         if grace_s > 0:
             log.warning("SUMO (pid %d) did not exit after close; terminating it", proc.pid)
-    for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, None)):
+    # SIGTERM only asks: SUMO serving a TraCI client says it will "exit gracefully" and
+    # goes on serving the others. On the abort path (grace_s 0: a co-simulation's SUMO
+    # stopped at once) the others must not run on alone: SIGKILL follows soon.
+    term_s = 5.0 if grace_s > 0 else 0.5
+    for sig, wait_s in ((signal.SIGTERM, term_s), (signal.SIGKILL, None)):
         try:
             os.killpg(proc.pid, sig)
         except ProcessLookupError:  # already gone
@@ -538,8 +545,10 @@ def check_port_free(port: int) -> None:
             ) from None
 
 
-def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s: float) -> None:
-    """Take TraCI client ``order`` and wait, at most ``timeout_s``, for the other clients.
+def _join_lockstep(api: Any, port: int, num_clients: int | None, order: int,
+                   timeout_s: float) -> None:
+    """Take TraCI client ``order`` and wait, at most ``timeout_s``, for the other clients
+    (``num_clients``: how many SUMO waits for; None: someone else's SUMO, not known).
 
     SUMO answers no client's command before all ``num_clients`` have connected, so the
     first command (``getVersion``) blocks until then; a read timeout bounds that wait.
@@ -550,8 +559,9 @@ def _join_lockstep(api: Any, port: int, num_clients: int, order: int, timeout_s:
     """
     import traci.exceptions as te
 
-    others = num_clients - 1
-    log.info("waiting up to %g s on port %d for %d other TraCI client(s)", timeout_s, port, others)
+    others = None if num_clients is None else num_clients - 1
+    log.info("waiting up to %g s on port %d for %s other TraCI client(s)", timeout_s, port,
+             "the" if others is None else others)
     proc = getattr(api, "_process", None)
     sock = api._socket
     sock.settimeout(timeout_s)  # traci reports a timed-out read as "connection closed"
@@ -585,10 +595,15 @@ TRAINED_STEP_S = 0.1
 
 
 
-def _lost(exc: BaseException, proc: Any, t0: float, timeout_s: float, port: int, others: int,
-          num_clients: int, step: str) -> None:
+def _lost(exc: BaseException, proc: Any, t0: float, timeout_s: float, port: int,
+          others: int | None, num_clients: int | None, step: str) -> None:
     """Raise the SimulationError for a connection lost while joining the lockstep."""
     code = proc.poll() if proc is not None else None
+    if code is None and time.monotonic() - t0 >= timeout_s - 0.05 and num_clients is None:
+        raise SimulationError(  # attached: someone else's SUMO waits for clients of its own
+            f"waited {timeout_s:g} s on port {port} for the other TraCI clients that SUMO "
+            f"waits for (its --num-clients); not all came: start them, or raise "
+            f"--client-timeout") from None
     if code is None and time.monotonic() - t0 >= timeout_s - 0.05:
         raise SimulationError(
             f"waited {timeout_s:g} s on port {port} for {others} other TraCI client(s) "
