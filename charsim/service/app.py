@@ -114,10 +114,7 @@ def resolve_scenario(body: m.SessionCreate, allow_cosim: bool = True) -> dict[st
     except ValidationError as exc:
         raise _config_error(exc, where) from None
     for key in SERVER_PATHS:
-        node: Any = data
-        for part in key.split("."):
-            node = node.get(part) if isinstance(node, dict) else None
-        if node is not None:
+        if _at(data, key) is not None:
             raise ServiceError(422, f"{where}.{key}: the service runs shipped networks and models "
                                     "only; files on the server cannot be chosen", field=f"{where}.{key}")
     merged = base.model_dump(mode="json")
@@ -139,16 +136,15 @@ def resolve_scenario(body: m.SessionCreate, allow_cosim: bool = True) -> dict[st
             raise ServiceError(422, f"overrides.{key}: unknown field {parts[-1]!r}",
                                field=f"overrides.{key}")
         node[parts[-1]] = value
-    for path, was in fixed.items():  # also when a whole section was overridden
-        if _at(merged, path) != was:
-            key = next(k for k in body.overrides if path == k or path.startswith(k + "."))
-            raise ServiceError(422, f"overrides.{key}: sets {path}; the service runs shipped "
-                                    "networks and models only; files on the server cannot be "
-                                    "chosen", field=f"overrides.{key}")
-
     def origin(key: str) -> str:  # where the request set it, as every other field is named
         given = next((k for k in body.overrides if key == k or key.startswith(k + ".")), None)
         return f"overrides.{given}" if given else f"{where}.{key}"
+
+    for path, was in fixed.items():  # also when a whole section was overridden
+        if _at(merged, path) != was:
+            raise ServiceError(422, f"{origin(path)}: sets {path}; the service runs shipped "
+                                    "networks and models only; files on the server cannot be "
+                                    "chosen", field=origin(path))
 
     def shown(key: str) -> str:  # the field, and the key of the request that set it
         o = origin(key)
