@@ -55,6 +55,8 @@ GRACE_S = 5.0
 """How long an interrupted worker may take to finish its ``finally`` blocks [s]."""
 ORPHAN_GRACE_S = 2.0
 """How long a worker whose parent died may take to finish its ``finally`` blocks [s]."""
+MANAGER_JOIN_S = 1.0
+"""The least time [s] a stopped pool's manager thread is given to end (it reaps workers)."""
 DEAD_WORKER_POLL_S = 1.0
 """How often :func:`imap` checks, while no job finishes, that no worker has died [s]."""
 
@@ -172,10 +174,15 @@ def _stop_workers(ex: ProcessPoolExecutor, grace_s: float) -> None:
     if results is not None:
         with contextlib.suppress(OSError, AttributeError):
             results._writer.close()
+    # The manager thread, seeing the pipe end, reaps the workers too (``terminate_broken``
+    # joins them). Until it has, this thread's own poll of a worker can race its waitpid:
+    # the loser gets ECHILD, which multiprocessing reads as "still running" (a dead worker
+    # then shows in ``active_children()``). So it gets a moment even when grace_s is 0.
     if manager is not None and manager.is_alive():
-        manager.join(grace_s)
+        bound = max(grace_s, MANAGER_JOIN_S)
+        manager.join(bound)
         if manager.is_alive():
-            log.warning("the process pool's manager thread did not stop within %.0f s", grace_s)
+            log.warning("the process pool's manager thread did not stop within %.0f s", bound)
     _live.discard(ex)
 
 
