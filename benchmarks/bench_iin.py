@@ -17,6 +17,10 @@ A second baseline, also measured here: the same network's step through torch
 (:meth:`IINNet.step`, state carried, no slot bookkeeping) — what the online path cost
 before it ran the NumPy :class:`~charsim.iin.kernel.StepKernel`. NumPy's BLAS is held to one
 thread like torch's, so both sides get one core.
+
+The last column is the online update with ``inference.precision: bfloat16`` (the kernel's
+big products in bfloat16), timed in the same run; the goal is read from the default,
+float32. ``bench_iin_precision.py`` compares the two precisions' accuracy and whole runs.
 """
 
 from __future__ import annotations
@@ -52,11 +56,12 @@ def decisions(net: IINNet, n: int, t: int) -> np.ndarray | None:
     return ((np.arange(n) + t) % rep == 0) if rep > 0 else None
 
 
-def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int) -> float:
+def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int,
+                precision: str = "float32") -> float:
     """Seconds per update of ``n`` vehicles after ``warm`` steps of history."""
     rng = np.random.default_rng(0)
     ids = [f"v{i}" for i in range(n)]
-    on = OnlineIIN(net, capacity=n)
+    on = OnlineIIN(net, capacity=n, precision=precision)
     x = rng.standard_normal((n, net.spec.in_dim)).astype(np.float32)
     flags = [decisions(net, n, t) for t in range(max(net.spec.decision_repeat, 1))]
     for t in range(warm):
@@ -148,26 +153,32 @@ def main() -> None:
     print(f"IIN {net.spec.arch} hidden {net.spec.hidden} layers {net.spec.layers}, 1 torch thread; "
           f"baseline: recompute {args.history} steps")
     print(f"{'vehicles':>8} {'online us/veh-step':>19} {'after 1000 steps':>17} "
-          f"{'recompute us/veh-step':>22} {'speed-up':>9} {'torch step us/veh-step':>23} {'kernel gain':>12}")
+          f"{'recompute us/veh-step':>22} {'speed-up':>9} {'torch step us/veh-step':>23} {'kernel gain':>12} "
+          f"{'bfloat16 us/veh-step':>21}")
     for n in (1, 10, 100, 500):
         steps = 200 if n <= 100 else 50
         on = time_online(net, n, steps, warm=10, repeats=args.repeats)
         on_long = time_online(net, n, steps, warm=1000, repeats=args.repeats)
         rc = time_recompute(net, n, args.history, max(steps // 20, 3), max(args.repeats // 2, 2))
         ts = time_torch_step(net, n, steps, args.repeats)
+        bf = time_online(net, n, steps, warm=10, repeats=args.repeats, precision="bfloat16")
         row = {"vehicles": n, "online_us_per_vehicle_step": 1e6 * on / n,
                "online_after_1000_us_per_vehicle_step": 1e6 * on_long / n,
                "recompute_us_per_vehicle_step": 1e6 * rc / n, "speedup": rc / on,
-               "torch_step_us_per_vehicle_step": 1e6 * ts / n, "kernel_gain": ts / on}
+               "torch_step_us_per_vehicle_step": 1e6 * ts / n, "kernel_gain": ts / on,
+               "bfloat16_us_per_vehicle_step": 1e6 * bf / n, "bfloat16_gain": on / bf}
         rows.append(row)
         print(f"{n:8d} {row['online_us_per_vehicle_step']:19.2f} "
               f"{row['online_after_1000_us_per_vehicle_step']:17.2f} "
               f"{row['recompute_us_per_vehicle_step']:22.2f} {row['speedup']:8.1f}x "
-              f"{row['torch_step_us_per_vehicle_step']:23.2f} {row['kernel_gain']:11.2f}x")
+              f"{row['torch_step_us_per_vehicle_step']:23.2f} {row['kernel_gain']:11.2f}x "
+              f"{row['bfloat16_us_per_vehicle_step']:21.2f}")
     at100 = next(r for r in rows if r["vehicles"] == 100)
     ok = at100["online_us_per_vehicle_step"] <= 10.0
     print(f"goal <= 10 us per vehicle-step at 100 vehicles: "
           f"{at100['online_us_per_vehicle_step']:.2f} us -> {'met' if ok else 'NOT met'}")
+    print(f"with inference.precision: bfloat16 (not the default): "
+          f"{at100['bfloat16_us_per_vehicle_step']:.2f} us ({at100['bfloat16_gain']:.2f}x float32's)")
     # the step's matrix products alone, timed in this run: how much of the 10 us they take
     shapes = gemm_shapes(net, 100)
     gemm_s = time_gemms(shapes, 200, args.repeats)

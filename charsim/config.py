@@ -244,6 +244,12 @@ class InferenceConfig(_Model):
     """Publish estimates as SUMO vehicle parameters ``charsim.c_mu.<j>`` / ``charsim.c_sigma.<j>``."""
     publish_interval: float = Field(1.0, gt=0.0)
     """Time between two parameter updates per vehicle [s] (rounded to whole steps)."""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """Precision of the online IIN's matrix products. ``bfloat16`` runs the big ones (the
+    LSTM's from ~16 vehicles a step, the policy's at its anchors) in bfloat16 with float32
+    sums: the IIN's updates about 1.3-1.5x faster on a CPU with native bfloat16
+    (AVX512-BF16, AMX), slower on one without; estimates differ from float32's by ~1e-3
+    (docs/benchmarks.md, "The online IIN in bfloat16")."""
     gui_colour: Literal["speed", "safety", "comfort", "none"] = "speed"
     """With ``sim.gui``: colour each observed vehicle in sumo-gui by this component of its
     estimated character ĉ_mu (speed = c_1, safety = c_2, comfort = c_3), on the map of

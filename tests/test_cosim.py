@@ -290,6 +290,16 @@ def test_gui_colour_config_picks_the_component() -> None:
         build_config({"inference": {"gui_colour": "mood"}})
 
 
+def test_inference_precision_config_reaches_the_online_kernel() -> None:
+    from charsim.iin.live import LiveInference
+
+    assert LiveInference.from_config(build_config({})).online.kernel.precision == "float32"
+    cfg = build_config({"inference": {"enabled": True, "precision": "bfloat16"}})
+    assert LiveInference.from_config(cfg).online.kernel.precision == "bfloat16"
+    with pytest.raises(ConfigError, match="inference.precision='fp16'"):
+        build_config({"inference": {"precision": "fp16"}})
+
+
 def test_published_colours_read_back_over_traci() -> None:
     """The publisher colours each vehicle by its estimate (read back with getColor; run
     with ``sumo``, so no display is needed)."""

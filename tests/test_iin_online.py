@@ -180,6 +180,49 @@ def test_numpy_step_kernel_equals_the_torch_step(arch: str, extra: dict) -> None
             kern(x[:, 0], None, None)
 
 
+def test_bfloat16_products_track_the_float32_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """precision="bfloat16": products of BF16_MIN_MACS multiply-adds or more run in
+    bfloat16 (the step within its rounding of float32's, and not equal to it), smaller ones
+    in float32 (equal); the padded input buffer a bigger batch left behind changes nothing;
+    an unknown precision is refused."""
+    from charsim.iin import kernel as kmod
+
+    torch.manual_seed(0)
+    spec = IINSpec(arch="lstm", obs_dim=5, act_dim=2, hidden=64, encoder=1, decision_repeat=3,
+                   readout="last", policy_layers=(11, 32, 32, 2),
+                   policy_anchors=_policy_net().spec.policy_anchors)
+    net = IINNet(spec).eval()
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((40, 30, spec.in_dim)).astype(np.float32)
+
+    def worst_difference() -> float:
+        f32, bf16 = kmod.StepKernel(net), kmod.StepKernel(net, "bfloat16")
+        st_f = st_b = None
+        worst = 0.0
+        for t in range(30):
+            dec = (np.arange(len(x)) + t) % 3 == 0  # the policy's layers run at 9 anchors too
+            out_f, st_f = f32(x[:, t], st_f, dec)
+            out_b, st_b = bf16(x[:, t], st_b, dec)
+            assert out_b.dtype == np.float32 and out_b.shape == out_f.shape
+            worst = max(worst, float(np.abs(out_b - out_f).max()))
+        return worst
+
+    assert worst_difference() == 0.0  # this small net's products are all under 2 M MACs
+    monkeypatch.setattr(kmod, "BF16_MIN_MACS", 1)  # every product but the first layer's
+    assert 0.0 < worst_difference() < 0.03  # bfloat16 keeps 8 significant bits
+    # the padding rows of the input buffer hold an earlier, bigger batch: no effect
+    bf16 = kmod.StepKernel(net, "bfloat16")
+    big = rng.standard_normal((42, spec.in_dim)).astype(np.float32)
+    small = rng.standard_normal((35, spec.in_dim)).astype(np.float32)  # both padded to 48
+    dec = np.ones(len(small), dtype=bool)
+    bf16(big, None, np.ones(len(big), dtype=bool))
+    again, _ = bf16(small, None, dec)
+    fresh, _ = kmod.StepKernel(net, "bfloat16")(small, None, dec)
+    np.testing.assert_array_equal(again, fresh)
+    with pytest.raises(ValueError, match="precision='float16'; valid: float32, bfloat16"):
+        kmod.StepKernel(net, "float16")
+
+
 def _policy_net() -> IINNet:
     from charsim.iin.train import anchor_characters
 

@@ -21,6 +21,15 @@ vehicle, more than its arithmetic), and runs the same computation:
 
 The same float32 numbers as the torch step to ~1e-6 (the folding reorders a few sums).
 It is a snapshot: build a new one after changing the net.
+
+With ``precision="bfloat16"`` the products after the first layer (the LSTM's, the head's,
+the frozen policy's hidden layers) run through torch in bfloat16 when they are big enough
+to gain (:data:`BF16_MIN_MACS`): oneDNN sums in float32 and rounds the result to bfloat16
+(8 significant bits).
+The first layer stays float32, because its inputs are raw (a position of 150.3 m would
+become 150). The state (h, c) and every elementwise pass stay float32. On a CPU with
+native bfloat16 (AVX512-BF16, AMX) the products run about 3x faster, the step about 1.5x
+at 100 vehicles; without it, oneDNN emulates them and the step gets slower.
 """
 
 from __future__ import annotations
@@ -42,6 +51,19 @@ EXP_GATES_FROM = 32
 calls; both give the same numbers to float32 rounding)."""
 
 
+PRECISIONS = ("float32", "bfloat16")
+"""The precisions the kernel's matrix products can run in (see :class:`StepKernel`)."""
+
+BF16_MIN_MACS = 2**21
+"""``precision="bfloat16"`` runs a product in bfloat16 from this many multiply-adds on
+(rows x inner x outer; ~2 M: the shipped LSTM's from 16 vehicles, the policy's hidden
+layer from 4 vehicles deciding at its 9 anchors). A smaller one stays float32: torch's
+call and the two conversions (~20 us) cost more than bfloat16 saves there."""
+
+BF16_ROWS = 16
+"""The bfloat16 products' rows are padded to a multiple of this (see :meth:`StepKernel._mm`)."""
+
+
 def _np(t) -> np.ndarray:
     return t.detach().cpu().numpy().astype(np.float64)
 
@@ -59,10 +81,14 @@ class StepKernel:
     K · act_dim) the held policy actions, NaN rows: none held yet) or ``None`` (zeros),
     ``decision`` (B,) flags iff the net takes them; returns (out, state): out (B, 2N) =
     [ĉ_mu, ĉ_sigma] of this step, float32, and the new state (``None`` for the
-    feed-forward net).
+    feed-forward net). ``precision``: one of :data:`PRECISIONS` (module docstring).
     """
 
-    def __init__(self, net: IINNet) -> None:
+    def __init__(self, net: IINNet, precision: str = "float32") -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"IIN kernel precision={precision!r}; valid: {', '.join(PRECISIONS)}")
+        self.precision = precision
+        self._bf_in: dict[tuple[int, int], object] = {}
         spec = net.spec
         self.n = n = net.n
         self.in_dim = d = spec.in_dim
@@ -123,12 +149,16 @@ class StepKernel:
         layers[0][1] = None  # the bias is the last row, fed by the constant 1
         self.net_layers = [(np.ascontiguousarray(w.astype(F32)),
                             None if b is None else b.astype(F32), kind) for w, b, kind in layers]
+        # the products that may run in bfloat16: every one but the first layer's (its raw
+        # inputs -- positions, speeds -- would lose their low digits)
+        self.net_bf = [None] + [self._bf(w) for w, _, _ in self.net_layers[1:]]
 
         (hw1, hb1), (hw2, hb2) = _linear(net.head[0]), _linear(net.head[2])
         hw2[:, :n] *= 0.5
         hb2[:n] *= 0.5
         self.head = [(np.ascontiguousarray(hw1.astype(F32)), hb1.astype(F32)),
                      (np.ascontiguousarray(hw2.astype(F32)), hb2.astype(F32))]
+        self.head_bf = [self._bf(w) for w, _ in self.head]
         lo, span = float(net.low), float(net.span)
         # constants as 0-d arrays: a ufunc takes them ~1 us faster than a scalar
         self.mu_scale, self.mu_offset = np.array(span / 2, F32), np.array(lo + span / 2, F32)
@@ -148,8 +178,34 @@ class StepKernel:
             self.pol_w0o = np.ascontiguousarray(pw0[:od].astype(F32))
             self.pol_hc = (anchors @ pw0[od:] + pb0).astype(F32)  # (K, H1)
             self.pol_rest = [(np.ascontiguousarray(w.astype(F32)), b.astype(F32)) for w, b in lin[1:]]
+            self.pol_bf = [self._bf(w) for w, _ in self.pol_rest]
             self.pol_clip = bool(np.isfinite(plo[:od]).any() or np.isfinite(phi[:od]).any())
             self.pol_lo, self.pol_hi = plo[:od].astype(F32), phi[:od].astype(F32)
+
+    def _bf(self, w: np.ndarray):  # noqa: ANN202
+        if self.precision != "bfloat16":
+            return None
+        import torch
+
+        return torch.from_numpy(w).to(torch.bfloat16)
+
+    def _mm(self, a: np.ndarray, w: np.ndarray, wbf) -> np.ndarray:  # noqa: ANN001
+        """a @ w; with ``precision="bfloat16"`` and from :data:`BF16_MIN_MACS` multiply-adds
+        on, in bfloat16 (float32 accumulation, the result rounded to bfloat16), its rows
+        padded to a multiple of :data:`BF16_ROWS` (oneDNN builds a kernel per shape, ~0.5
+        ms each)."""
+        m = len(a)
+        if wbf is None or m * w.shape[0] * w.shape[1] < BF16_MIN_MACS:
+            return a @ w
+        import torch
+
+        rows = -(-m // BF16_ROWS) * BF16_ROWS
+        key = (rows, a.shape[1])
+        buf = self._bf_in.get(key)
+        if buf is None:  # the padding rows keep whatever was there: their outputs are dropped
+            buf = self._bf_in[key] = torch.zeros(key, dtype=torch.bfloat16)
+        buf[:m].copy_(torch.from_numpy(a))
+        return torch.mm(buf, wbf)[:m].float().numpy()
 
     @property
     def recurrent(self) -> bool:
@@ -179,7 +235,7 @@ class StepKernel:
         np.maximum(z, self._zero, out=z)
         last = len(self.pol_rest) - 1
         for i, (w, b) in enumerate(self.pol_rest):
-            z = z @ w
+            z = self._mm(z, w, self.pol_bf[i])
             z += b
             if i < last:
                 np.maximum(z, self._zero, out=z)
@@ -221,7 +277,8 @@ class StepKernel:
             if kind == "lstm":
                 if state is None:
                     state = self.zeros(bsz)
-                g = np.concatenate((parts if i == 0 else [z]) + [state[0][li], one], axis=1) @ w
+                g = self._mm(np.concatenate((parts if i == 0 else [z]) + [state[0][li], one], axis=1),
+                             w, self.net_bf[i])
                 if bsz >= self.exp_gates_from:
                     with np.errstate(over="ignore"):  # e^-x = inf for a saturated gate: σ = 0
                         np.exp(g, out=g)
@@ -248,7 +305,7 @@ class StepKernel:
                 if i == 0:
                     z = np.concatenate(parts + [one], axis=1) @ w
                 else:
-                    z = z @ w
+                    z = self._mm(z, w, self.net_bf[i])
                     z += b
                 np.maximum(z, self._zero, out=z)
         new_state = None
@@ -259,10 +316,10 @@ class StepKernel:
                 h2, c2 = np.stack(hs), np.stack(cs)
             new_state = (h2, c2) if held is None else (h2, c2, held)
         (w1, b1), (w2, b2) = self.head
-        y = z @ w1
+        y = self._mm(z, w1, self.head_bf[0])
         y += b1
         np.maximum(y, self._zero, out=y)
-        y = y @ w2
+        y = self._mm(y, w2, self.head_bf[1])
         y += b2
         n = self.n
         mu = y[:, :n]

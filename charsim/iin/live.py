@@ -85,19 +85,21 @@ class LiveInference:
         colour_component: colour each published vehicle by this component of ĉ_mu
             (:func:`character_colour`, for sumo-gui); ``None`` = leave SUMO's colours.
         box: the character box (low, high) the colour map spans [-].
+        precision: the online IIN's matrix products, ``float32`` or ``bfloat16``
+            (:class:`~charsim.iin.kernel.StepKernel`).
     """
 
     def __init__(self, net: IINNet, observer: Observer, window: int | None = None,
                  publish_every: int = 10, record: bool = True, targets: str = "all",
                  colour_component: int | None = None,
-                 box: tuple[float, float] = (0.0, 1.0)) -> None:
+                 box: tuple[float, float] = (0.0, 1.0), precision: str = "float32") -> None:
         self.net = net
         self.observer = observer
         # the same observer for the vehicles charsim does not drive, with its own noise stream
         self.others = Observer(observer.sigma_obs, observer.sigma_act, observer.sensing_range,
                                None if observer.position is None else tuple(observer.position),
                                seed=observer.seed, stream="observer-others")
-        self.online = OnlineIIN(net, window=window)
+        self.online = OnlineIIN(net, window=window, precision=precision)
         self.publish_every = int(publish_every)
         self.record = record
         self.keys = param_keys(net.n)
@@ -135,7 +137,7 @@ class LiveInference:
             every = max(1, int(round(inf.publish_interval / cfg.sim.step_length)))
         return cls(net, observer, window=inf.window, publish_every=every, record=record,
                    targets=oc.targets, colour_component=colour,
-                   box=(cfg.character.low, cfg.character.high))
+                   box=(cfg.character.low, cfg.character.high), precision=inf.precision)
 
     # ------------------------------------------------------------------ the session's calls
     def estimate_columns(self) -> list[str]:

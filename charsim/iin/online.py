@@ -47,9 +47,12 @@ class OnlineIIN:
         window: average only the last ``window`` per-step outputs [steps]; ``None`` = all
             (a ``readout="last"`` net takes ``None`` only).
         capacity: initial number of vehicle slots (grows by doubling).
+        precision: the step's matrix products, ``float32`` or ``bfloat16`` (see
+            :class:`~charsim.iin.kernel.StepKernel`).
     """
 
-    def __init__(self, net: IINNet, window: int | None = None, capacity: int = 64) -> None:
+    def __init__(self, net: IINNet, window: int | None = None, capacity: int = 64,
+                 precision: str = "float32") -> None:
         if window is not None and window < 1:
             raise ValueError(f"online IIN window={window}; need >= 1 steps or None")
         self.last = net.spec.readout == "last"
@@ -61,7 +64,7 @@ class OnlineIIN:
         self.n = net.n
         self.window = window
         self.lstm = net.rnn is not None
-        self.kernel = StepKernel(self.net)
+        self.kernel = StepKernel(self.net, precision)
         self._slot: dict[str, int] = {}
         self._free: list[int] = []
         self._cap = 0

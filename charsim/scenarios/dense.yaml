@@ -66,4 +66,5 @@ inference:
   window: null
   publish: true
   publish_interval: 1.0
+  precision: float32
   gui_colour: speed
