@@ -21,6 +21,10 @@ thread like torch's, so both sides get one core.
 The last column is the online update with ``inference.precision: bfloat16`` (the kernel's
 big products in bfloat16), timed in the same run; the goal is read from the default,
 float32. ``bench_iin_precision.py`` compares the two precisions' accuracy and whole runs.
+
+A last, informative line times 100 vehicles in a run's mix: three in four of them SUMO's
+drivers, which a run flags as deciding at every step (:data:`RUN_MIX`), so the policy runs
+at its anchors for them every step.
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ import torch  # noqa: E402
 from charsim.iin.model import IINNet, IINSpec, load_iin, shipped_iin_path  # noqa: E402
 from charsim.iin.online import OnlineIIN  # noqa: E402
 
+RUN_MIX = 0.75
+"""Share of the vehicles deciding at every step in the run's-mix case: SUMO's drivers were
+116,457 of 155,017 vehicle-steps of the shipped default scenario at density 800."""
+
 
 def _net(model: str | None) -> IINNet:
     path = Path(model) if model else shipped_iin_path("lstm")
@@ -49,21 +57,27 @@ def _net(model: str | None) -> IINNet:
     return IINNet(IINSpec()).eval()  # same architecture as the shipped default, untrained
 
 
-def decisions(net: IINNet, n: int, t: int) -> np.ndarray | None:
+def decisions(net: IINNet, n: int, t: int, every_step: float = 0.0) -> np.ndarray | None:
     """Decision flags of ``n`` vehicles at step ``t`` for a net that takes them: one
-    decision every ``decision_repeat`` steps, the vehicles' schedules staggered."""
+    decision every ``decision_repeat`` steps, the vehicles' schedules staggered; the last
+    ``every_step`` share of the vehicles decides at every step (SUMO's drivers in a run:
+    every step of theirs is an action they took)."""
     rep = net.spec.decision_repeat
-    return ((np.arange(n) + t) % rep == 0) if rep > 0 else None
+    if rep <= 0:
+        return None
+    flags = (np.arange(n) + t) % rep == 0
+    flags[n - round(every_step * n):] = True
+    return flags
 
 
 def time_online(net: IINNet, n: int, steps: int, warm: int, repeats: int,
-                precision: str = "float32") -> float:
+                precision: str = "float32", every_step: float = 0.0) -> float:
     """Seconds per update of ``n`` vehicles after ``warm`` steps of history."""
     rng = np.random.default_rng(0)
     ids = [f"v{i}" for i in range(n)]
     on = OnlineIIN(net, capacity=n, precision=precision)
     x = rng.standard_normal((n, net.spec.in_dim)).astype(np.float32)
-    flags = [decisions(net, n, t) for t in range(max(net.spec.decision_repeat, 1))]
+    flags = [decisions(net, n, t, every_step) for t in range(max(net.spec.decision_repeat, 1))]
     for t in range(warm):
         on.update(ids, x, flags[t % len(flags)])
     best = float("inf")
@@ -179,6 +193,12 @@ def main() -> None:
           f"{at100['online_us_per_vehicle_step']:.2f} us -> {'met' if ok else 'NOT met'}")
     print(f"with inference.precision: bfloat16 (not the default): "
           f"{at100['bfloat16_us_per_vehicle_step']:.2f} us ({at100['bfloat16_gain']:.2f}x float32's)")
+    # a run's mix: SUMO's drivers are 3 in 4 of the vehicles observed and decide every step
+    mix = {p: 1e6 * time_online(net, 100, 200, 10, args.repeats, p, RUN_MIX) / 100
+           for p in ("float32", "bfloat16")}
+    print(f"at 100 vehicles with a run's mix ({RUN_MIX:.0%} of them SUMO drivers, deciding every "
+          f"step): {mix['float32']:.2f} us per vehicle-step, bfloat16 {mix['bfloat16']:.2f} us "
+          f"(informative; the goal is the case above)")
     # the step's matrix products alone, timed in this run: how much of the 10 us they take
     shapes = gemm_shapes(net, 100)
     gemm_s = time_gemms(shapes, 200, args.repeats)
@@ -191,7 +211,8 @@ def main() -> None:
           f"vehicle-step at {floor['gflops']:.0f} GFLOPS, "
           f"{100 * floor['share_of_online']:.0f}% of the online step")
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "goal_met": ok, "gemm_floor": floor},
+        Path(args.json).write_text(json.dumps({"rows": rows, "goal_met": ok, "gemm_floor": floor,
+                                               "run_mix_us_per_vehicle_step": mix},
                                               indent=2) + "\n")
 
 
