@@ -308,6 +308,9 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     ex.shutdown(wait=True)
 
 
+RAY_CANCEL_WAIT_S = 2.0
+"""[s] How long :func:`ray_imap`, cut short, lets its interrupted tasks end before it kills them."""
+
 RAY_REACH_S = 5.0
 """[s] How long :func:`ray_init` tries to reach a cluster's address before it says so."""
 
@@ -440,5 +443,20 @@ def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J], *, ordered: bool
             yielded += 1
             yield res
     finally:
-        for r in pending:
+        _ray_cancel(ray, list(pending))
+
+
+def _ray_cancel(ray: Any, refs: list[Any]) -> None:
+    """Cancel ``refs``: interrupt them first (a KeyboardInterrupt in the task, whose
+    ``finally`` blocks close SUMO), and kill only those still running after
+    :data:`RAY_CANCEL_WAIT_S`. A forced cancel of a task that was finishing made Ray 2.61's
+    task manager abort the driver ("Tried to complete task that was not pending", exit 1
+    with a C++ stack dump, its agents left running) on a SIGTERM of ``data generate``."""
+    if not refs:
+        return
+    with contextlib.suppress(Exception):
+        for r in refs:
+            ray.cancel(r, force=False)
+        _, left = ray.wait(refs, num_returns=len(refs), timeout=RAY_CANCEL_WAIT_S)
+        for r in left:
             ray.cancel(r, force=True)
