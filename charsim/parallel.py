@@ -454,9 +454,12 @@ def _ray_cancel(ray: Any, refs: list[Any]) -> None:
     with a C++ stack dump, its agents left running) on a SIGTERM of ``data generate``."""
     if not refs:
         return
-    with contextlib.suppress(Exception):
-        for r in refs:
+    for r in refs:  # one at a time: a task Ray cannot cancel does not spare the others
+        with contextlib.suppress(Exception):
             ray.cancel(r, force=False)
+    left: list[Any] = []  # Ray failing to wait: nothing is forced (the abort above)
+    with contextlib.suppress(Exception):
         _, left = ray.wait(refs, num_returns=len(refs), timeout=RAY_CANCEL_WAIT_S)
-        for r in left:
+    for r in left:
+        with contextlib.suppress(Exception):
             ray.cancel(r, force=True)

@@ -360,3 +360,34 @@ def test_a_ray_session_worker_stops_reading_once_ray_is_shut_down() -> None:
     closed.set()
     with pytest.raises(EOFError):
         RayWorker(Actor(), closed).recv()
+
+
+def test_ray_cancel_interrupts_every_task_and_forces_only_those_left() -> None:
+    """One task Ray cannot cancel does not spare the others; only those still running
+    after the wait are forced, and a failing wait forces none (the driver abort of a forced
+    cancel of a finishing task)."""
+    calls: list[tuple[str, bool]] = []
+
+    class FakeRay:
+        def __init__(self, left: list[str] | None) -> None:
+            self.left = left
+
+        def cancel(self, ref: str, force: bool) -> None:
+            calls.append((ref, force))
+            if ref == "b":
+                raise RuntimeError("cannot cancel b")
+
+        def wait(self, refs: list[str], num_returns: int, timeout: float) -> tuple[list, list]:
+            assert num_returns == len(refs) and timeout == parallel.RAY_CANCEL_WAIT_S
+            if self.left is None:
+                raise RuntimeError("ray is gone")
+            return [r for r in refs if r not in self.left], self.left
+
+    parallel._ray_cancel(FakeRay(["b", "c"]), ["a", "b", "c"])
+    assert calls == [("a", False), ("b", False), ("c", False), ("b", True), ("c", True)]
+    calls.clear()
+    parallel._ray_cancel(FakeRay(None), ["a", "b", "c"])
+    assert calls == [("a", False), ("b", False), ("c", False)]
+    calls.clear()
+    parallel._ray_cancel(FakeRay([]), [])
+    assert calls == []
