@@ -521,6 +521,70 @@ def test_plain_step_bodies() -> None:
     assert _plain_steps(None, b'{"steps": 7}') is None
 
 
+def test_the_loops_pipe_reads_and_writes_multiprocessings_bytes() -> None:
+    """A process worker's pipe, read by the event loop: the worker's ``Connection.send``
+    bytes, cut anywhere (a header too), give back its messages in order, in batches; what
+    the loop sends, a ``Connection.recv`` reads; a message past 2 GiB's header is parsed."""
+    import multiprocessing as mp
+    import struct
+
+    from charsim.service.manager import _PipeProtocol
+
+    frame = json.dumps({"vehicles": [{"id": f"v{i}", "x": i / 7} for i in range(400)]})
+    msgs = [("status", {"step": 3}), ("frames", [(frame, 4), (frame, 5)]), ("reply", 1, True, None),
+            ("frames", [("{}", 6)]), ("reply", 2, False, "x" * 70_000)]
+    worker_end, api_end = mp.Pipe(duplex=True)
+    sender = threading.Thread(target=lambda: [worker_end.send(m) for m in msgs])
+    sender.start()
+    raw = b""
+    while api_end.poll(2.0):  # until 2 s without a byte (the sender is done)
+        raw += os.read(api_end.fileno(), 1 << 16)
+    sender.join()
+    got: list[list[tuple]] = []
+    lost: list[bool] = []
+    rng = np.random.default_rng(0)
+    for cut_at in (1, 3, 4, 5, 17, 4096, 0):  # 0: all the bytes at once
+        proto = _PipeProtocol(got.append, lambda: lost.append(True))
+        got.clear()
+        pos = 0
+        while pos < len(raw):
+            k = int(rng.integers(1, cut_at + 1)) if cut_at else len(raw)
+            proto.data_received(raw[pos:pos + k])
+            pos += k
+        assert [m for batch in got for m in batch] == msgs, cut_at
+        assert not proto.buf
+    assert len(got) == 1  # all at once: one batch
+
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            self.data += b
+
+        def is_closing(self) -> bool:
+            return False
+
+    proto = _PipeProtocol(got.append, lambda: None)
+    proto.transport = Sink()  # type: ignore[assignment]
+    cmds = [("step", 7, 10), ("subscribers", 2), ("close", 8)]
+    for c in cmds:
+        proto.send(c)
+    os.write(api_end.fileno(), proto.transport.data)  # type: ignore[union-attr]
+    assert [worker_end.recv() for _ in cmds] == cmds
+
+    import pickle
+
+    body = pickle.dumps(("status", {"step": 9}))
+    got.clear()
+    proto = _PipeProtocol(got.append, lambda: None)
+    proto.data_received(struct.pack("!i", -1) + struct.pack("!Q", len(body))[:5])
+    assert not got
+    proto.data_received(struct.pack("!Q", len(body))[5:] + body)
+    assert got == [[("status", {"step": 9})]]
+    worker_end.close()
+    api_end.close()
+
+
 def test_the_images_healthcheck_command_works(server: Server) -> None:
     text = (Path(__file__).resolve().parents[1] / "docker" / "Dockerfile").read_text()
     cmd = json.loads(text.split("HEALTHCHECK", 1)[1].split("CMD", 1)[1].split("\n\n")[0]

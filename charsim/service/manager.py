@@ -1,12 +1,12 @@
 """Sessions of the service: their workers, states, requests and stream subscribers.
 
 Runs in the API process (asyncio). Each session's worker is a spawned process (or a Ray
-actor, :mod:`charsim.service.ray_backend`); a reader thread per worker receives its
-messages and hands them to the event loop, a writer thread sends it commands (so the
-loop never blocks on a pipe). Frames fan out to bounded per-subscriber queues: in
-realtime mode a full queue drops its oldest frame and counts it for that subscriber
-alone; in lockstep mode the fan-out waits for room, so every frame reaches every
-subscriber (and a slow subscriber slows the stepping, never loses frames).
+actor, :mod:`charsim.service.ray_backend`). A process worker's pipe is read and written by
+the event loop itself, without blocking (:class:`_PipeProtocol`); a Ray worker is polled by
+a reader thread that hands its messages to the loop. Frames fan out to bounded
+per-subscriber queues: in realtime mode a full queue drops its oldest frame and counts it
+for that subscriber alone; in lockstep mode the fan-out waits for room, so every frame
+reaches every subscriber (and a slow subscriber slows the stepping, never loses frames).
 """
 
 from __future__ import annotations
@@ -17,17 +17,24 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import pickle
 import queue
 import signal
+import socket
+import struct
 import threading
 import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass, field
+from multiprocessing.reduction import ForkingPickler as _ForkingPickler
 from pathlib import Path
 from typing import Any
 
 from charsim.errors import CharsimError
+
+_I32 = struct.Struct("!i")
+_U64 = struct.Struct("!Q")
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +80,74 @@ def _signal_name(code: int | None) -> str:
     return f"exited with code {code}"
 
 
+class _PipeProtocol(asyncio.Protocol):
+    """A process worker's pipe, read and written by the event loop itself.
+
+    The bytes are :class:`multiprocessing.connection.Connection`'s, which the worker uses:
+    each message is a 4-byte big-endian length (-1, then 8 bytes, past 2 GiB) and a pickle.
+    Reading in the loop, not in a thread of its own, saves two thread hand-offs per batch
+    of messages (the reader's wake-up, then the loop's); a message read in part waits in
+    the buffer, so the loop never blocks on a worker that stops mid-write.
+    """
+
+    def __init__(self, on_messages: Any, on_lost: Any) -> None:
+        self.on_messages = on_messages
+        self.on_lost = on_lost
+        self.transport: asyncio.Transport | None = None
+        self.buf = bytearray()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def data_received(self, data: bytes) -> None:
+        buf = self.buf
+        buf += data
+        msgs = []
+        pos = 0
+        end = len(buf)
+        while end - pos >= 4:
+            (size,) = _I32.unpack_from(buf, pos)
+            head = 4
+            if size == -1:  # multiprocessing's header of a message past 2 GiB
+                if end - pos < 12:
+                    break
+                (size,) = _U64.unpack_from(buf, pos + 4)
+                head = 12
+            if end - pos - head < size:
+                break
+            try:
+                msgs.append(pickle.loads(buf[pos + head: pos + head + size]))
+            except Exception:  # not the worker's bytes: nothing more can be read
+                log.exception("a session worker's pipe carried a message that does not load")
+                if self.transport is not None:
+                    self.transport.close()
+                break
+            pos += head + size
+        if pos:
+            del buf[:pos]
+        if msgs:
+            self.on_messages(msgs)
+
+    def eof_received(self) -> bool:
+        return False  # the transport closes; connection_lost follows
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.on_lost()
+
+    def send(self, obj: Any) -> None:
+        body = _ForkingPickler.dumps(obj)
+        n = len(body)
+        head = _I32.pack(n) if n <= 0x7FFFFFFF else _I32.pack(-1) + _U64.pack(n)
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(head + bytes(body))
+
+
 class ProcessWorker:
-    """A session worker in a spawned process, talking over a duplex pipe."""
+    """A session worker in a spawned process, talking over a duplex pipe.
+
+    Until :meth:`open` hands the pipe to the event loop, :meth:`recv` reads it (a reader
+    thread's way, as a Ray worker is read) and a writer thread sends the commands.
+    """
 
     def __init__(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> None:
         from charsim.service.worker import process_main  # light: no Session imported here
@@ -89,6 +162,7 @@ class ProcessWorker:
         self.proc.start()
         child.close()  # only the worker holds its end: its death reads as EOF here
         self._out: queue.SimpleQueue = queue.SimpleQueue()
+        self._proto: _PipeProtocol | None = None
         self._writer = threading.Thread(target=self._write, daemon=True)
         self._writer.start()
 
@@ -96,8 +170,28 @@ class ProcessWorker:
     def pid(self) -> int | None:
         return self.proc.pid
 
+    async def open(self, loop: asyncio.AbstractEventLoop, on_messages: Any,
+                   on_lost: Any) -> None:
+        """Read and write the pipe from ``loop`` from now on: ``on_messages(list)`` gets
+        each batch of messages read at once, ``on_lost()`` the worker's end."""
+        sock = socket.socket(fileno=os.dup(self.conn.fileno()))
+        _, proto = await loop.connect_accepted_socket(
+            lambda: _PipeProtocol(on_messages, on_lost), sock)
+        self._proto = proto
+        self._out.put(None)  # the writer thread is done: the loop writes from here on
+
+    def pause(self) -> None:
+        """Read nothing more until :meth:`resume` (a lockstep subscriber has no room)."""
+        self._proto.transport.pause_reading()
+
+    def resume(self) -> None:
+        self._proto.transport.resume_reading()
+
     def send(self, cmd: tuple) -> None:
-        self._out.put(cmd)
+        if self._proto is not None:
+            self._proto.send(cmd)
+        else:
+            self._out.put(cmd)
 
     def interrupt(self) -> None:
         """The session is being deleted: a step in progress stops at its next step."""
@@ -163,14 +257,93 @@ class SessionHandle:
         self.ended = asyncio.Event()
         self.worker: Any = None
         self.worker_pid: int | None = None
-        self._reader: threading.Thread | None = None
+        self._reader: threading.Thread | None = None  # a Ray worker's reader thread
+        # a process worker's messages read by the loop, not handled yet (see _drain)
+        self._backlog: list[tuple] = []
+        self._draining = False  # a lockstep fan-out waits for a subscriber's room
+        self._lost = False  # the worker's pipe has ended (handled after the backlog)
 
     # ------------------------------------------------------------------ worker side
-    def attach(self, worker: Any) -> None:
+    async def attach(self, worker: Any) -> None:
         self.worker = worker
         self.worker_pid = getattr(worker, "pid", None)
+        if hasattr(worker, "open"):  # a process worker: its pipe is read in the loop
+            await worker.open(self.loop, self._on_messages, self._on_lost)
+            return
         self._reader = threading.Thread(target=self._read, name=f"session-{self.id}", daemon=True)
         self._reader.start()
+
+    # -- a process worker's messages, read by the loop
+    def _on_messages(self, msgs: list[tuple]) -> None:
+        self._backlog.extend(msgs)
+        if not self._draining:
+            self._drain()
+
+    def _drain(self) -> None:
+        """Handle the messages read, in order. In lockstep mode a frame that a subscriber
+        has no room for stops the reading: the rest waits for that room in a task."""
+        backlog = self._backlog
+        i = 0
+        while i < len(backlog):
+            msg = backlog[i]
+            i += 1
+            if msg[0] != "frames":
+                try:
+                    self._on_message(msg)
+                except Exception:  # as a loop callback's error would be: logged
+                    log.exception("session %s: message %r", self.id, msg[0])
+                continue
+            frames = msg[1]
+            if self.mode != "lockstep":
+                self._fanout_drop(frames)
+                continue
+            k = self._fanout_now(frames)
+            if k < len(frames):  # no room: read nothing more until there is
+                del backlog[:i]
+                self._draining = True
+                self.worker.pause()
+                self.loop.create_task(self._drain_later(frames[k:]))
+                return
+        backlog.clear()
+        if self._lost:
+            self._lost = False
+            self.loop.create_task(self._gone_later())
+
+    async def _drain_later(self, frames: list[tuple[str, int]]) -> None:
+        try:
+            await self._fanout_wait(frames)
+        finally:
+            self._draining = False
+            self.worker.resume()
+            self._drain()
+
+    def _on_lost(self) -> None:
+        self._lost = True
+        if not self._draining:
+            self._drain()
+
+    async def _gone_later(self) -> None:
+        reason = await self.loop.run_in_executor(None, self.worker.exit_reason)
+        self._on_gone(reason)
+
+    def _fanout_now(self, frames: list[tuple[str, int]]) -> int:
+        """Lockstep: the frames every subscriber has room for, in order, queued at once;
+        returns how many (the first frame someone has no room for is not queued)."""
+        subs = self.subs
+        for k, (body, step) in enumerate(frames):
+            if not self.closing:
+                for sub in subs:
+                    if not sub.closed and not step % sub.every and sub.queue.full():
+                        return k
+            for sub in subs:
+                if sub.closed or step % sub.every:
+                    continue
+                q = sub.queue
+                if q.full():  # closing: nobody is waited for
+                    q.get_nowait()
+                    sub.dropped += 1
+                q.put_nowait(body)
+        return len(frames)
 
     def _read(self) -> None:
         """Reader thread: worker messages -> the event loop, in order.
@@ -452,7 +625,7 @@ class SessionManager:
             h.error = f"the worker did not start: {exc}"
             h.state = "failed"
             raise ServiceError(503, h.error) from None
-        h.attach(worker)
+        await h.attach(worker)
         return h
 
     def get(self, sid: str) -> SessionHandle:
