@@ -27,6 +27,7 @@ from collections.abc import Iterator
 from typing import Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
+import orjson
 import urllib3
 
 from charsim.errors import CharsimError
@@ -238,7 +239,7 @@ class InferStream:
 
     def push(self, step: int, rows: list[dict[str, Any]], done: list[str] | None = None) -> list[dict[str, Any]]:
         """Send one step's ``[{"id", "o": [...], "a": [...]}]``; returns their estimates."""
-        self._ws.send(json.dumps({"step": int(step), "rows": [
+        self._ws.send(_dumps({"step": int(step), "rows": [
             {**r, "o": _floats(r["o"]), "a": _floats(r["a"])} for r in rows], "done": done or []}))
         msg = json.loads(self._ws.recv())
         if "error" in msg:
@@ -269,6 +270,19 @@ def _ws_connect(connect: Any, url: str, **kw: Any) -> Any:
         except (ValueError, AttributeError):
             msg = str(exc)
         raise ServiceError(status, msg) from None
+
+
+def _dumps(obj: Any) -> str:
+    """JSON text of a message: orjson's (about 5x json's on 100 rows), or json's where the
+    two would differ: a NaN or infinity (orjson writes null, and the service would answer
+    "a valid number" instead of "a finite number"; a null of the message's own, such as a
+    ``decision``, takes this way too) and what orjson does not encode (an integer past 64
+    bits; a NumPy scalar, which json refuses too)."""
+    try:
+        body = orjson.dumps(obj)
+    except TypeError:
+        return json.dumps(obj)
+    return json.dumps(obj) if b"null" in body else body.decode()
 
 
 def _floats(v: Any) -> list[float]:

@@ -585,6 +585,27 @@ def test_the_loops_pipe_reads_and_writes_multiprocessings_bytes() -> None:
     api_end.close()
 
 
+def test_the_clients_messages_are_jsons_text_or_equal_to_it() -> None:
+    """The infer stream's messages go as orjson's text, which loads to json's values, and
+    as json's own text where orjson would write something else (NaN, which the service
+    names as not finite instead of as null; a null of the message's; an integer past 64
+    bits)."""
+    from charsim.client import _dumps
+
+    rng = np.random.default_rng(1)
+    msg = {"step": 3, "rows": [{"id": f"v{i}", "o": rng.normal(size=20).tolist(),
+                                "a": [1e-300, -2.5e17], "decision": True} for i in range(50)],
+           "done": ["w"]}
+    text = _dumps(msg)
+    assert isinstance(text, str) and json.loads(text) == msg and text != json.dumps(msg)
+    for other in ({**msg, "rows": [{**msg["rows"][0], "o": [float("nan")] * 20}]},
+                  {**msg, "rows": [{**msg["rows"][0], "decision": None}]},
+                  {**msg, "step": 2**70}):
+        assert _dumps(other) == json.dumps(other)
+    with pytest.raises(TypeError):  # as json.dumps: a NumPy scalar is the caller's to convert
+        _dumps({"step": np.int64(3), "rows": [], "done": []})
+
+
 def test_the_images_healthcheck_command_works(server: Server) -> None:
     text = (Path(__file__).resolve().parents[1] / "docker" / "Dockerfile").read_text()
     cmd = json.loads(text.split("HEALTHCHECK", 1)[1].split("CMD", 1)[1].split("\n\n")[0]
@@ -671,6 +692,8 @@ def test_infer_stream_keeps_one_state_per_id(server: Server, tmp_path: Path) -> 
             assert est[0]["steps"] == 40 and est[1]["steps"] == 30
             with pytest.raises(ServiceError):
                 s.push(40, [{"id": "0", "o": [0.0] * 3, "a": [0.0, 0.0]}])
+            with pytest.raises(ServiceError, match="rows.0.o.0: Input should be a finite number"):
+                s.push(40, [{"id": "0", "o": [float("nan")] * 20, "a": [0.0, 0.0]}])
     np.testing.assert_allclose(est[0]["c_mu_hat"] + est[0]["c_sigma_hat"],
                                batch[0]["per_step"][39], atol=1e-5)
     # vehicle 1's stream started at step 10, so its decision schedule differs from the batch

@@ -99,33 +99,36 @@ class StreamInference:
         self.repeat = int(self.net.spec.decision_repeat)
         self.seen: set[str] = set()
 
-    def update(self, step: int, rows: list[dict[str, Any]], done: list[str]) -> list[dict[str, Any]]:
+    def update(self, step: int, rows: list[Any], done: list[str]) -> list[dict[str, Any]]:
         """Advance the ids of ``rows`` by one pair each; returns their estimates.
+
+        ``rows``: :class:`~charsim.service.models.InferRow` (``id``, ``o``, ``a``,
+        ``decision``), as the endpoint validated them.
 
         Raises:
             ValueError: an id twice in one message, or a non-finite value.
         """
-        ids = [r["id"] for r in rows]
+        ids = [r.id for r in rows]
         if len(set(ids)) != len(ids):
             dup = next(v for v in ids if ids.count(v) > 1)
             raise ValueError(f"rows: id {dup!r} appears twice in one step")
         out: list[dict[str, Any]] = []
         if rows:
-            x = np.asarray([[*r["o"], *r["a"]] for r in rows], dtype=np.float32)
+            x = np.asarray([[*r.o, *r.a] for r in rows], dtype=np.float32)
             if not np.isfinite(x).all():
                 i = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
                 raise ValueError(f"rows.{i}: {NON_FINITE}")
             dec = None
             if self.net.spec.uses_decisions:
                 due = self.repeat > 0 and step % self.repeat == 0
-                dec = np.array([r["decision"] if r.get("decision") is not None
-                                else (due or r["id"] not in self.seen) for r in rows], dtype=bool)
+                seen = self.seen
+                dec = np.array([r.decision if r.decision is not None
+                                else (due or r.id not in seen) for r in rows], dtype=bool)
             mu, sg = self.online.update(ids, x, dec)
             self.seen.update(ids)
-            for i, vid in enumerate(ids):
-                est = self.online.estimate(vid)
-                out.append({"id": vid, "c_mu_hat": mu[i].tolist(), "c_sigma_hat": sg[i].tolist(),
-                            "steps": int(est.steps) if est is not None else 0})
+            steps = self.online.estimate_arrays(ids)[2].tolist()
+            out = [{"id": vid, "c_mu_hat": m, "c_sigma_hat": s_, "steps": k}
+                   for vid, m, s_, k in zip(ids, mu.tolist(), sg.tolist(), steps)]
         if done:
             self.online.finish(list(done))
             self.seen.difference_update(done)
