@@ -66,6 +66,7 @@ def register(app: typer.Typer) -> None:
         backend: str = typer.Option("process", "--backend", help="process (a spawned worker per session) or ray (a Ray actor per session)."),
         address: str | None = typer.Option(None, "--address", help="Ray cluster address for --backend ray [default: a local instance]."),
         stream_timeout: float = typer.Option(30.0, "--stream-timeout", help="[s] How long a lockstep session waits for a stream client that reads nothing; then that client is dropped."),
+        keep_ended: int = typer.Option(100, "--keep-ended", help="Closed and failed sessions still listed; the longest ended beyond these are forgotten (their run directories stay)."),
         allow_cosim: bool = typer.Option(False, "--allow-cosim", help="On a non-loopback --host, take co-simulation sessions (sim.num_clients > 1): their SUMO waits for TraCI clients on every interface, without auth. Always on for a loopback host."),
         log_level: str = typer.Option("warning", "--log-level", help="uvicorn log level (debug, info, warning, error)."),
     ) -> None:
@@ -85,6 +86,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--backend {backend!r}; valid: process, ray")
         if not (math.isfinite(stream_timeout) and stream_timeout > 0):
             raise ConfigError(f"--stream-timeout {stream_timeout:g}; need a number of seconds > 0")
+        if keep_ended < 0:
+            raise ConfigError(f"--keep-ended {keep_ended}; need a number of sessions >= 0")
         if log_level not in LOG_LEVELS:
             raise ConfigError(f"--log-level {log_level!r}; valid: {', '.join(LOG_LEVELS)}")
         if address is not None and backend != "ray":
@@ -117,7 +120,7 @@ def register(app: typer.Typer) -> None:
 
         settings = ServiceSettings(token=token, max_sessions=max_sessions or default_max_sessions(),
                                    runs_dir=str(runs_dir), backend=backend, address=address,
-                                   stream_timeout=stream_timeout,
+                                   stream_timeout=stream_timeout, keep_ended=keep_ended,
                                    allow_cosim=allow_cosim or is_loopback(host))
         app_ = create_app(settings)
         try:

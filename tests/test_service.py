@@ -723,6 +723,33 @@ def test_service_session_equals_charsim_run(server: Server, tmp_path: Path) -> N
     assert len(pd.read_parquet(out / "estimates.parquet")) > 0
 
 
+def test_a_server_forgets_the_longest_ended_sessions_beyond_keep_ended(tmp_path: Path) -> None:
+    """``--keep-ended 1``: of three sessions deleted in turn only the last is still listed;
+    the others answer 404 and keep their run directories. A finished session holds its slot
+    and stays until it is deleted."""
+    with serve(tmp_path, "--max-sessions", "2", "--keep-ended", "1") as srv, srv.client() as c:
+        ids = []
+        for _ in range(3):
+            sid = c.create("default", overrides={"sim.steps": 20})["id"]
+            ids.append(sid)
+            c.step(5, session=sid)
+            c.delete(sid)
+        listed = {s["id"]: s["state"] for s in c.sessions()}
+        assert listed == {ids[2]: "closed"}
+        for sid in ids[:2]:
+            with pytest.raises(ServiceError) as e:
+                c.state(sid)
+            assert e.value.status == 404
+        for sid in ids:
+            assert (srv.runs / sid / "summary.json").is_file()
+        done = c.create("default", overrides={"sim.steps": 20})["id"]
+        c.step(20, session=done)
+        assert c.state(done)["state"] == "finished"
+        other = c.create("default", overrides={"sim.steps": 20})["id"]
+        c.delete(other)  # ends after `done`, which is finished and still holds its slot
+        assert {s["id"]: s["state"] for s in c.sessions()} == {done: "finished", other: "closed"}
+
+
 # ---------------------------------------------------------------------- auth and binding
 @pytest.mark.parametrize(("args", "needle"), [
     (["--host", "0.0.0.0"], "token"),
@@ -731,6 +758,7 @@ def test_service_session_equals_charsim_run(server: Server, tmp_path: Path) -> N
     (["--max-sessions", "0"], ">= 1"),
     (["--backend", "k8s"], "process, ray"),
     (["--log-level", "loud"], "valid"),
+    (["--keep-ended", "-1"], "--keep-ended -1; need a number of sessions >= 0"),
     (["--runs-dir", str(Path(__file__).resolve())], "is a file; need a directory"),
     (["--runs-dir", str(Path(__file__).resolve() / "runs")], "cannot create it"),
 ])

@@ -34,6 +34,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from charsim import __version__, spaces
 from charsim.service import models as m
 from charsim.service.manager import (
+    KEEP_ENDED,
     SLOW_SUBSCRIBER_S,
     ServiceError,
     SessionManager,
@@ -63,6 +64,8 @@ class ServiceSettings:
             that reads nothing before it drops that client [s].
         allow_cosim: take sessions with ``sim.num_clients`` > 1 (their SUMO listens for
             TraCI clients on every interface, without auth; SUMO has no bind address).
+        keep_ended: closed and failed sessions still listed (the longest ended beyond
+            these are forgotten; their run directories stay).
     """
 
     token: str | None = None
@@ -72,6 +75,7 @@ class ServiceSettings:
     address: str | None = None
     stream_timeout: float = SLOW_SUBSCRIBER_S
     allow_cosim: bool = True
+    keep_ended: int = KEEP_ENDED
 
 
 # ---------------------------------------------------------------------- scenario resolution
@@ -391,7 +395,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the service app (its sessions start with the app's lifespan)."""
     settings = settings or ServiceSettings()
     manager = SessionManager(settings.max_sessions, settings.runs_dir, settings.backend,
-                             settings.address, settings.stream_timeout)
+                             settings.address, settings.stream_timeout, settings.keep_ended)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

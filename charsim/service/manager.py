@@ -43,6 +43,7 @@ REQUEST_TIMEOUT = 600.0  # [s] a command the worker does not answer fails after 
 CLOSE_TIMEOUT = 60.0  # [s] a worker finalising its run directory gets this long at shutdown
 STARTING_STOP_S = 1.0  # [s] a session deleted while it starts: then its worker is stopped
 SLOW_SUBSCRIBER_S = 30.0  # [s] a lockstep subscriber with no room for a frame this long is dropped
+KEEP_ENDED = 100  # closed or failed sessions still listed (older ones are forgotten)
 _END = object()
 TERMINAL = ("finished", "failed", "closed")
 
@@ -252,6 +253,7 @@ class SessionHandle:
                                        "steps_per_s": None}
         self.subs: list[Subscriber] = []
         self.closing = False  # being deleted: the lockstep fan-out waits for nobody
+        self.ended_at: float | None = None  # [s, epoch] when it became finished, failed or closed
         self._pending: dict[int, asyncio.Future] = {}
         self._req = itertools.count(1)
         self.ended = asyncio.Event()
@@ -433,6 +435,7 @@ class SessionHandle:
         if self.state in TERMINAL and not (self.state == "finished" and state == "closed"):
             return
         self.state = state
+        self.ended_at = time.time()
         self.status["running"] = False
         if state == "failed":
             log.warning("session %s failed: %s", self.id, self.error)
@@ -564,12 +567,20 @@ class SessionManager:
         runs_dir: parent of the sessions' run directories (``<runs_dir>/<id>``).
         backend: ``process`` (spawned workers) or ``ray`` (one Ray actor per session).
         address: the Ray cluster's address for ``ray`` (``None``: a local instance).
+        stream_timeout: [s] how long a lockstep fan-out waits for a subscriber's room.
+        keep_ended: closed and failed sessions still listed and answered; beyond these the
+            longest ended are forgotten (404; their run directories stay). A finished
+            session holds its slot and stays until it is deleted.
     """
 
     def __init__(self, max_sessions: int, runs_dir: str | Path, backend: str = "process",
-                 address: str | None = None, stream_timeout: float = SLOW_SUBSCRIBER_S) -> None:
+                 address: str | None = None, stream_timeout: float = SLOW_SUBSCRIBER_S,
+                 keep_ended: int = KEEP_ENDED) -> None:
         if max_sessions < 1:
             raise ValueError(f"max_sessions={max_sessions}; need >= 1")
+        if keep_ended < 0:
+            raise ValueError(f"keep_ended={keep_ended}; need >= 0")
+        self.keep_ended = int(keep_ended)
         if not stream_timeout > 0:
             raise ValueError(f"stream_timeout={stream_timeout}; need > 0 s")
         self.stream_timeout = float(stream_timeout)
@@ -621,9 +632,10 @@ class SessionManager:
                 worker = await self.loop.run_in_executor(
                     None, ProcessWorker, cfg, mode, factor, str(run_dir))
         except Exception as exc:  # noqa: BLE001 - spawn or Ray failing: answered 503
-            self._slots.discard(sid)
             h.error = f"the worker did not start: {exc}"
             h.state = "failed"
+            h.ended_at = time.time()
+            self.release(h)
             raise ServiceError(503, h.error) from None
         await h.attach(worker)
         return h
@@ -636,6 +648,19 @@ class SessionManager:
 
     def release(self, h: SessionHandle) -> None:
         self._slots.discard(h.id)
+        self._forget_ended()
+
+    def _forget_ended(self) -> None:
+        """Keep :attr:`keep_ended` closed or failed sessions: a server that runs for weeks
+        does not list (and hold) every session it ever had. One still streaming its end
+        frame, or holding a slot, stays."""
+        ended = [h for h in self.sessions.values()
+                 if h.state in ("closed", "failed") and h.id not in self._slots and not h.subs]
+        if len(ended) <= self.keep_ended:
+            return
+        ended.sort(key=lambda h: h.ended_at if h.ended_at is not None else h.created)
+        for h in ended[: len(ended) - self.keep_ended]:
+            del self.sessions[h.id]
 
     async def delete(self, sid: str) -> SessionHandle:
         """Stop a session, finalise its run directory and free its slot."""
