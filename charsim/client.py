@@ -205,9 +205,11 @@ class Client:
         body = {"trajectories": trajectories, "model": model, "every_step": every_step}
         return self._call("POST", "/v1/infer", body)["estimates"]
 
-    def infer_stream(self, model: str = "lstm") -> InferStream:
-        """An online inference connection: ``s.push(step, rows)`` -> estimates of those ids."""
-        return InferStream(self._ws_url("/v1/infer/stream", model=model), self._ws_headers())
+    def infer_stream(self, model: str = "lstm", precision: str = "float32") -> InferStream:
+        """An online inference connection: ``s.push(step, rows)`` -> estimates of those ids
+        (``precision``: ``float32`` or ``bfloat16``, the IIN's matrix products)."""
+        return InferStream(self._ws_url("/v1/infer/stream", model=model, precision=precision),
+                           self._ws_headers())
 
     # ------------------------------------------------------------------ lifecycle
     def close(self, delete: bool = True) -> None:
@@ -239,8 +241,14 @@ class InferStream:
 
     def push(self, step: int, rows: list[dict[str, Any]], done: list[str] | None = None) -> list[dict[str, Any]]:
         """Send one step's ``[{"id", "o": [...], "a": [...]}]``; returns their estimates."""
-        self._ws.send(_dumps({"step": int(step), "rows": [
-            {**r, "o": _floats(r["o"]), "a": _floats(r["a"])} for r in rows], "done": done or []}))
+        from websockets.exceptions import ConnectionClosed
+
+        body = _dumps({"step": int(step), "rows": [
+            {**r, "o": _floats(r["o"]), "a": _floats(r["a"])} for r in rows], "done": done or []})
+        try:
+            self._ws.send(body)
+        except ConnectionClosed:  # a refused stream (a bad model or precision): the frame
+            pass                  # the server sent before closing says why, read below
         msg = json.loads(self._ws.recv())
         if "error" in msg:
             raise ServiceError(422, msg["error"], msg.get("field"))

@@ -672,6 +672,39 @@ def test_infer_equals_charsim_infer(server: Server, tmp_path: Path) -> None:
         assert e["steps"] == len(theirs)
 
 
+def test_infer_stream_in_bfloat16_is_close_to_float32_and_a_bad_precision_is_named(
+        server: Server) -> None:
+    """``?precision=bfloat16``: 100 vehicles' estimates (big enough products to run in
+    bfloat16) within 0.02 of float32's, not equal to them; an unknown precision or model is
+    refused naming the field (the client raises the server's reason)."""
+    rng = np.random.default_rng(4)
+    lo, hi = np.asarray(spaces.OBS_LOW), np.asarray(spaces.OBS_HIGH)
+    o = rng.uniform(lo, hi, size=(8, 100, spaces.OBS_DIM))
+    a = rng.uniform(-1, 1, size=(8, 100, spaces.ACTION_DIM))
+    got = {}
+    with server.client() as c:
+        for precision in ("float32", "bfloat16"):
+            with c.infer_stream(precision=precision) as s:
+                for k in range(8):
+                    est = s.push(k, [{"id": str(i), "o": o[k, i], "a": a[k, i]} for i in range(100)])
+            got[precision] = np.asarray([e["c_mu_hat"] + e["c_sigma_hat"] for e in est])
+        diff = np.abs(got["bfloat16"] - got["float32"])
+        assert 0 < diff.max() < 0.02, diff.max()
+        with pytest.raises(ServiceError) as e, c.infer_stream(precision="float16") as s:
+            s.push(0, [{"id": "0", "o": o[0, 0], "a": a[0, 0]}])
+        assert e.value.field == "precision" and "valid: float32, bfloat16" in str(e.value)
+        with pytest.raises(ServiceError) as e, c.infer_stream(model="gru") as s:
+            s.push(0, [{"id": "0", "o": o[0, 0], "a": a[0, 0]}])
+        assert e.value.field == "model" and "valid: lstm, ff" in str(e.value)
+
+
+def test_the_services_precisions_are_the_kernels() -> None:
+    from charsim.iin.kernel import PRECISIONS
+    from charsim.service.app import INFER_PRECISIONS
+
+    assert INFER_PRECISIONS == PRECISIONS
+
+
 def test_infer_stream_keeps_one_state_per_id(server: Server, tmp_path: Path) -> None:
     df = _dataset(tmp_path / "d.parquet", [40, 40])
     obs_c = [f"obs_{j}" for j in range(spaces.OBS_DIM)]

@@ -49,6 +49,9 @@ MAX_EVERY = 100_000  # [steps] the longest stride of a stream (?every=)
 # Fields a remote client may not set: they name files on the server.
 SERVER_PATHS = ("net", "vtypes", "control.model")
 SHIPPED_IINS = ("lstm", "ff")
+# charsim.iin.kernel.PRECISIONS, spelt out: that module's package loads torch, which the
+# loop must not wait for (StreamInference loads it in an executor)
+INFER_PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -585,8 +588,12 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                 "action_names": list(spaces.ACTION_NAMES), "estimates": est}
 
     @app.websocket("/v1/infer/stream")
-    async def infer_stream(ws: WebSocket, model: str = Query("lstm")) -> None:
-        """Push ``{"step", "rows": [{"id", "o", "a"}]}``; each answer has those ids' estimates."""
+    async def infer_stream(ws: WebSocket, model: str = Query("lstm"),
+                           precision: str = Query("float32")) -> None:
+        """Push ``{"step", "rows": [{"id", "o", "a"}]}``; each answer has those ids' estimates.
+
+        ``precision``: the online IIN's matrix products, ``float32`` or ``bfloat16`` (as a
+        scenario's ``inference.precision``)."""
         from charsim.service.inference import StreamInference
 
         await ws.accept()
@@ -595,7 +602,13 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                                 "field": "model"})
             await ws.close(code=1008)
             return
-        state = await asyncio.get_running_loop().run_in_executor(None, StreamInference, model)
+        if precision not in INFER_PRECISIONS:
+            await ws.send_json({"error": f"precision {precision!r}; valid: "
+                                         f"{', '.join(INFER_PRECISIONS)}", "field": "precision"})
+            await ws.close(code=1008)
+            return
+        state = await asyncio.get_running_loop().run_in_executor(None, StreamInference, model,
+                                                                 precision)
         try:
             while True:
                 frame = await ws.receive()

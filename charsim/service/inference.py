@@ -91,11 +91,11 @@ def infer_trajectories(model: str, trajectories: list[dict[str, Any]],
 class StreamInference:
     """One online IIN state per vehicle id, for one ``/v1/infer/stream`` connection."""
 
-    def __init__(self, model: str = "lstm") -> None:
+    def __init__(self, model: str = "lstm", precision: str = "float32") -> None:
         from charsim.iin.online import OnlineIIN
 
         self.net = net_for(model)
-        self.online = OnlineIIN(self.net)
+        self.online = OnlineIIN(self.net, precision=precision)
         self.repeat = int(self.net.spec.decision_repeat)
         self.seen: set[str] = set()
 
