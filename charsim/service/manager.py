@@ -18,7 +18,6 @@ import logging
 import multiprocessing as mp
 import os
 import pickle
-import queue
 import signal
 import socket
 import struct
@@ -144,11 +143,8 @@ class _PipeProtocol(asyncio.Protocol):
 
 
 class ProcessWorker:
-    """A session worker in a spawned process, talking over a duplex pipe.
-
-    Until :meth:`open` hands the pipe to the event loop, :meth:`recv` reads it (a reader
-    thread's way, as a Ray worker is read) and a writer thread sends the commands.
-    """
+    """A session worker in a spawned process, talking over a duplex pipe that the event
+    loop reads and writes once :meth:`open` has handed it over."""
 
     def __init__(self, cfg: dict[str, Any], mode: str, factor: float, run_dir: str) -> None:
         from charsim.service.worker import process_main  # light: no Session imported here
@@ -162,10 +158,7 @@ class ProcessWorker:
                                       self._interrupt), daemon=True)
         self.proc.start()
         child.close()  # only the worker holds its end: its death reads as EOF here
-        self._out: queue.SimpleQueue = queue.SimpleQueue()
         self._proto: _PipeProtocol | None = None
-        self._writer = threading.Thread(target=self._write, daemon=True)
-        self._writer.start()
 
     @property
     def pid(self) -> int | None:
@@ -179,7 +172,6 @@ class ProcessWorker:
         _, proto = await loop.connect_accepted_socket(
             lambda: _PipeProtocol(on_messages, on_lost), sock)
         self._proto = proto
-        self._out.put(None)  # the writer thread is done: the loop writes from here on
 
     def pause(self) -> None:
         """Read nothing more until :meth:`resume` (a lockstep subscriber has no room)."""
@@ -189,32 +181,12 @@ class ProcessWorker:
         self._proto.transport.resume_reading()
 
     def send(self, cmd: tuple) -> None:
-        if self._proto is not None:
-            self._proto.send(cmd)
-        else:
-            self._out.put(cmd)
+        """A command to the worker (from the loop, after :meth:`open`)."""
+        self._proto.send(cmd)
 
     def interrupt(self) -> None:
         """The session is being deleted: a step in progress stops at its next step."""
         self._interrupt.set()
-
-    def _write(self) -> None:
-        while True:
-            cmd = self._out.get()
-            if cmd is None:
-                return
-            try:
-                self.conn.send(cmd)
-            except OSError:
-                return
-
-    def recv(self) -> tuple:
-        """Next message; raises EOFError once the worker is gone."""
-        return self.conn.recv()
-
-    def pending(self) -> bool:
-        """A message can be received without waiting."""
-        return self.conn.poll(0)
 
     def exit_reason(self) -> str:
         self.proc.join(timeout=5.0)
@@ -222,7 +194,6 @@ class ProcessWorker:
 
     def stop(self, timeout: float) -> None:
         """Wait for the worker to end; terminate, then kill it if it does not."""
-        self._out.put(None)
         self.proc.join(timeout)
         if self.proc.is_alive():
             self.proc.terminate()

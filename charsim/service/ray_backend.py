@@ -4,7 +4,9 @@ The actor wraps the same :class:`~charsim.service.worker.SessionWorker` as a pro
 worker (one actor = one Ray worker process = one libsumo simulation). Commands go in with
 a sequence number (a threaded actor may run calls out of order; the actor restores it), and
 messages come back in batches from a blocking ``poll``. The API side object,
-:class:`RayWorker`, has the interface of :class:`~charsim.service.manager.ProcessWorker`.
+:class:`RayWorker`, has :class:`~charsim.service.manager.ProcessWorker`'s ``send``,
+``interrupt``, ``exit_reason`` and ``stop``, and is read by a thread of the session's
+(``recv``, ``pending``) where a process worker's pipe is read by the event loop.
 Ray ends the actors when the API process (their owner) dies.
 """
 
@@ -105,7 +107,7 @@ class _SessionActor:
 
 
 class RayWorker:
-    """API-side handle of one session actor (the interface of ProcessWorker)."""
+    """API-side handle of one session actor (see the module's docstring)."""
 
     def __init__(self, actor: Any, closed: threading.Event | None = None) -> None:
         import ray
