@@ -342,24 +342,65 @@ def test_the_cli_says_an_unreachable_ray_cluster_in_one_line(tmp_path: Path) -> 
     assert not out.exists()
 
 
-def test_a_ray_session_worker_stops_reading_once_ray_is_shut_down() -> None:
-    """After the backend's shutdown a session's reader thread must not poll its actor again:
-    Ray would start a new local instance for that call (left orphaned)."""
+def test_a_ray_session_worker_hands_its_batches_to_the_loop_in_order_and_polls_not_while_paused(
+) -> None:
+    """The API side of a Ray session: each polled batch reaches the loop in order, then the
+    end; a paused worker polls no more until resumed; after the backend's shutdown it does
+    not poll at all (Ray would start a new local instance for that call, left orphaned)."""
+    import asyncio
     import threading
 
     pytest.importorskip("ray", reason="needs Ray (the test extras)")
     from charsim.service.ray_backend import RayWorker
 
+    polls: list[int] = []
+    script = [([("a",), ("b",)], True), ([], True), ([("c",)], True), ([("d",)], False)]
+
     class Actor:
         class poll:  # noqa: N801 - a Ray actor method's shape
             @staticmethod
             def remote(*a: object) -> object:
-                raise AssertionError("polled after the shutdown")
+                polls.append(len(polls))
+                return script[len(polls) - 1]
 
+    class FakeRay:
+        @staticmethod
+        def get(ref: object) -> object:  # the poll's answer as it is
+            return ref
+
+    async def run(closed: threading.Event) -> tuple[list[tuple], int]:
+        loop = asyncio.get_running_loop()
+        got: list[tuple] = []
+        first, lost = asyncio.Event(), asyncio.Event()
+        w = RayWorker(Actor(), closed)
+        w._ray = FakeRay()
+
+        def on_messages(msgs: list[tuple]) -> None:
+            got.extend(msgs)
+            if msgs[0] == ("a",):  # paused as a lockstep fan-out would be, from the loop
+                w.pause()
+                first.set()
+
+        await w.open(loop, on_messages, lost.set)
+        if not closed.is_set():
+            await asyncio.wait_for(first.wait(), 10)
+            await asyncio.sleep(1.2)  # two of the poller's waits of POLL_S
+            n_paused = len(polls)
+            w.resume()
+        else:
+            n_paused = 0
+        await asyncio.wait_for(lost.wait(), 10)
+        return got, n_paused
+
+    got, n_paused = asyncio.run(run(threading.Event()))
+    assert got == [("a",), ("b",), ("c",), ("d",)]
+    assert n_paused == 1  # the first poll only: none while paused
+    assert polls == [0, 1, 2, 3]  # and none after the actor's loop said it ended
+    polls.clear()
     closed = threading.Event()
     closed.set()
-    with pytest.raises(EOFError):
-        RayWorker(Actor(), closed).recv()
+    got, _ = asyncio.run(run(closed))
+    assert got == [] and polls == []
 
 
 def test_ray_cancel_interrupts_every_task_and_forces_only_those_left() -> None:

@@ -1088,7 +1088,7 @@ def test_web_view_in_headless_chromium(server: Server, tmp_path: Path) -> None:
 # ---------------------------------------------------------------------- Ray backend
 def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="needs Ray (the test extras)")
-    with serve(tmp_path, "--backend", "ray", "--max-sessions", "2") as srv:
+    with serve(tmp_path, "--backend", "ray", "--max-sessions", "2", "--stream-timeout", "5") as srv:
         c = srv.client()
         a = c.create("default", overrides={**BUSY, "sim.steps": 120})
         assert a["worker_pid"] not in (None, srv.proc.pid)
@@ -1103,8 +1103,17 @@ def test_ray_backend_sessions_are_actors(tmp_path: Path) -> None:
         t.join(60)
         assert [f["step"] for f in frames] == list(range(61, 121))
         assert c.state()["state"] == "finished"
-        b = c.create("default", overrides={"sim.steps": 500})
-        c.step(10)
+        # a stream client that reads nothing holds the lockstep steps up, as on a process
+        # worker: for --stream-timeout, then it is dropped and the step goes on
+        b = c.create("default", overrides={**BUSY, "sim.steps": 3000})
+        ws = _reads_nothing(c, b["id"], int(srv.url.rsplit(":", 1)[1]))
+        c.wait(lambda st: st["subscribers"] == 1)
+        t0 = time.monotonic()
+        assert c.step(600)["step"] == 600
+        assert time.monotonic() - t0 >= 4.5  # it did wait for the subscriber
+        assert c.state()["subscribers"] == 0
+        assert srv.log.read_text().count("read no frame for 5 s: dropped") == 1
+        ws.close()
         os.kill(b["worker_pid"], signal.SIGKILL)  # the actor's process
         s = c.wait(lambda st: st["state"] == "failed", timeout=60)
         assert s["state"] == "failed" and "Ray actor" in s["error"]

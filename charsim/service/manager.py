@@ -21,7 +21,6 @@ import pickle
 import signal
 import socket
 import struct
-import threading
 import time
 import uuid
 from collections import Counter
@@ -230,8 +229,7 @@ class SessionHandle:
         self.ended = asyncio.Event()
         self.worker: Any = None
         self.worker_pid: int | None = None
-        self._reader: threading.Thread | None = None  # a Ray worker's reader thread
-        # a process worker's messages read by the loop, not handled yet (see _drain)
+        # the worker's messages the loop got, not handled yet (see _drain)
         self._backlog: list[tuple] = []
         self._draining = False  # a lockstep fan-out waits for a subscriber's room
         self._lost = False  # the worker's pipe has ended (handled after the backlog)
@@ -240,13 +238,10 @@ class SessionHandle:
     async def attach(self, worker: Any) -> None:
         self.worker = worker
         self.worker_pid = getattr(worker, "pid", None)
-        if hasattr(worker, "open"):  # a process worker: its pipe is read in the loop
-            await worker.open(self.loop, self._on_messages, self._on_lost)
-            return
-        self._reader = threading.Thread(target=self._read, name=f"session-{self.id}", daemon=True)
-        self._reader.start()
+        await worker.open(self.loop, self._on_messages, self._on_lost)
 
-    # -- a process worker's messages, read by the loop
+    # -- the worker's messages, as the loop gets them (a process worker's pipe, a Ray
+    # worker's poll)
     def _on_messages(self, msgs: list[tuple]) -> None:
         self._backlog.extend(msgs)
         if not self._draining:
@@ -317,48 +312,6 @@ class SessionHandle:
                     sub.dropped += 1
                 q.put_nowait(body)
         return len(frames)
-
-    def _read(self) -> None:
-        """Reader thread: worker messages -> the event loop, in order.
-
-        What has arrived is taken as one batch, so a burst of frames costs one hop into the
-        loop (and, in lockstep mode, one wait for the subscribers' room), not one per frame.
-        """
-        call = self.loop.call_soon_threadsafe
-        alive = True
-        while alive:
-            try:
-                batch = [self.worker.recv()]
-                while len(batch) < 256 and self.worker.pending():
-                    batch.append(self.worker.recv())
-            except (EOFError, OSError):
-                break
-            except Exception as exc:  # noqa: BLE001 - e.g. Ray's errors when the actor dies
-                log.debug("session %s: reader: %s", self.id, exc)
-                break
-            frames: list[tuple[str, int]] = []
-            for msg in [*batch, None]:
-                if msg is not None and msg[0] == "frames":  # ("frames", [(JSON text, step)])
-                    frames.extend(msg[1])
-                    continue
-                if frames:
-                    if self.mode == "lockstep":
-                        fut = asyncio.run_coroutine_threadsafe(self._fanout_wait(frames), self.loop)
-                        try:
-                            fut.result()
-                        except Exception:  # noqa: BLE001 - loop closing at shutdown
-                            alive = False
-                            break
-                    else:
-                        call(self._fanout_drop, frames)
-                    frames = []
-                if msg is not None:
-                    call(self._on_message, msg)
-        reason = self.worker.exit_reason()
-        try:
-            call(self._on_gone, reason)
-        except RuntimeError:  # loop already closed
-            pass
 
     def _on_message(self, msg: tuple) -> None:
         kind = msg[0]

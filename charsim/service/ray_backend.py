@@ -4,20 +4,21 @@ The actor wraps the same :class:`~charsim.service.worker.SessionWorker` as a pro
 worker (one actor = one Ray worker process = one libsumo simulation). Commands go in with
 a sequence number (a threaded actor may run calls out of order; the actor restores it), and
 messages come back in batches from a blocking ``poll``. The API side object,
-:class:`RayWorker`, has :class:`~charsim.service.manager.ProcessWorker`'s ``send``,
-``interrupt``, ``exit_reason`` and ``stop``, and is read by a thread of the session's
-(``recv``, ``pending``) where a process worker's pipe is read by the event loop.
+:class:`RayWorker`, has :class:`~charsim.service.manager.ProcessWorker`'s interface
+(``open``, ``pause``, ``resume``, ``send``, ``interrupt``, ``exit_reason``, ``stop``): where
+a process worker's pipe is read by the event loop, a thread of its own polls the actor and
+hands each batch to the loop, so a session handles both kinds alike.
 Ray ends the actors when the API process (their owner) dies.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import queue
 import threading
 import time
-from collections import deque
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -117,7 +118,11 @@ class RayWorker:
         self._closed = closed or threading.Event()  # the backend shut Ray down
         self._seq = 0
         self._lock = threading.Lock()
-        self._buf: deque[tuple] = deque()
+        # the poller's go-ahead: cleared while the loop has a batch to handle, or is paused
+        self._go = threading.Event()
+        self._go.set()
+        self._paused = False
+        self._poller: threading.Thread | None = None
         self._done = False
         self._error: str | None = None
         self.pid: int | None = None
@@ -132,22 +137,56 @@ class RayWorker:
         if not self._closed.is_set():
             self.actor.interrupt.remote()
 
-    def recv(self) -> tuple:
-        while not self._buf:
-            if self._done or self._closed.is_set():
-                raise EOFError
-            try:
-                msgs, alive = self._ray.get(self.actor.poll.remote(POLL_S))
-            except Exception as exc:  # noqa: BLE001 - RayActorError and friends: it is gone
-                self._error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
-                raise EOFError from None
-            self._buf.extend(msgs)
-            if not alive:
-                self._done = True
-        return self._buf.popleft()
+    async def open(self, loop: asyncio.AbstractEventLoop, on_messages: Any,
+                   on_lost: Any) -> None:
+        """Poll the actor from a thread from now on: ``on_messages(list)`` gets each batch
+        in ``loop``, in order, then ``on_lost()`` once the actor's loop has ended (or Ray
+        was shut down, or the actor died)."""
+        self._poller = threading.Thread(target=self._poll, args=(loop, on_messages, on_lost),
+                                        name="charsim-ray-session", daemon=True)
+        self._poller.start()
 
-    def pending(self) -> bool:
-        return bool(self._buf)
+    def _poll(self, loop: asyncio.AbstractEventLoop, on_messages: Any, on_lost: Any) -> None:
+        call = loop.call_soon_threadsafe
+        try:
+            # after the backend's shutdown no poll: it would auto-init a new local Ray
+            while not self._done and not self._closed.is_set():
+                if not self._go.wait(POLL_S):  # paused: a lockstep subscriber has no room
+                    continue
+                try:
+                    msgs, alive = self._ray.get(self.actor.poll.remote(POLL_S))
+                except Exception as exc:  # noqa: BLE001 - RayActorError and friends: it is gone
+                    text = str(exc).strip()
+                    self._error = f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
+                    break
+                if not alive:
+                    self._done = True
+                if msgs:
+                    # the next poll waits for the loop to have handled this batch: a pause
+                    # then holds every message that comes after it
+                    self._go.clear()
+                    call(self._deliver, on_messages, msgs)
+            self._done = True
+            call(on_lost)
+        except RuntimeError:  # the loop is closed already (the server's shutdown)
+            self._done = True
+
+    def _deliver(self, on_messages: Any, msgs: list[tuple]) -> None:
+        """In the loop: one polled batch handed on; the poller goes on unless paused."""
+        try:
+            on_messages(msgs)
+        finally:
+            if not self._paused:
+                self._go.set()
+
+    def pause(self) -> None:
+        """Poll no more until :meth:`resume` (from the loop)."""
+        self._paused = True
+        self._go.clear()
+
+    def resume(self) -> None:
+        self._paused = False
+        self._go.set()
 
     def exit_reason(self) -> str:
         return f"the session's Ray actor ended ({self._error or 'its loop stopped'})"
