@@ -53,6 +53,12 @@ def listen_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
+# The library's defaults (charsim.service.manager.SLOW_SUBSCRIBER_S and KEEP_ENDED), written
+# out so that `charsim --help` does not import the service; a test holds them equal.
+STREAM_TIMEOUT_S = 30.0
+KEEP_ENDED = 100
+
+
 def register(app: typer.Typer) -> None:
     @app.command("serve")
     @errors_to_exit
@@ -65,8 +71,8 @@ def register(app: typer.Typer) -> None:
         runs_dir: Path = typer.Option(Path("runs/service"), "--runs-dir", help="Parent of the sessions' run directories."),
         backend: str = typer.Option("process", "--backend", help="process (a spawned worker per session) or ray (a Ray actor per session)."),
         address: str | None = typer.Option(None, "--address", help="Ray cluster address for --backend ray [default: a local instance]."),
-        stream_timeout: float = typer.Option(30.0, "--stream-timeout", help="[s] How long a lockstep session waits for a stream client that reads nothing; then that client is dropped."),
-        keep_ended: int = typer.Option(100, "--keep-ended", help="Closed and failed sessions still listed; the longest ended beyond these are forgotten (their run directories stay)."),
+        stream_timeout: float = typer.Option(STREAM_TIMEOUT_S, "--stream-timeout", help="[s] How long a lockstep session waits for a stream client that reads nothing; then that client is dropped."),
+        keep_ended: int = typer.Option(KEEP_ENDED, "--keep-ended", help="Closed and failed sessions still listed; the longest ended beyond these are forgotten (their run directories stay)."),
         allow_cosim: bool = typer.Option(False, "--allow-cosim", help="On a non-loopback --host, take co-simulation sessions (sim.num_clients > 1): their SUMO waits for TraCI clients on every interface, without auth. Always on for a loopback host."),
         log_level: str = typer.Option("warning", "--log-level", help="uvicorn log level (debug, info, warning, error)."),
     ) -> None:

@@ -705,6 +705,14 @@ def test_the_services_precisions_are_the_kernels() -> None:
     assert INFER_PRECISIONS == PRECISIONS
 
 
+def test_the_serve_commands_defaults_are_the_services() -> None:
+    from charsim.cli import serve as cli_serve
+    from charsim.service import manager
+
+    assert cli_serve.STREAM_TIMEOUT_S == manager.SLOW_SUBSCRIBER_S
+    assert cli_serve.KEEP_ENDED == manager.KEEP_ENDED
+
+
 def test_infer_stream_keeps_one_state_per_id(server: Server, tmp_path: Path) -> None:
     df = _dataset(tmp_path / "d.parquet", [40, 40])
     obs_c = [f"obs_{j}" for j in range(spaces.OBS_DIM)]
