@@ -298,6 +298,43 @@ def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
         assert c.health()["sessions"] == 0
 
 
+def test_ended_sessions_leave_no_open_file_in_the_server(server: Server) -> None:
+    """A session deleted, or one whose worker died, holds no file descriptor of the API
+    process any more: not its pipe, nor the two pipes multiprocessing keeps per spawned
+    child until its process object is closed (a server running for weeks ran out)."""
+    def fds() -> int:
+        """The server's pipes and Unix sockets (a worker's: TCP is the clients')."""
+        d = Path(f"/proc/{server.proc.pid}")
+        unix = {line.split()[6] for line in (d / "net/unix").read_text().splitlines()[1:]}
+        n = 0
+        for fd in d.joinpath("fd").iterdir():
+            try:
+                link = os.readlink(fd)
+            except OSError:  # closed meanwhile
+                continue
+            n += link.startswith("pipe:") or link.startswith("socket:[") and link[8:-1] in unix
+        return n
+
+    with server.client() as c:
+        def one(killed: bool) -> None:
+            s = c.create("default", overrides={"sim.steps": 50})
+            c.step(5)
+            if killed:
+                os.kill(s["worker_pid"], signal.SIGKILL)
+                c.wait(lambda st: st["state"] == "failed", timeout=30)
+            c.delete()
+
+        one(False)
+        one(True)
+        before = fds()
+        for k in range(4):
+            one(killed=k % 2 == 1)
+        end = time.monotonic() + 10  # a worker's pipe closes once the loop reads its end
+        while fds() > before and time.monotonic() < end:
+            time.sleep(0.1)
+        assert fds() == before
+
+
 def test_slow_subscriber_in_realtime_drops_frames_not_steps(server: Server) -> None:
     from websockets.sync.client import connect
 

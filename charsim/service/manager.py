@@ -21,6 +21,7 @@ import pickle
 import signal
 import socket
 import struct
+import threading
 import time
 import uuid
 from collections import Counter
@@ -158,10 +159,13 @@ class ProcessWorker:
         self.proc.start()
         child.close()  # only the worker holds its end: its death reads as EOF here
         self._proto: _PipeProtocol | None = None
+        self._exitcode: int | None = None  # once it has ended and its process is closed
+        self._pid: int | None = None
+        self._ending = threading.Lock()  # exit_reason and stop run in the loop's executor
 
     @property
     def pid(self) -> int | None:
-        return self.proc.pid
+        return self._pid if self._exitcode is not None else self.proc.pid
 
     async def open(self, loop: asyncio.AbstractEventLoop, on_messages: Any,
                    on_lost: Any) -> None:
@@ -188,19 +192,37 @@ class ProcessWorker:
         self._interrupt.set()
 
     def exit_reason(self) -> str:
-        self.proc.join(timeout=5.0)
-        return f"the session's worker (pid {self.proc.pid}) {_signal_name(self.proc.exitcode)}"
+        with self._ending:
+            if self._exitcode is None:
+                self.proc.join(timeout=5.0)
+                self._reap()
+            code = self._exitcode if self._exitcode is not None else self.proc.exitcode
+        return f"the session's worker (pid {self.pid}) {_signal_name(code)}"
 
     def stop(self, timeout: float) -> None:
         """Wait for the worker to end; terminate, then kill it if it does not."""
-        self.proc.join(timeout)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(5.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(5.0)
+        with self._ending:
+            if self._exitcode is None:
+                self.proc.join(timeout)
+                if self.proc.is_alive():
+                    self.proc.terminate()
+                    self.proc.join(5.0)
+                if self.proc.is_alive():
+                    self.proc.kill()
+                    self.proc.join(5.0)
+                self._reap()
         self.conn.close()
+
+    def _reap(self) -> None:
+        """An ended worker's files closed: its end of the pipe (the loop reads a copy) and
+        its process object, with the two pipes multiprocessing keeps to every child it
+        spawned. Now, not when the garbage collector meets the session: a server running
+        for weeks would run out of file descriptors."""
+        if not self.proc.is_alive():
+            self._exitcode = self.proc.exitcode
+            self._pid = self.proc.pid
+            self.proc.close()
+            self.conn.close()
 
 
 class SessionHandle:
