@@ -622,6 +622,42 @@ def test_the_loops_pipe_reads_and_writes_multiprocessings_bytes() -> None:
     api_end.close()
 
 
+def test_a_forgotten_session_is_freed_without_the_cycle_collector(tmp_path: Path) -> None:
+    """Once deleted and forgotten (``keep_ended``), nothing holds a session: its handle,
+    worker and pipe go when the last reference does, not when the cycle collector runs."""
+    import asyncio
+    import gc
+    import weakref
+
+    from charsim.config import example_scenarios, load_config, override
+    from charsim.service.manager import SessionManager
+
+    cfg = override(load_config(example_scenarios()["default"]), **{"sim.steps": 50})
+    refs: list[weakref.ref] = []
+
+    async def run() -> None:
+        m = SessionManager(max_sessions=1, runs_dir=tmp_path / "runs", keep_ended=0)
+        await m.startup()
+        for _ in range(2):
+            h = await m.create(cfg.model_dump(mode="json"), "lockstep", 1.0)
+            await h.request("step", 5)
+            await m.delete(h.id)
+            refs.append(weakref.ref(h))
+            refs.append(weakref.ref(h.worker))
+            del h
+        await asyncio.sleep(0.5)  # the pipes' ends read by the loop
+        assert not m.sessions
+        await m.shutdown()
+
+    gc.collect()
+    gc.disable()
+    try:
+        asyncio.run(run())
+        assert [r() for r in refs] == [None] * 4
+    finally:
+        gc.enable()
+
+
 def test_the_clients_messages_are_jsons_text_or_equal_to_it() -> None:
     """The infer stream's messages go as orjson's text, which loads to json's values, and
     as json's own text where orjson would write something else (NaN, which the service

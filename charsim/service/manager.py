@@ -132,7 +132,12 @@ class _PipeProtocol(asyncio.Protocol):
         return False  # the transport closes; connection_lost follows
 
     def connection_lost(self, exc: Exception | None) -> None:
-        self.on_lost()
+        on_lost = self.on_lost
+        # the session's callbacks let go: nothing more comes, and the session (which holds
+        # this protocol through its worker) is then freed when it is forgotten, not by the
+        # cycle collector
+        self.on_messages = self.on_lost = None
+        on_lost()
 
     def send(self, obj: Any) -> None:
         body = _ForkingPickler.dumps(obj)
