@@ -20,6 +20,10 @@ class OutputError(ConfigError):
     read-only, full disk), or exists where the command must not replace it."""
 
 
+class OutputInUse(OutputError):
+    """Another live process is writing that output (its ``.partial`` directory)."""
+
+
 class NetworkError(CharsimError):
     """A SUMO network file is missing, unreadable, not a SUMO net, or unusable."""
 

@@ -31,7 +31,7 @@ import pandas as pd
 from charsim import io, schema, spaces
 from charsim.config import ScenarioConfig
 from charsim.controllers import Controller, make_controller
-from charsim.errors import ConfigError, SimulationError
+from charsim.errors import ConfigError, OutputInUse, SimulationError
 from charsim.parallel import threads_limited
 from charsim.records import CHUNK_STEPS, RecordTable
 from charsim.sim.backend import Connection
@@ -601,7 +601,7 @@ def _clear_stale_partial(staging: Path) -> None:
         except ValueError:
             pid = -1
         if pid > 0 and pid != os.getpid() and _alive(pid):
-            raise ConfigError(f"'{staging}' is being written by a running process (pid {pid})")
+            raise OutputInUse(f"'{staging}' is being written by a running process (pid {pid})")
     shutil.rmtree(staging)
 
 

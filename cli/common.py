@@ -30,7 +30,7 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
-from charsim.errors import CharsimError
+from charsim.errors import CharsimError, OutputInUse
 
 PIPED_WIDTH = 160
 """Columns of the tables printed into a pipe or a log file (no terminal, no ``COLUMNS``):
@@ -211,7 +211,7 @@ def record_to_free(session: Any, out_dir: Path, given: bool, overwrite: bool) ->
         try:
             session.record_to(out_dir, overwrite=overwrite)
             return out_dir
-        except CharsimError as exc:
-            if given or "being written by a running process" not in str(exc):
+        except OutputInUse:
+            if given:
                 raise
             out_dir = next_free_dir(out_dir)

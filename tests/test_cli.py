@@ -545,6 +545,33 @@ def test_two_runs_started_in_the_same_second_get_their_own_default_directories(t
         assert (tmp_path / "runs" / d / "summary.json").is_file()
 
 
+def test_a_default_run_directory_taken_meanwhile_becomes_the_next_free_one(tmp_path: Path) -> None:
+    """Only a default name another live run is writing moves on; a name the user gave, or
+    any other refusal, is the error it was."""
+    from charsim.cli.common import record_to_free
+    from charsim.errors import OutputError, OutputInUse
+
+    class Session:
+        def __init__(self, *errors: Exception) -> None:
+            self.errors = list(errors)
+            self.asked: list[Path] = []
+
+        def record_to(self, out: Path, overwrite: bool) -> None:
+            self.asked.append(out)
+            if self.errors:
+                raise self.errors.pop(0)
+
+    base = tmp_path / "20261222-010203"
+    s = Session(OutputInUse("taken"))
+    (tmp_path / "20261222-010203.partial").mkdir()  # the other run's
+    assert record_to_free(s, base, given=False, overwrite=False) == base.with_name(base.name + "-2")
+    assert s.asked == [base, base.with_name(base.name + "-2")]
+    with pytest.raises(OutputInUse):
+        record_to_free(Session(OutputInUse("taken")), base, given=True, overwrite=False)
+    with pytest.raises(OutputError, match="read-only"):
+        record_to_free(Session(OutputError("read-only")), base, given=False, overwrite=False)
+
+
 def test_the_next_free_default_name_skips_taken_and_partial_ones(tmp_path: Path) -> None:
     from charsim.cli.common import next_free_dir
 

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from charsim.errors import ConfigError
+from charsim.errors import ConfigError, OutputInUse
 from charsim.pipeline import build_session
 from charsim.records import RecordTable
 from charsim.session import INCOMPLETE
@@ -108,7 +108,7 @@ def test_a_partial_directory_of_a_live_process_or_a_foreign_one_is_not_touched(t
     live.mkdir()
     (live / INCOMPLETE).write_text(f"pid {os.getppid()}\n")
     s = build_session(make_cfg(sim={"steps": 5}))
-    with pytest.raises(ConfigError, match="being written by a running process"):
+    with pytest.raises(OutputInUse, match="being written by a running process"):
         s.record_to(tmp_path / "a")
     foreign = tmp_path / "b.partial"
     foreign.mkdir()
