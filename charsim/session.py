@@ -337,17 +337,22 @@ class Session:
             t.stream_to(staging, int(chunk_steps))
         return staging
 
-    def abandon(self) -> Path | None:
+    def abandon(self, reason: str | None = None) -> Path | None:
         """A streamed run that failed or was stopped before :meth:`save`: keep its
         ``.partial`` directory if records reached disk (each part readable, the marker file
-        says the run is incomplete) and return it; otherwise remove it and return ``None``."""
+        says the run is incomplete, and ``reason`` if given) and return it; otherwise remove
+        it and return ``None``. An ``in_place`` directory is kept, marked, either way."""
         if self._stream is None:
             return None
         staging = self._stream[0]
         self._stream = None
-        if staging.exists() and (_has_parts(staging) or self._in_place):
-            (staging / INCOMPLETE).write_text("this run failed before it was saved: its records "
-                                              "up to the last chunk are in *.parts/\n")
+        parts = staging.exists() and _has_parts(staging)
+        if staging.exists() and (parts or self._in_place):
+            why = f" ({reason})" if reason else ""
+            kept = ("its records up to the last chunk are in *.parts/" if parts
+                    else "it recorded nothing")
+            (staging / INCOMPLETE).write_text(f"this run failed before it was saved{why}: "
+                                              f"{kept}\n")
             return staging
         shutil.rmtree(staging, ignore_errors=True)
         return None

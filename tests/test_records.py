@@ -103,6 +103,27 @@ def test_a_run_cut_short_stays_partial_and_readable_and_the_next_run_replaces_it
     assert json.loads((out / "summary.json").read_text())["steps"] == 20
 
 
+def test_an_abandoned_run_says_why_and_what_it_kept(tmp_path: Path) -> None:
+    with build_session(_cfg()) as s:
+        staging = s.record_to(tmp_path / "a", chunk_steps=40)
+        for st in s.steps():
+            if st.index == 50:
+                break
+        assert s.abandon("SimulationError: SUMO failed") == staging
+    assert (staging / INCOMPLETE).read_text() == (
+        "this run failed before it was saved (SimulationError: SUMO failed): its records up "
+        "to the last chunk are in *.parts/\n")
+    assert len(pd.read_parquet(next(staging.glob("tracks.parts/part-*.parquet")))) > 0
+    with build_session(_cfg()) as s:  # nothing reached disk: nothing is left
+        staging = s.record_to(tmp_path / "b", chunk_steps=40)
+        assert s.abandon() is None and not staging.exists()
+    with build_session(_cfg()) as s:  # a service session's own directory stays, marked
+        s.record_to(tmp_path / "c", in_place=True)
+        assert s.abandon() == tmp_path / "c"
+    assert (tmp_path / "c" / INCOMPLETE).read_text() == (
+        "this run failed before it was saved: it recorded nothing\n")
+
+
 def test_a_partial_directory_of_a_live_process_or_a_foreign_one_is_not_touched(tmp_path: Path) -> None:
     live = tmp_path / "a.partial"
     live.mkdir()

@@ -264,6 +264,19 @@ def test_delete_while_waiting_for_cosim_clients_is_prompt_and_stops_sumo(server:
     assert not sumo_on(port)
 
 
+def test_a_session_that_fails_to_start_marks_its_run_directory_with_the_reason(
+        server: Server) -> None:
+    with server.client() as c:
+        sid = c.create("traci", overrides={"sim.num_clients": 2, "sim.traci_port": _free_port(),
+                                           "sim.client_timeout": 2}, wait=False)["id"]
+        s = c.wait(lambda st: st["state"] == "failed", session=sid, timeout=60)
+        assert "client" in s["error"], s
+        marker = (Path(s["run_dir"]) / "INCOMPLETE").read_text()
+        # the marker said "this run has not finished", with the dead worker's pid
+        assert marker == f"this run failed before it was saved ({s['error']}): it recorded nothing\n"
+        c.delete(session=sid)
+
+
 def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
     with server.client() as c:
         ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k}, wait=False)["id"]

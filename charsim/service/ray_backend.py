@@ -61,16 +61,12 @@ class _SessionActor:
             return cmd
 
     def _loop(self) -> None:
-        from charsim.service.worker import failure_reason
-
         w = self.worker
         try:
             w.start()
         except Exception as exc:  # noqa: BLE001 - the session's failure reason
-            self.out.put(("failed", failure_reason(exc)))
+            self.out.put(("failed", w.fail(exc)))
             self.alive = False
-            if w.session is not None:
-                w.session.close()
             return
         try:
             running = True
@@ -86,9 +82,7 @@ class _SessionActor:
                     if cmd is not None:
                         running = w.handle(cmd)
         except Exception as exc:  # noqa: BLE001
-            self.out.put(("failed", failure_reason(exc)))
-            if w.session is not None:
-                w.session.close()
+            self.out.put(("failed", w.fail(exc)))
         self.alive = False
 
     def poll(self, timeout: float = POLL_S) -> tuple[list[tuple], bool]:

@@ -123,6 +123,19 @@ class SessionWorker:
             finally:
                 self.session.close()
 
+    def fail(self, exc: BaseException) -> str:
+        """The session failed (in its start or a step): its run directory marked with the
+        reason (what was recorded up to the last chunk stays), SUMO stopped; the reason."""
+        reason = failure_reason(exc)
+        if self.session is not None:
+            try:
+                self.session.abandon(reason)
+            except OSError:  # the disk refused the marker: the failure is the news
+                log.debug("session: marking its run directory failed", exc_info=True)
+            finally:
+                self.session.close()
+        return reason
+
     # ------------------------------------------------------------------ reporting
     def status(self) -> dict[str, Any]:
         if self.done and self._final is not None:
@@ -403,9 +416,7 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
         worker.start()
     except Exception as exc:  # anything that stops the session starting is its failure reason
         log.debug("session start failed", exc_info=True)
-        _send_quietly(conn, ("failed", failure_reason(exc)))
-        if worker.session is not None:
-            worker.session.close()
+        _send_quietly(conn, ("failed", worker.fail(exc)))
         return
     try:
         alive = True
@@ -421,9 +432,7 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
         worker.close()
     except Exception as exc:  # a simulation error: the session fails with its reason
         log.debug("session failed", exc_info=True)
-        _send_quietly(conn, ("failed", failure_reason(exc)))
-        if worker.session is not None:
-            worker.session.close()
+        _send_quietly(conn, ("failed", worker.fail(exc)))
 
 
 def failure_reason(exc: BaseException) -> str:
