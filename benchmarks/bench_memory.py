@@ -12,7 +12,9 @@ every ``--every`` steps after a garbage collection (``--trim``: and after glibc'
 from fragmentation); the warm-up is the first
 ``--warmup`` share of the steps (the network fills, caches and the IIN's slots grow).
 
-Reported: RSS at the end of the warm-up, the peak after it and at the end [MiB]; the ratio
+Reported: RSS at the end of the warm-up, the peak after it and at the end [MiB], and the
+most the process held in the run and with the save of its run directory after it (the
+parts merged a part at a time, the plot reading its vehicles' rows only); the ratio
 end / warm-up (the goal: <= 1.10, i.e. flat), the growth rate after warm-up [MiB per
 simulated hour], the vehicles that passed, the most in the network and waiting to enter,
 and the largest per-vehicle state held (``Session.live_state``: entries bounded by the
@@ -42,6 +44,13 @@ def rss_mib() -> float:
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def maxrss_mib() -> float:
+    """The most resident memory this process has held so far [MiB] (Linux: ru_maxrss, KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def malloc_trim() -> bool:
@@ -87,7 +96,9 @@ def run(args: argparse.Namespace) -> dict:
                         peak_state[k] = max(peak_state.get(k, 0), v)
             wall = time.perf_counter() - t0
             counts = session.world.counts
+            peak_run = maxrss_mib()
             session.save()
+            peak_save = maxrss_mib()  # the save's merges and plot hold no whole table
         run_mib = sum(p.stat().st_size for p in (Path(d) / "run").rglob("*") if p.is_file()) / 2**20
     at_warm = next(r for s, r in samples if s >= warm)
     after = [r for s, r in samples if s >= warm]
@@ -102,6 +113,7 @@ def run(args: argparse.Namespace) -> dict:
         "growth_mib_per_sim_hour": (end - at_warm) / sim_h_after if sim_h_after > 0 else 0.0,
         "vehicles_inserted": counts.inserted, "controlled_inserted": counts.inserted_controlled,
         "peak_live_state": peak_state, "run_dir_mib": run_mib, "samples": samples,
+        "max_rss_run_mib": peak_run, "max_rss_with_save_mib": peak_save,
         "queue": queue, "waiting_end": queue[-1][2], "waiting_max": max(q[2] for q in queue),
         "in_network_max": max(q[1] for q in queue),
     }
@@ -138,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"RSS after warm-up (step {r['warmup_steps']}): {r['rss_warmup_mib']:.1f} MiB; "
           f"peak after: {r['rss_peak_after_warmup_mib']:.1f} MiB; end: {r['rss_end_mib']:.1f} MiB")
     print(f"growth after warm-up: {r['growth_mib_per_sim_hour']:+.1f} MiB per simulated hour")
+    print(f"most RSS held: {r['max_rss_run_mib']:.1f} MiB in the run, "
+          f"{r['max_rss_with_save_mib']:.1f} MiB with the save of its run directory")
     print(f"vehicles in the network: at most {r['in_network_max']}; waiting to enter: at most "
           f"{r['waiting_max']}, {r['waiting_end']} at the end")
     if r["waiting_end"] > max(10, r["in_network_max"] // 4):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -23,6 +24,8 @@ Block = dict[str, np.ndarray]
 
 CHUNK_STEPS = 500
 """Default number of step blocks per parquet part [steps] (50 s at 0.1 s steps)."""
+READ_BATCH = 65536
+"""Rows :meth:`RecordTable.read` takes from a file at a time."""
 
 
 class RecordTable:
@@ -91,6 +94,28 @@ class RecordTable:
             frames.append(self._concat(self._blocks))
         return pd.concat(frames, ignore_index=True)
 
+    def read(self, columns: list[str] | None = None,
+             where: tuple[str, list[Any]] | None = None) -> pd.DataFrame:
+        """Some of the table: ``columns`` (default all) of the rows whose column
+        ``where[0]`` holds one of the values ``where[1]``, in order. Read in batches of
+        :data:`READ_BATCH` rows, so it holds only the rows it returns (:meth:`frame` holds
+        the whole table)."""
+        def none() -> pd.DataFrame:
+            empty = self._concat([])
+            return empty if columns is None else empty.reindex(columns=columns)
+
+        if where is not None and not len(where[1]):  # no value asked for: no row
+            return none()
+        files = ([self._merged] if self._merged is not None else
+                 sorted(self.parts_dir.glob("part-*.parquet")) if self._parts else [])
+        frames = [_read_rows(p, columns, where) for p in files]
+        if self._merged is None and self._blocks:
+            df = self._concat(self._blocks)
+            if where is not None:
+                df = df[df[where[0]].isin(list(where[1]))]
+            frames.append(df if columns is None else df[columns])
+        return pd.concat(frames, ignore_index=True) if frames else none()
+
     def write(self, path: str | Path) -> Path:
         """Write the whole table to ``path`` (parquet), merging streamed parts one at a time."""
         path = Path(path)
@@ -140,3 +165,28 @@ class RecordTable:
         if self._merged is not None:
             self._merged = Path(directory) / self._merged.name
             self.directory = Path(directory)
+
+
+def _read_rows(path: Path, columns: list[str] | None,
+               where: tuple[str, list[Any]] | None) -> pd.DataFrame:
+    """``columns`` of the rows of one parquet file whose ``where[0]`` is one of ``where[1]``,
+    a batch at a time (a filter given to ``read_table`` reads whole columns first)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    if where is None:
+        return f.read(columns=columns).to_pandas()
+    cols = None if columns is None else list(dict.fromkeys([*columns, where[0]]))
+    keep = pa.array(list(where[1]))
+    kept = [b.filter(pc.is_in(b.column(where[0]), value_set=keep))
+            for b in f.iter_batches(batch_size=READ_BATCH, columns=cols)]
+    if kept:
+        table = pa.Table.from_batches(kept)
+    else:  # a file without rows
+        table = f.schema_arrow.empty_table()
+        table = table if cols is None else table.select(cols)
+    df = table.to_pandas()
+    return df if columns is None else df[columns]
+

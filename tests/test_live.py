@@ -141,6 +141,29 @@ def test_observer_noise_changes_estimates_and_is_seeded(model: Path) -> None:
     assert not np.allclose(a.c_mu_hat_1, c.c_mu_hat_1)
 
 
+def test_the_estimates_plot_reads_the_rows_of_the_vehicles_it_draws_only(
+        model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """estimates.png draws the 4 longest-observed vehicles; only their rows are read (a
+    long session's whole table of estimates, millions of rows, was read for it)."""
+    import charsim.plots
+
+    got: list[pd.DataFrame] = []
+    monkeypatch.setattr(charsim.plots, "plot_estimates", lambda est, veh, path, k: got.append(est))
+    cfg = default_cfg(**{"sim.steps": 400, "sim.seed": 2, "inference.enabled": True,
+                         "inference.model": str(model)})
+    with build_session(cfg) as s:
+        s.record_to(tmp_path / "run", chunk_steps=100)
+        s.run()
+        s.save()
+    every = pd.read_parquet(tmp_path / "run" / "estimates.parquet")
+    longest = every.groupby("vehicle_id").size().sort_values(ascending=False)
+    assert len(longest) > 4 and longest.iloc[3] > longest.iloc[4]  # no tie at the cut
+    (est,) = got
+    assert set(est.vehicle_id) == set(longest.index[:4])
+    want = every[every.vehicle_id.isin(longest.index[:4])][list(est.columns)]
+    pd.testing.assert_frame_equal(est, want.reset_index(drop=True))
+
+
 # ---------------------------------------------------------------------------- CLI
 
 

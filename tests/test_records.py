@@ -41,6 +41,31 @@ def test_streamed_table_equals_the_in_memory_one_and_parts_are_readable(tmp_path
     pd.testing.assert_frame_equal(disk.frame(), mem.frame())
 
 
+def test_a_tables_rows_of_some_vehicles_are_read_alike_from_memory_parts_and_the_merge(
+        tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+
+    def blocks():  # noqa: ANN202
+        for step in range(23):
+            ids = rng.choice(["a", "b", "c", "d"], size=3, replace=False)
+            yield {"step": np.full(3, step), "vehicle_id": ids.astype(object), "x": rng.normal(size=3)}
+
+    mem, disk = RecordTable("t"), RecordTable("t", tmp_path, chunk_steps=5)
+    for b in blocks():
+        mem.append(b)
+        disk.append(b)
+    whole = mem.frame()
+    want = whole[whole.vehicle_id.isin(["b", "d"])][["vehicle_id", "x"]].reset_index(drop=True)
+    assert len(want) > 10
+    for t in (mem, disk):  # disk: 4 parts and 3 steps still in memory
+        pd.testing.assert_frame_equal(t.read(["vehicle_id", "x"], where=("vehicle_id", ["b", "d"])), want)
+        pd.testing.assert_frame_equal(t.read(), whole)
+    disk.finish()
+    pd.testing.assert_frame_equal(disk.read(["vehicle_id", "x"], where=("vehicle_id", ["b", "d"])), want)
+    none = disk.read(["vehicle_id", "x"], where=("vehicle_id", []))
+    assert none.empty and list(none.columns) == ["vehicle_id", "x"]
+
+
 def test_empty_table_keeps_its_columns(tmp_path: Path) -> None:
     t = RecordTable("e", tmp_path, columns=["a", "b"])
     t.finish()

@@ -43,6 +43,7 @@ PARAM_PREFIX = "charsim"
 INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 
 COLOUR_COMPONENTS = {"speed": 0, "safety": 1, "comfort": 2}
+PLOTTED = 4  # vehicles in estimates.png: the longest observed
 """``inference.gui_colour`` -> the component j of ĉ_mu that colours a vehicle (c_1, c_2, c_3)."""
 
 COLOUR_MAP: tuple[tuple[float, tuple[int, int, int]], ...] = (
@@ -313,7 +314,16 @@ class LiveInference:
         if self.record and plot:
             from charsim.plots import plot_estimates
 
-            plot_estimates(self.estimates_frame(), vehicles, Path(directory) / "estimates.png")
+            # the rows of the vehicles plotted only (the k longest observed), not the whole
+            # table: a long session's estimates are millions of rows
+            ids: list[str] = []
+            if "steps_observed" in vehicles:
+                seen = vehicles[["vehicle_id", "steps_observed"]].dropna()
+                seen = seen.sort_values("steps_observed", ascending=False, kind="stable")
+                ids = seen["vehicle_id"].head(PLOTTED).tolist()
+            cols = ["vehicle_id", "time", *schema.mu_hat_cols(self.net.n)]
+            rows = self._rows().read(cols, where=("vehicle_id", ids))
+            plot_estimates(rows, vehicles, Path(directory) / "estimates.png", k=PLOTTED)
 
     def accuracy_frame(self, world: Any, finished: bool = True) -> pd.DataFrame:
         """Per controlled vehicle: true c_mu/c_sigma, final estimate, steps seen, paper accuracy
