@@ -165,12 +165,12 @@ class ProcessWorker:
         child.close()  # only the worker holds its end: its death reads as EOF here
         self._proto: _PipeProtocol | None = None
         self._exitcode: int | None = None  # once it has ended and its process is closed
-        self._pid: int | None = None
+        self._pid = self.proc.pid
         self._ending = threading.Lock()  # exit_reason and stop run in the loop's executor
 
     @property
     def pid(self) -> int | None:
-        return self._pid if self._exitcode is not None else self.proc.pid
+        return self._pid
 
     async def open(self, loop: asyncio.AbstractEventLoop, on_messages: Any,
                    on_lost: Any) -> None:
@@ -225,7 +225,6 @@ class ProcessWorker:
         for weeks would run out of file descriptors."""
         if not self.proc.is_alive():
             self._exitcode = self.proc.exitcode
-            self._pid = self.proc.pid
             self.proc.close()
             self.conn.close()
 
