@@ -42,8 +42,9 @@ if TYPE_CHECKING:
 PARAM_PREFIX = "charsim"
 INFERENCE_MIN_STEPS = 50  # [steps] vehicles seen shorter are left out of the accuracy summary
 
-COLOUR_COMPONENTS = {"speed": 0, "safety": 1, "comfort": 2}
 PLOTTED = 4  # vehicles in estimates.png: the longest observed
+
+COLOUR_COMPONENTS = {"speed": 0, "safety": 1, "comfort": 2}
 """``inference.gui_colour`` -> the component j of ĉ_mu that colours a vehicle (c_1, c_2, c_3)."""
 
 COLOUR_MAP: tuple[tuple[float, tuple[int, int, int]], ...] = (
@@ -314,8 +315,8 @@ class LiveInference:
         if self.record and plot:
             from charsim.plots import plot_estimates
 
-            # the rows of the vehicles plotted only (the k longest observed), not the whole
-            # table: a long session's estimates are millions of rows
+            # the rows of the vehicles plotted only (the PLOTTED longest observed), not the
+            # whole table: a long session's estimates are millions of rows
             ids: list[str] = []
             if "steps_observed" in vehicles:
                 seen = vehicles[["vehicle_id", "steps_observed"]].dropna()
