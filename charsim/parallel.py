@@ -309,7 +309,8 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
 
 
 RAY_CANCEL_WAIT_S = 2.0
-"""[s] How long :func:`ray_imap`, cut short, lets its interrupted tasks end before it kills them."""
+"""[s] How long :func:`ray_imap`, cut short, lets its interrupted tasks end (a task still
+running then ends with its job: Ray's shutdown, or the driver leaving a cluster)."""
 
 RAY_REACH_S = 5.0
 """[s] How long :func:`ray_init` tries to reach a cluster's address before it says so."""
@@ -447,19 +448,19 @@ def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J], *, ordered: bool
 
 
 def _ray_cancel(ray: Any, refs: list[Any]) -> None:
-    """Cancel ``refs``: interrupt them first (a KeyboardInterrupt in the task, whose
-    ``finally`` blocks close SUMO), and kill only those still running after
-    :data:`RAY_CANCEL_WAIT_S`. A forced cancel of a task that was finishing made Ray 2.61's
-    task manager abort the driver ("Tried to complete task that was not pending", exit 1
-    with a C++ stack dump, its agents left running) on a SIGTERM of ``data generate``."""
+    """Cancel ``refs``: interrupt them (a KeyboardInterrupt in the task, whose ``finally``
+    blocks close SUMO) and give them up to :data:`RAY_CANCEL_WAIT_S` to end.
+
+    Nothing is force-cancelled: a forced cancel of a task that was finishing made Ray 2.61's
+    task manager abort the driver (a C++ check failing, exit 1 with a stack dump, its agents
+    left running) on a SIGTERM of ``data generate``, and a wait of 2 s before forcing only
+    made it rarer (CI, 2026-12-25). A task that ignores the interrupt ends with its job:
+    ``ray.shutdown()`` stops the local instance's workers, and a cluster kills the workers
+    of a driver that has left."""
     if not refs:
         return
     for r in refs:  # one at a time: a task Ray cannot cancel does not spare the others
         with contextlib.suppress(Exception):
             ray.cancel(r, force=False)
-    left: list[Any] = []  # Ray failing to wait: nothing is forced (the abort above)
-    with contextlib.suppress(Exception):
-        _, left = ray.wait(refs, num_returns=len(refs), timeout=RAY_CANCEL_WAIT_S)
-    for r in left:
-        with contextlib.suppress(Exception):
-            ray.cancel(r, force=True)
+    with contextlib.suppress(Exception):  # Ray failing to wait: nothing more to do
+        ray.wait(refs, num_returns=len(refs), timeout=RAY_CANCEL_WAIT_S)

@@ -403,11 +403,12 @@ def test_a_ray_session_worker_hands_its_batches_to_the_loop_in_order_and_polls_n
     assert got == [] and polls == []
 
 
-def test_ray_cancel_interrupts_every_task_and_forces_only_those_left() -> None:
-    """One task Ray cannot cancel does not spare the others; only those still running
-    after the wait are forced, and a failing wait forces none (the driver abort of a forced
-    cancel of a finishing task)."""
+def test_ray_cancel_interrupts_every_task_waits_for_them_and_forces_none() -> None:
+    """One task Ray cannot cancel does not spare the others; the tasks get the wait to
+    end, and none is forced, left over or not (a forced cancel of a finishing task aborted
+    Ray's driver), nor when the wait fails."""
     calls: list[tuple[str, bool]] = []
+    waits: list[list[str]] = []
 
     class FakeRay:
         def __init__(self, left: list[str] | None) -> None:
@@ -420,12 +421,14 @@ def test_ray_cancel_interrupts_every_task_and_forces_only_those_left() -> None:
 
         def wait(self, refs: list[str], num_returns: int, timeout: float) -> tuple[list, list]:
             assert num_returns == len(refs) and timeout == parallel.RAY_CANCEL_WAIT_S
+            waits.append(list(refs))
             if self.left is None:
                 raise RuntimeError("ray is gone")
             return [r for r in refs if r not in self.left], self.left
 
     parallel._ray_cancel(FakeRay(["b", "c"]), ["a", "b", "c"])
-    assert calls == [("a", False), ("b", False), ("c", False), ("b", True), ("c", True)]
+    assert calls == [("a", False), ("b", False), ("c", False)]
+    assert waits == [["a", "b", "c"]]
     calls.clear()
     parallel._ray_cancel(FakeRay(None), ["a", "b", "c"])
     assert calls == [("a", False), ("b", False), ("c", False)]
