@@ -230,7 +230,12 @@ def test_delete_stops_a_long_step_at_its_next_step(server: Server) -> None:
     done = int(err.message.split("deleted after ")[1].split()[0])
     assert 50 <= done < 10_000 and "of the 10000 steps asked" in err.message
     assert gone["step"] == done  # nothing ran after the interrupted step
-    assert [f["step"] for f in frames] == list(range(1, done + 1))  # every frame up to there
+    # every frame up to there, but for those a subscriber that fell behind lost once the
+    # delete began (it waits for nobody: the frames the worker had sent ahead drop the
+    # oldest of a full queue), each of them counted in "dropped" (CI, 2026-12-25: 30)
+    steps = [f["step"] for f in frames]
+    assert steps == sorted(set(steps)) and steps[-1] == done
+    assert len(steps) + frames[-1]["dropped"] == done
     summary = json.loads((Path(gone["run_dir"]) / "summary.json").read_text())
     assert summary["steps"] == done
 
