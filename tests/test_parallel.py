@@ -155,9 +155,9 @@ def test_ctrl_c_in_the_parent_interrupts_the_jobs_and_reaps_the_workers() -> Non
         # show the KeyboardInterrupt Python raises before its handler is installed (in any
         # module it was importing, cut short when the pool stops it), but never a traceback
         # through a job or through the parent's script (whose lines past the first: the
-        # workers' bootstrap is a one-line -c)
+        # workers' bootstrap is a one-line -c; line 0 is namedtuple's eval, in an import)
         assert "_run_job" not in err, err
-        assert not re.search(r'File "<string>", line (?!1,)\d+', err), err
+        assert not re.search(r'File "<string>", line (?:[2-9]|[1-9]\d+),', err), err
         assert proc.returncode == 0
         _assert_reaped(sid)
     finally:
