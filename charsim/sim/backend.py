@@ -179,6 +179,10 @@ class Connection:
         proc = getattr(self.api, "_process", None) if self.backend == "traci" else None
         try:
             if proc is not None:
+                # traci's close waits for SUMO's answer, which in a co-simulation comes only
+                # in this client's turn (the others may be slow, or gone): bounded, as SUMO
+                # is stopped below anyway
+                self.api._socket.settimeout(1.0)
                 self.api.close(wait=False)  # we wait below, with a timeout
             else:
                 self.api.close()
