@@ -137,6 +137,20 @@ class Session:
         if attach is not None:
             attach(self)
 
+    @property
+    def warnings(self) -> list[str]:
+        """What may make this run's numbers mean less than they seem, one line each: the
+        network's (no roundabout, unreachable entries), then the controller's and each
+        hook's ``warnings(cfg)`` (a character box or an observer noise other than the one a
+        model was trained on). ``charsim run`` prints them; ``summary.json`` and the
+        service's session keep them."""
+        out = list(self.world.net_info.warnings)
+        for part in (self.controller, *self.hooks.values()):
+            fn = getattr(part, "warnings", None)
+            if callable(fn):
+                out.extend(fn(self.cfg))
+        return out
+
     def start(self) -> Session:
         if self._closed:  # its SUMO is gone and its records may be saved: no second life
             raise SimulationError("this session is closed (its SUMO was stopped); build a new "
@@ -494,6 +508,7 @@ class Session:
             "mean_speed_controlled_mps": (self._speed_sum / self._speed_n) if self._speed_n else None,
             "obs_names": list(spaces.OBS_NAMES),
             "action_names": list(spaces.ACTION_NAMES),
+            "warnings": self.warnings,
         }
         for name, hook in self.hooks.items():
             fn = getattr(hook, "summary", None)

@@ -18,6 +18,7 @@ from charsim.cli.common import (
     interrupted,
     on_interrupt,
     record_to_free,
+    warn,
 )
 
 
@@ -68,6 +69,8 @@ def register(app: typer.Typer) -> None:
             console.print(f"attach: SUMO steps {info['sumo_step_length_s']:g} s, observing every "
                           f"{info['stride']} step(s) (0.1 s) on {escape(info['net'])}",
                           highlight=False)
+        for w in session.warnings:  # e.g. a network without a roundabout, an IIN's other noise
+            warn(w)
         ended = "steps"
         try:
             out_dir = record_to_free(session, out_dir, out is not None, overwrite)

@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
             console.print(f"co-simulation: SUMO on port {sim.traci_port} waits up to "
                           f"{sim.client_timeout:g} s for {sim.num_clients - 1} other TraCI "
                           f"client(s); charsim is order {sim.order}", highlight=False)
-        for w in session.world.net_info.warnings:  # e.g. no roundabout: the ring features are 0
+        for w in session.warnings:  # no roundabout; characters or noise the models never met
             warn(w)
         live_view = session.hooks.get("inference") is not None
         try:

@@ -206,3 +206,25 @@ def test_only_the_controls_of_the_sessions_mode(server: Server, client: Client, 
     _until(driver, lambda d: int(d.find_element(By.ID, "stepno").text) >= 10)
     assert client.state(sids["lockstep"])["step"] == 10
 
+
+
+# ---------------------------------------------------------------------- warnings
+def test_the_view_shows_the_sessions_warnings(server: Server, client: Client, driver: Any) -> None:
+    """A session whose observer is noisier than the shipped IIN was trained for says so over
+    HTTP and in its view; a session as shipped shows no warning."""
+    from selenium.webdriver.common.by import By
+
+    noisy = client.create("default", overrides={**SMALL, "observer.noise": 0.1})
+    plain = client.create("default", overrides=SMALL)
+    assert plain["warnings"] == []
+    assert len(noisy["warnings"]) == 1
+    assert noisy["warnings"][0].startswith("observer noise 0.1, but the IIN was trained at noise 0:")
+    assert client.state(noisy["id"])["warnings"] == noisy["warnings"]
+
+    _view(driver, server, noisy["id"])
+    _until(driver, lambda d: d.find_element(By.ID, "warnings").is_displayed())
+    items = [li.text for li in driver.find_elements(By.CSS_SELECTOR, "#warnings li")]
+    assert items == ["warning: " + noisy["warnings"][0]]
+    _view(driver, server, plain["id"])
+    assert not driver.find_element(By.ID, "warnings").is_displayed()
+    assert driver.find_elements(By.CSS_SELECTOR, "#warnings li") == []

@@ -107,6 +107,19 @@ class CharacterSpace:
             return float(ends.min()), float(ends.max())
         return self.sigma_low, self.sigma_high
 
+    def box_text(self) -> str:
+        """The box in words: ``c_mu in [low, high], c_sigma in [s0, s1]``."""
+        s0, s1 = self.sigma_range()
+        return f"c_mu in [{self.low:g}, {self.high:g}], c_sigma in [{s0:g}, {s1:g}]"
+
+    def beyond(self, trained: CharacterSpace, tol: float = 1e-6) -> bool:
+        """Whether this space reaches outside the box of ``trained`` (the space a model was
+        trained on): a wider ``c_mu`` range or a larger ``c_sigma``. A smaller ``c_sigma``
+        than the trained one's least is not beyond it (a deterministic character is the
+        limit of a narrow one)."""
+        return (self.low < trained.low - tol or self.high > trained.high + tol
+                or self.sigma_range()[1] > trained.sigma_range()[1] + tol)
+
     @cached_property
     def _centre(self) -> tuple[FloatArray, FloatArray]:
         mu = np.full(self.n, 0.5 * (self.low + self.high))

@@ -142,6 +142,32 @@ class LiveInference:
                    box=(cfg.character.low, cfg.character.high), precision=inf.precision)
 
     # ------------------------------------------------------------------ the session's calls
+    def warnings(self, cfg: ScenarioConfig) -> list[str]:
+        """What makes the estimates of this run mean less than the IIN's card says, one
+        line each: the scenario's characters reaching outside the box the IIN estimates in
+        (or of another family), an observer noise other than the one it was trained at."""
+        out = []
+        mine, trained = cfg.character.space(), self.net.spec.space()
+        what = None
+        if mine.family != trained.family:
+            what = (f"are {mine.family} ({mine.box_text()}), and the IIN was trained on "
+                    f"{trained.family} ones ({trained.box_text()})")
+        elif mine.beyond(trained):
+            what = (f"({mine.box_text()}) reach outside the box the IIN was trained on "
+                    f"({trained.box_text()}), where its estimates lie")
+        if what is not None:
+            out.append(f"the scenario's characters {what}: its accuracy here means less than "
+                       "its card's")
+        noise = getattr(self.net, "trained_noise", None)
+        here = (self.observer.sigma_obs, self.observer.sigma_act)
+        if noise is not None and any(abs(a - b) > 1e-9 for a, b in zip(here, noise)):
+            def text(v: tuple[float, float]) -> str:
+                return f"{v[0]:g}" if v[0] == v[1] else f"{v[0]:g} (actions {v[1]:g})"
+            out.append(f"observer noise {text(here)}, but the IIN was trained at noise "
+                       f"{text(noise)}: its accuracy at another noise can be far below its "
+                       "card's (give inference.model, --iin, a net trained at this noise)")
+        return out
+
     def estimate_columns(self) -> list[str]:
         return schema.estimate_columns(self.net.n, kind=True)
 

@@ -429,8 +429,32 @@ def load_iin(path: str | Path) -> IINNet:
     except (RuntimeError, KeyError) as exc:
         raise ModelError(f"IIN model '{f}' does not match its own spec: {str(exc).splitlines()[0]}") from None
     net.extra = blob.get("extra", {})  # type: ignore[attr-defined]
+    net.trained_noise = trained_noise(f)  # type: ignore[attr-defined]
     net.eval()
     return net
+
+
+def trained_noise(model_file: str | Path) -> tuple[float, float] | None:
+    """The observer noise (on observations, on actions) an IIN was trained at, from the
+    files beside its ``iin.pt``: ``train.yaml`` (what ``charsim train iin`` writes) or a
+    model card's ``card.json`` (its ``train_config``); ``None`` where neither says."""
+    import json
+
+    import yaml
+
+    d = Path(model_file).parent
+    for name, read in (("train.yaml", yaml.safe_load),
+                       ("card.json", lambda t: (json.loads(t) or {}).get("train_config"))):
+        try:
+            conf = read((d / name).read_text())
+        except (OSError, ValueError, yaml.YAMLError, AttributeError):
+            continue
+        if not isinstance(conf, dict) or not isinstance(conf.get("noise"), int | float):
+            continue
+        obs = float(conf["noise"])
+        act = conf.get("noise_action")
+        return obs, (float(act) if isinstance(act, int | float) else obs)
+    return None
 
 
 def check_compatible(net: IINNet, obs_dim: int, act_dim: int, source: str = "data") -> None:

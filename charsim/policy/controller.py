@@ -4,14 +4,18 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from charsim import spaces
+from charsim.character import CharacterSpace
 from charsim.errors import ModelError
 from charsim.io import not_there
 from charsim.types import Observation
+
+if TYPE_CHECKING:
+    from charsim.config import ScenarioConfig
 
 SHIPPED_POLICY = "policy.zip"
 
@@ -80,6 +84,23 @@ class PolicyController:
 
     def reset(self, seed: int) -> None:
         pass
+
+    def character_space(self) -> CharacterSpace:
+        """The character box the policy was trained on, from the bounds of its character
+        inputs (the last 2N of its observation space: c_mu, then c_sigma)."""
+        n = (len(self._low) - spaces.OBS_DIM) // 2
+        return CharacterSpace(n=n, low=float(self._low[-2 * n]), high=float(self._high[-2 * n]),
+                              sigma_high=float(self._high[-1]))
+
+    def warnings(self, cfg: ScenarioConfig) -> list[str]:
+        """One line if the scenario's characters reach outside the box the policy was
+        trained on (it sees them clipped to that box)."""
+        mine, trained = cfg.character.space(), self.character_space()
+        if not mine.beyond(trained):
+            return []
+        return [(f"the scenario's characters ({mine.box_text()}) reach outside the box the "
+                 f"policy was trained on ({trained.box_text()}): it drives a character beyond "
+                 "that box as if it were at the box's edge")]
 
     def inputs(self, ob: Observation) -> np.ndarray:
         """The policy input rows: o_t followed by the character inputs, clipped to the space."""

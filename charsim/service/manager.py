@@ -245,6 +245,7 @@ class SessionHandle:
         self.error: str | None = None
         self.created = time.time()
         self.total_steps = int(cfg.get("sim", {}).get("steps", 0))
+        self.warnings: list[str] = []  # the session's (Session.warnings), once it is ready
         self.status: dict[str, Any] = {"step": 0, "time": 0.0, "counts": {}, "lag_s": None,
                                        "steps_per_s": None}
         self.subs: list[Subscriber] = []
@@ -353,6 +354,7 @@ class SessionHandle:
         elif kind == "ready":
             self.worker_pid = msg[1].get("pid")
             self.total_steps = int(msg[1]["total_steps"])
+            self.warnings = [str(w) for w in msg[1].get("warnings", ())]
             if self.state == "starting":
                 self.state = "ready" if self.mode == "lockstep" else "paused"
         elif kind == "finished":
@@ -505,7 +507,7 @@ class SessionHandle:
             "lag_s": st.get("lag_s") if self.mode == "realtime" else None,
             "steps_per_s": st.get("steps_per_s"), "subscribers": len(self.subs),
             "run_dir": str(self.run_dir), "worker_pid": self.worker_pid, "error": self.error,
-            "created": self.created,
+            "warnings": list(self.warnings), "created": self.created,
         }
 
 

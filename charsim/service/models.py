@@ -88,6 +88,10 @@ class SessionOut(_Out):
     worker_pid: int | None = Field(None, description="process id of the session's worker "
                                    "(on its own host with the ray backend)")
     error: str | None = None
+    warnings: list[str] = Field(
+        default_factory=list, description="once ready: what may make the session's numbers "
+        "mean less than they seem (a network without a roundabout, characters or an observer "
+        "noise other than the models were trained on), one line each")
     created: float = Field(description="[s] Unix time the session was created")
 
 

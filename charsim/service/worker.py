@@ -104,7 +104,8 @@ class SessionWorker:
         # finalised): a worker that is killed loses at most the last chunk
         self.session.record_to(self.run_dir, overwrite=True, in_place=True)
         self.session.start()
-        self.emit(("ready", {"total_steps": int(cfg.sim.steps), "pid": os.getpid()}))
+        self.emit(("ready", {"total_steps": int(cfg.sim.steps), "pid": os.getpid(),
+                             "warnings": self.session.warnings}))
         self.emit(("status", self.status()))
 
     def finalise(self) -> None:

@@ -138,6 +138,16 @@ async function waitReady() {
   }
 }
 
+// the session's warnings (characters or noise its models were not trained on, a network
+// without a roundabout): its numbers mean less than they seem
+function showWarnings(list) {
+  const ul = document.getElementById("warnings");
+  ul.replaceChildren(...(list || []).map((w) => {
+    const li = document.createElement("li"); li.textContent = "warning: " + w; return li;
+  }));
+  ul.hidden = !ul.children.length;
+}
+
 async function main() {
   document.getElementById("home").href = withToken("/");
   for (const op of ["run", "pause"]) document.getElementById(op).onclick = () => act("POST", op);
@@ -149,6 +159,7 @@ async function main() {
   };
   try {
     const s = await waitReady();
+    showWarnings(s.warnings);
     for (const id of CONTROLS[s.mode] || []) document.getElementById(id).hidden = false;
     if (TERMINAL.includes(s.state)) {  // ended before the page opened: its last state only
       end(s.state, s.error);
