@@ -8,7 +8,7 @@ import typer
 from rich.markup import escape
 
 from charsim import schema
-from charsim.cli.common import console, errors_to_exit
+from charsim.cli.common import console, errors_to_exit, warn
 
 
 def register(app: typer.Typer) -> None:
@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
         from charsim.errors import ConfigError
         from charsim.iin.data import read_pairs
         from charsim.iin.infer import infer_frame
-        from charsim.iin.model import load_iin, shipped_iin_path
+        from charsim.iin.model import load_iin, noise_warning, shipped_iin_path
         from charsim.io import check_out_file, write_parquet
 
         if noise < 0:
@@ -55,6 +55,10 @@ def register(app: typer.Typer) -> None:
                               "reads its estimate from its latest output (readout 'last', as the "
                               "shipped LSTM); leave --window out, or give a --model with readout "
                               "'mean'")
+        other = noise_warning(net, noise, noise if noise_action is None else noise_action,
+                              "--model")
+        if other is not None:
+            warn(other)
         ts = read_pairs(data)
         df = infer_frame(net, ts, noise=noise, noise_action=noise_action, seed=seed, window=window)
         write_parquet(out, df)

@@ -75,7 +75,7 @@ def test_another_family_warns_for_the_iin() -> None:
 def test_a_noisier_observer_warns() -> None:
     assert _warnings(observer__noise=0.1) == [
         ("observer noise 0.1, but the IIN was trained at noise 0: its accuracy at another noise "
-         "can be far below its card's (give inference.model, --iin, a net trained at this noise)")]
+         "can be far below its card's (give inference.model (--iin) a net trained at this noise)")]
     w = _warnings(observer__noise=0.0, observer__noise_action=0.05)
     assert len(w) == 1 and w[0].startswith("observer noise 0 (actions 0.05), but the IIN was "
                                            "trained at noise 0:")
@@ -129,3 +129,17 @@ def test_run_prints_them_and_keeps_them_in_the_summary(tmp_path: Path) -> None:
     res = invoke("run", "--steps", "10", "-q", "--out", str(tmp_path / "plain"))
     assert res.exit_code == 0 and "warning" not in stderr_of(res)
     assert json.loads((tmp_path / "plain" / "summary.json").read_text())["warnings"] == []
+
+
+def test_infer_warns_off_the_training_noise(trained: dict, tmp_path: Path) -> None:
+    """``charsim infer`` adds ``--noise`` to a dataset's exact pairs: the same check, against
+    the noise ``charsim train iin`` wrote to the model's train.yaml (0.02 here)."""
+    args = ["infer", "--model", str(trained["out"]), "--data", str(trained["data"])]
+    res = invoke(*args, "--out", str(tmp_path / "a.parquet"), "--noise", "0.02")
+    assert res.exit_code == 0, res.output
+    assert "warning" not in stderr_of(res)
+    res = invoke(*args, "--out", str(tmp_path / "b.parquet"))
+    assert res.exit_code == 0, res.output
+    assert ("warning: observer noise 0, but the IIN was trained at noise 0.02: its accuracy at "
+            "another noise can be far below its card's (give --model a net trained at this "
+            "noise)") in " ".join(stderr_of(res).split())

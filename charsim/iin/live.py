@@ -30,7 +30,13 @@ import pandas as pd
 from charsim import schema
 from charsim.config import ScenarioConfig
 from charsim.errors import ConfigError
-from charsim.iin.model import IINNet, check_compatible, load_iin, shipped_iin_path
+from charsim.iin.model import (
+    IINNet,
+    check_compatible,
+    load_iin,
+    noise_warning,
+    shipped_iin_path,
+)
 from charsim.iin.online import OnlineIIN
 from charsim.observer import ObservedPairs, Observer
 
@@ -158,14 +164,10 @@ class LiveInference:
         if what is not None:
             out.append(f"the scenario's characters {what}: its accuracy here means less than "
                        "its card's")
-        noise = getattr(self.net, "trained_noise", None)
-        here = (self.observer.sigma_obs, self.observer.sigma_act)
-        if noise is not None and any(abs(a - b) > 1e-9 for a, b in zip(here, noise)):
-            def text(v: tuple[float, float]) -> str:
-                return f"{v[0]:g}" if v[0] == v[1] else f"{v[0]:g} (actions {v[1]:g})"
-            out.append(f"observer noise {text(here)}, but the IIN was trained at noise "
-                       f"{text(noise)}: its accuracy at another noise can be far below its "
-                       "card's (give inference.model, --iin, a net trained at this noise)")
+        other = noise_warning(self.net, self.observer.sigma_obs, self.observer.sigma_act,
+                              "inference.model (--iin)")
+        if other is not None:
+            out.append(other)
         return out
 
     def estimate_columns(self) -> list[str]:

@@ -434,6 +434,23 @@ def load_iin(path: str | Path) -> IINNet:
     return net
 
 
+def noise_warning(net: IINNet, sigma_obs: float, sigma_act: float, option: str) -> str | None:
+    """One line if the pairs' noise (``sigma_obs``, ``sigma_act``) is not the noise ``net``
+    was trained at (when its files say it: :func:`trained_noise`); ``option``: where the
+    user names another net."""
+    noise = getattr(net, "trained_noise", None)
+    here = (float(sigma_obs), float(sigma_act))
+    if noise is None or all(abs(a - b) <= 1e-9 for a, b in zip(here, noise)):
+        return None
+
+    def text(v: tuple[float, float]) -> str:
+        return f"{v[0]:g}" if v[0] == v[1] else f"{v[0]:g} (actions {v[1]:g})"
+
+    return (f"observer noise {text(here)}, but the IIN was trained at noise {text(noise)}: its "
+            f"accuracy at another noise can be far below its card's (give {option} a net "
+            "trained at this noise)")
+
+
 def trained_noise(model_file: str | Path) -> tuple[float, float] | None:
     """The observer noise (on observations, on actions) an IIN was trained at, from the
     files beside its ``iin.pt``: ``train.yaml`` (what ``charsim train iin`` writes) or a
