@@ -40,8 +40,25 @@ class Controller(Protocol):
 CONTROLLERS: Registry[Callable[..., Controller]] = Registry("controller")
 
 
+class CharacterBlind:
+    """A controller that does not drive by the vehicles' characters (every shipped one but
+    the policy): with inference on, its :meth:`warnings` says the accuracy against those
+    characters measures nothing. A controller may also have ``warnings(cfg)`` of its own
+    (:attr:`Session.warnings <charsim.session.Session.warnings>`)."""
+
+    name: str
+
+    def warnings(self, cfg: Any) -> list[str]:
+        d = cfg.demand
+        controls = d.controlled_count > 0 if d.controlled_count is not None else d.controlled_share > 0
+        if not (cfg.inference.enabled and controls):  # attach, replay: no characters to read
+            return []
+        return [(f"controller '{self.name}' does not drive by the vehicles' characters: the "
+                 "inference accuracy against them measures nothing ('policy' does)")]
+
+
 @CONTROLLERS.register("sumo")
-class SumoController:
+class SumoController(CharacterBlind):
     """SUMO's car-following and lane-change models drive (observation only)."""
 
     name = "sumo"
@@ -55,7 +72,7 @@ class SumoController:
 
 
 @CONTROLLERS.register("keep")
-class KeepController:
+class KeepController(CharacterBlind):
     """Hold speed and lane."""
 
     name = "keep"
@@ -69,7 +86,7 @@ class KeepController:
 
 
 @CONTROLLERS.register("random")
-class RandomController:
+class RandomController(CharacterBlind):
     """Uniform random actions (seeded from the root seed)."""
 
     name = "random"
@@ -86,7 +103,7 @@ class RandomController:
 
 
 @CONTROLLERS.register("idm")
-class IdmController:
+class IdmController(CharacterBlind):
     """Intelligent Driver Model (Treiber et al. 2000) computed from the observation.
 
     a = a_max [1 - (v/v0)^4 - (s*/s)^2],  s* = s0 + v T + v (v - v_lead) / (2 sqrt(a_max b)).

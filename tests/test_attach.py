@@ -21,7 +21,7 @@ import pytest
 
 from charsim import schema
 from tests.procs import finish, spawn, wait_for
-from tests.test_cosim import LOAD_S, assert_no_sumo, error_lines, free_port, sumo_on
+from tests.test_cosim import LOAD_S, assert_no_sumo, error_lines, free_port
 
 DRIVER = Path(__file__).with_name("attach_driver.py")
 
@@ -156,14 +156,18 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
         rc, o, e = finish(proc, timeout=60)
         assert rc == 143, (o, e)
         assert e.strip().splitlines()[-1].startswith("interrupted (SIGTERM): left SUMO"), e
-        assert sumo.poll() is None and sumo_on(port)  # someone else's SUMO runs on
-        assert drv.wait(timeout=300) == 0  # and its owner finishes
+        # someone else's SUMO runs on and its owner finishes (on a loaded machine it may
+        # have done so before charsim has written its directory and exited)
+        assert drv.wait(timeout=300) == 0
         assert sumo.wait(timeout=30) == 0
     finally:
         stop(drv, sumo)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["attach"]["ended"] == "SIGTERM" and summary["complete"] is True
-    assert summary["steps"] > 0
+    # the owner made all its steps, the later ones after charsim had left
+    driven = json.loads(log.read_text())
+    assert driven["steps"] == 10000 and not driven["ended_by_sumo"]
+    assert 0 < summary["steps"] < 10000
     assert len(pd.read_parquet(out / "estimates.parquet")) > 0
     assert not (tmp_path / "run.partial").exists()
     assert_no_sumo(port)

@@ -143,3 +143,15 @@ def test_infer_warns_off_the_training_noise(trained: dict, tmp_path: Path) -> No
     assert ("warning: observer noise 0, but the IIN was trained at noise 0.02: its accuracy at "
             "another noise can be far below its card's (give --model a net trained at this "
             "noise)") in " ".join(stderr_of(res).split())
+
+
+@pytest.mark.parametrize("controller", ["sumo", "keep", "random", "idm"])
+def test_a_controller_blind_to_the_characters_warns(controller: str) -> None:
+    """Its vehicles have characters, but nothing drives by them: the accuracy printed
+    against them (0.83 against the prior's 0.91 for `random` in a minute) measures nothing."""
+    assert _warnings(control__controller=controller) == [
+        (f"controller '{controller}' does not drive by the vehicles' characters: the inference "
+         "accuracy against them measures nothing ('policy' does)")]
+    assert _warnings(control__controller=controller, inference__enabled=False) == []
+    assert _warnings(control__controller=controller, demand__controlled_share=0.0) == []
+    assert _warnings(control__controller=controller, demand__controlled_count=0) == []
