@@ -155,3 +155,15 @@ def test_a_controller_blind_to_the_characters_warns(controller: str) -> None:
     assert _warnings(control__controller=controller, inference__enabled=False) == []
     assert _warnings(control__controller=controller, demand__controlled_share=0.0) == []
     assert _warnings(control__controller=controller, demand__controlled_count=0) == []
+
+
+def test_a_sweeps_summary_names_the_iins_training_noise(tmp_path: Path) -> None:
+    """SUMMARY.md's IIN line says the noise it was trained at, beside the sweep's noises."""
+    from charsim.evaluation.sweep.report import _trained_at
+
+    assert _trained_at(None) == " (trained at observer noise 0)"  # the shipped LSTM's card
+    d = _iin_copy(tmp_path)
+    assert _trained_at(str(d)) == ""  # nothing beside it says
+    (d / "train.yaml").write_text("noise: 0.1\nnoise_action: 0.05\n")
+    assert _trained_at(str(d)) == " (trained at observer noise 0.1, actions 0.05)"
+    assert _trained_at(str(tmp_path / "gone")) == ""

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from charsim import io
-from charsim.errors import ConfigError
+from charsim.errors import ConfigError, ModelError
 from charsim.evaluation.sweep.cells import number_label
 from charsim.evaluation.sweep.store import CELLS_DIR, QUANTILE_COLUMNS, RESULT_COLUMNS, SPEC_FILE
 
@@ -165,6 +165,21 @@ def _md_table(df: pd.DataFrame, digits: dict[str, int] | None = None) -> str:
     return "\n".join([head, sep, *body])
 
 
+def _trained_at(iin: str | None) -> str:
+    """`` (trained at observer noise 0)``, where the IIN's files say (its accuracy at other
+    noises can be far below its card's); else nothing."""
+    from charsim.iin.model import resolve_model_path, shipped_iin_path, trained_noise
+
+    try:
+        noise = trained_noise(resolve_model_path(iin if iin else shipped_iin_path("lstm")))
+    except ModelError:  # the IIN is gone since the sweep ran
+        return ""
+    if noise is None:
+        return ""
+    act = "" if noise[1] == noise[0] else f", actions {noise[1]:g}"
+    return f" (trained at observer noise {noise[0]:g}{act})"
+
+
 def summary_markdown(results: pd.DataFrame, quantiles: pd.DataFrame, record: dict[str, Any],
                      plots: Sequence[str] = ()) -> str:
     """The ``SUMMARY.md`` text of a sweep."""
@@ -180,7 +195,8 @@ def summary_markdown(results: pd.DataFrame, quantiles: pd.DataFrame, record: dic
               f"- scenario: {spec['scenario']}; steps per cell: "
               f"{sim['steps']} x {sim['step_length']:g} s;"
               f" warm-up {spec['warmup_s']:g} s",
-              f"- policy: {spec['policy'] or 'shipped'}; IIN: {spec['iin'] or 'shipped LSTM'}; "
+              f"- policy: {spec['policy'] or 'shipped'}; IIN: {spec['iin'] or 'shipped LSTM'}"
+              f"{_trained_at(spec['iin'])}; "
               f"accuracy over vehicles observed >= {spec['min_steps']} steps", ""]
     if results.empty:
         return "\n".join(lines + ["No cell has finished yet.", ""])
