@@ -91,15 +91,21 @@ class Client:
     # ------------------------------------------------------------------ sessions
     def create(self, scenario: str | dict[str, Any] = "default",
                overrides: dict[str, Any] | None = None, mode: str = "lockstep",
-               realtime_factor: float = 1.0, wait: bool = True, timeout: float = 300.0) -> dict[str, Any]:
+               realtime_factor: float = 1.0, wait: bool = True, timeout: float = 300.0,
+               attach: dict[str, Any] | None = None) -> dict[str, Any]:
         """Start a session and make it the current one; with ``wait`` until it is ready.
+        ``attach`` (``{"port": 8873, "host": ..., "order": 2, ...}``): join that SUMO instead
+        of running a scenario.
 
         Raises:
             ServiceError: 422 for a bad scenario field, 503 when every slot is in use; a
                 session that fails while starting raises with its reason.
         """
-        s = self._call("POST", "/v1/sessions", {"scenario": scenario, "overrides": overrides or {},
-                                                "mode": mode, "realtime_factor": realtime_factor})
+        body: dict[str, Any] = {"scenario": scenario, "overrides": overrides or {}, "mode": mode,
+                                "realtime_factor": realtime_factor}
+        if attach is not None:
+            body["attach"] = attach
+        s = self._call("POST", "/v1/sessions", body)
         self.session = s["id"]
         self._created.append(s["id"])
         if wait:

@@ -73,7 +73,7 @@ def register(app: typer.Typer) -> None:
         address: str | None = typer.Option(None, "--address", help="Ray cluster address for --backend ray [default: a local instance]."),
         stream_timeout: float = typer.Option(STREAM_TIMEOUT_S, "--stream-timeout", help="[s] How long a lockstep session waits for a stream client that reads nothing; then that client is dropped."),
         keep_ended: int = typer.Option(KEEP_ENDED, "--keep-ended", help="Closed and failed sessions still listed; the longest ended beyond these are forgotten (their run directories stay)."),
-        allow_cosim: bool = typer.Option(False, "--allow-cosim", help="On a non-loopback --host, take co-simulation sessions (sim.num_clients > 1): their SUMO waits for TraCI clients on every interface, without auth. Always on for a loopback host."),
+        allow_cosim: bool = typer.Option(False, "--allow-cosim", help="On a non-loopback --host, take co-simulation sessions (sim.num_clients > 1: their SUMO waits for TraCI clients on every interface, without auth) and attached ones (the server joins the SUMO at the host and port a client names). Always on for a loopback host."),
         log_level: str = typer.Option("warning", "--log-level", help="uvicorn log level (debug, info, warning, error)."),
     ) -> None:
         """Serve scenario sessions over HTTP + WebSocket, with a live web view.

@@ -66,7 +66,8 @@ class ServiceSettings:
         stream_timeout: how long a lockstep session waits for room at a stream client
             that reads nothing before it drops that client [s].
         allow_cosim: take sessions with ``sim.num_clients`` > 1 (their SUMO listens for
-            TraCI clients on every interface, without auth; SUMO has no bind address).
+            TraCI clients on every interface, without auth; SUMO has no bind address) and
+            attached sessions (the server joins any host and port a client names).
         keep_ended: closed and failed sessions still listed (the longest ended beyond
             these are forgotten; their run directories stay).
     """
@@ -192,6 +193,37 @@ def resolve_scenario(body: m.SessionCreate, allow_cosim: bool = True) -> dict[st
                                 "clients on every interface, without auth); start it with "
                                 "--allow-cosim to allow them", field=origin("sim.num_clients"))
     return cfg.model_dump(mode="json")
+
+
+ATTACH_NAME = "attach"
+"""The ``scenario`` of an attached session."""
+
+
+def resolve_attach(body: m.SessionCreate, allow_cosim: bool = True) -> dict[str, Any]:
+    """The worker's description of an attach request: ``{"name", "sim", "attach"}``, where
+    ``attach`` holds :func:`charsim.pipeline.attach_session`'s arguments.
+
+    Raises:
+        ServiceError: 422 naming ``attach`` (or ``scenario`` / ``overrides``, which an
+            attached session does not take).
+    """
+    a = body.attach
+    assert a is not None
+    if body.overrides or body.scenario != "default":
+        field = "overrides" if body.overrides else "scenario"
+        raise ServiceError(422, f"{field}: an attached session runs the scenario of the SUMO it "
+                                "joins; give attach alone (attach.model picks the IIN)",
+                           field=field)
+    if not allow_cosim:
+        raise ServiceError(422, "attach: this server makes no TraCI connections for its clients "
+                                "(it would join any host and port a client names); start it "
+                                "with --allow-cosim to allow them", field="attach")
+    from charsim.iin.model import shipped_iin_path
+
+    steps = a.steps if a.steps is not None else 2**31 - 1
+    return {"name": ATTACH_NAME, "sim": {"seed": 0, "steps": steps},
+            "attach": {"host": a.host, "port": a.port, "order": a.order, "steps": a.steps,
+                       "client_timeout": a.client_timeout, "model": str(shipped_iin_path(a.model))}}
 
 
 def _shipped_readout(name: str) -> str | None:
@@ -472,7 +504,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.post("/v1/sessions", status_code=201, response_model=m.SessionOut, tags=["sessions"])
     async def create_session(body: m.SessionCreate) -> dict[str, Any]:
         """Start a session (state ``starting`` until its worker has SUMO running)."""
-        cfg = resolve_scenario(body, allow_cosim=settings.allow_cosim)
+        cfg = (resolve_attach(body, allow_cosim=settings.allow_cosim) if body.attach is not None
+               else resolve_scenario(body, allow_cosim=settings.allow_cosim))
         h = await manager.create(cfg, body.mode, body.realtime_factor)
         return h.describe()
 

@@ -508,6 +508,8 @@ class SessionHandle:
             "steps_per_s": st.get("steps_per_s"), "subscribers": len(self.subs),
             "run_dir": str(self.run_dir), "worker_pid": self.worker_pid, "error": self.error,
             "warnings": list(self.warnings), "created": self.created,
+            "attach": ({k: self.cfg["attach"][k] for k in ("host", "port", "order")}
+                       if "attach" in self.cfg else None),
         }
 
 

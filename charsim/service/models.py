@@ -44,8 +44,23 @@ class HealthOut(_Out):
 
 
 # ------------------------------------------------------------------ sessions
+class AttachCreate(_Body):
+    """Join a SUMO someone else started, as ``charsim attach`` does."""
+
+    port: int = Field(ge=1, le=65535, description="the TraCI port that SUMO listens on "
+                      "(its --remote-port)")
+    host: str = Field("localhost", min_length=1, max_length=253, description="where SUMO runs")
+    order: int = Field(1, ge=1, description="charsim's client order (unique among SUMO's clients)")
+    steps: int | None = Field(None, ge=1, description="leave after this many observation steps "
+                              "(0.1 s each); null: when SUMO's traffic is over or SUMO ends")
+    client_timeout: float = Field(60.0, gt=0.0, le=3600.0, description="[s] longest wait for "
+                                  "SUMO to accept charsim (listening, all its clients there)")
+    model: Literal["lstm", "ff"] = Field("lstm", description="the shipped IIN to infer with")
+
+
 class SessionCreate(_Body):
-    """A new session: a shipped scenario by name or an inline scenario, plus overrides."""
+    """A new session: a shipped scenario by name or an inline scenario, plus overrides; or
+    (``attach``) one that joins a SUMO someone else started."""
 
     scenario: str | dict[str, Any] = Field(
         "default", description="name of a shipped scenario (default, dense, traci) or an inline "
@@ -56,6 +71,11 @@ class SessionCreate(_Body):
     realtime_factor: float = Field(
         1.0, ge=0.0, le=1000.0,
         description="realtime mode: simulated seconds per wall second; 0 = as fast as possible")
+    attach: AttachCreate | None = Field(
+        None, description="join this SUMO instead of running a scenario (no scenario or "
+        "overrides then): the session drives nothing and infers every vehicle there, never "
+        "stopping that SUMO; it steps as fast as SUMO's other clients let it (realtime with "
+        "factor 0, or lockstep)")
 
 
 class Counts(_Out):
@@ -88,6 +108,8 @@ class SessionOut(_Out):
     worker_pid: int | None = Field(None, description="process id of the session's worker "
                                    "(on its own host with the ray backend)")
     error: str | None = None
+    attach: dict[str, Any] | None = Field(
+        None, description="an attached session: the host, port and order it joined")
     warnings: list[str] = Field(
         default_factory=list, description="once ready: what may make the session's numbers "
         "mean less than they seem (a network without a roundabout, characters or an observer "

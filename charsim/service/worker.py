@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 import orjson
 
+from charsim.errors import SimulationLost
+
 log = logging.getLogger(__name__)
 
 Emit = Callable[[tuple], None]
@@ -91,27 +93,46 @@ class SessionWorker:
         self._frames: list[tuple[str, int]] = []  # built, not yet sent
         self._frames_t0 = 0.0  # when the oldest of them was built
         self._step_s = 0.0  # wall time of the last step [s]
+        self.lost = False  # attached: the SUMO it joined has ended
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """Build and start the session, mark the run directory incomplete, emit ``ready``."""
-        from charsim.config import build_config
-        from charsim.pipeline import build_session
+        """Build and start the session (or join someone else's SUMO: the ``attach`` entry
+        of the config), mark the run directory incomplete, emit ``ready``."""
+        a = self.cfg_dict.get("attach")
+        if a is not None:
+            from charsim.pipeline import attach_session
 
-        cfg = build_config(self.cfg_dict, source="session")
-        self.session = build_session(cfg)
+            self.session = attach_session(a["port"], host=a["host"], order=a["order"],
+                                          steps=a["steps"], timeout_s=a["client_timeout"],
+                                          model=a["model"])
+        else:
+            from charsim.config import build_config
+            from charsim.pipeline import build_session
+
+            self.session = build_session(build_config(self.cfg_dict, source="session"))
         # records stream into the run directory in chunks (marked INCOMPLETE until
         # finalised): a worker that is killed loses at most the last chunk
         self.session.record_to(self.run_dir, overwrite=True, in_place=True)
         self.session.start()
-        self.emit(("ready", {"total_steps": int(cfg.sim.steps), "pid": os.getpid(),
+        self.emit(("ready", {"total_steps": int(self.session.cfg.sim.steps), "pid": os.getpid(),
                              "warnings": self.session.warnings}))
         self.emit(("status", self.status()))
 
-    def finalise(self) -> None:
-        """Write the run directory (the same files as ``charsim run``); idempotent."""
+    @property
+    def attached(self) -> dict[str, Any] | None:
+        """The ``attach`` entry of ``summary.json`` of an attached session (else None)."""
+        hook = self.session.hooks.get("attach") if self.session is not None else None
+        return getattr(hook, "info", None)
+
+    def finalise(self, ended: str | None = None) -> None:
+        """Write the run directory (the same files as ``charsim run``); idempotent.
+        ``ended``: why an attached session left (its ``attach.ended``)."""
         if self.done or self.session is None:
             return
+        info = self.attached
+        if info is not None and info.get("ended") is None:
+            info["ended"] = ended or ("empty" if self.session.world.sumo_empty else "steps")
         # what the API may still ask once SUMO is left (save leaves it first)
         self._final = (self.status(), self.frame(), self.vehicles())
         self.session.save(complete=True)  # a session ends where its client ends it
@@ -120,7 +141,7 @@ class SessionWorker:
     def close(self) -> None:
         if self.session is not None:
             try:
-                self.finalise()
+                self.finalise("closed")
             finally:
                 self.session.close()
 
@@ -144,13 +165,15 @@ class SessionWorker:
         s = self.session
         w = s.world
         c = w.counts
+        gone = self.lost  # an attached session whose SUMO ended: nothing left to ask it
         now = time.perf_counter()
         self._rate.append((now, w.step_count))
         t0, k0 = self._rate[0]
         rate = (w.step_count - k0) / (now - t0) if now - t0 > 0.2 else None
         return {
             "step": int(w.step_count), "time": _r(w.time),
-            "counts": {"vehicles": w.vehicle_count(), "controlled": len(w.observe()),
+            "counts": {"vehicles": 0 if gone else w.vehicle_count(),
+                       "controlled": 0 if gone else len(w.observe()),
                        "inserted": c.inserted, "inserted_controlled": c.inserted_controlled,
                        "arrived": c.arrived, "collisions": c.collisions, "teleports": c.teleports},
             "lag_s": None if self.lag is None else _r(self.lag, 3),
@@ -170,6 +193,8 @@ class SessionWorker:
         """
         if self.done and self._final is not None:
             return self._final[1]
+        if self.lost:
+            return self._empty()
         snap = self.session.world.snapshot()
         ids = snap.ids
         live = self.session.hooks.get("inference")
@@ -197,9 +222,17 @@ class SessionWorker:
         return {"step": snap.step, "time": _r(snap.time), "vehicles": vehicles, "events": events,
                 "wall_time": time.time()}
 
+    def _empty(self) -> dict[str, Any]:
+        """The frame of a network that is gone (an attached session's SUMO ended)."""
+        w = self.session.world
+        return {"step": int(w.step_count), "time": _r(w.time), "vehicles": [], "events": [],
+                "wall_time": time.time()}
+
     def vehicles(self) -> dict[str, Any]:
         if self.done and self._final is not None:
             return self._final[2]
+        if self.lost:
+            return {k: v for k, v in self._empty().items() if k in ("step", "time", "vehicles")}
         w = self.session.world
         snap = w.snapshot()
         out = []
@@ -232,10 +265,15 @@ class SessionWorker:
         Returns the frame and its JSON text when one was built (``frame`` or subscribers).
         """
         t = time.perf_counter()
-        self.session.step()
+        try:
+            self.session.step()
+        except SimulationLost:
+            if self.attached is None:
+                raise
+            self.lost = True  # SUMO ended the simulation (or died): the session ends here
         self._step_s = time.perf_counter() - t
         out = None
-        if frame or self.subscribers:
+        if (frame or self.subscribers) and not self.lost:
             fr = self.frame()
             # encoded here, once: the server forwards the text to every subscriber as it is
             # (pickling a str costs nothing; the nested dict cost the server ~2 ms a frame)
@@ -246,10 +284,10 @@ class SessionWorker:
         if now - self._last_status >= STATUS_INTERVAL:
             self._last_status = now
             self.emit(("status", self.status()))
-        if self.session.finished:
+        if self.session.finished or self.lost:
             self.running = False
             self.flush()
-            self.finalise()
+            self.finalise("sumo" if self.lost else None)
             self.emit(("finished", self.status()))
         return out
 
