@@ -50,7 +50,8 @@ class CharacterBlind:
 
     def warnings(self, cfg: Any) -> list[str]:
         d = cfg.demand
-        controls = d.controlled_count > 0 if d.controlled_count is not None else d.controlled_share > 0
+        controls = (d.controlled_count > 0 if d.controlled_count is not None
+                    else d.controlled_share > 0)
         if not (cfg.inference.enabled and controls):  # attach, replay: no characters to read
             return []
         return [(f"controller '{self.name}' does not drive by the vehicles' characters: the "

@@ -68,8 +68,8 @@ def test_a_wider_sigma_or_a_negative_low_is_beyond_the_box() -> None:
 def test_another_family_warns_for_the_iin() -> None:
     w = _warnings(character__family="gamma", character__low=0.1)
     assert w == [("the scenario's characters are gamma (c_mu in [0.1, 1], c_sigma in [0, 0.2]), "
-                  "and the IIN was trained on truncnorm ones (c_mu in [0, 1], c_sigma in [0, 0.2]): "
-                  "its accuracy here means less than its card's")]
+                  "and the IIN was trained on truncnorm ones (c_mu in [0, 1], c_sigma in "
+                  "[0, 0.2]): its accuracy here means less than its card's")]
 
 
 def test_a_noisier_observer_warns() -> None:
@@ -114,7 +114,8 @@ def test_an_iin_trained_at_the_observers_noise_has_none(tmp_path: Path) -> None:
     (d / "train.yaml").write_text("noise: 0.1\n")
     assert _warnings(observer__noise=0.1, inference__model=str(d)) == []
     w = _warnings(observer__noise=0.0, inference__model=str(d))
-    assert len(w) == 1 and w[0].startswith("observer noise 0, but the IIN was trained at noise 0.1:")
+    assert len(w) == 1
+    assert w[0].startswith("observer noise 0, but the IIN was trained at noise 0.1:")
 
 
 def test_run_prints_them_and_keeps_them_in_the_summary(tmp_path: Path) -> None:
