@@ -139,3 +139,29 @@ def test_a_server_for_other_machines_attaches_only_when_allowed() -> None:
     cfg = resolve_attach(body, allow_cosim=True)
     assert cfg["attach"]["host"] == "sumo-box" and cfg["attach"]["order"] == 1
     assert Path(cfg["attach"]["model"]).exists()  # the shipped LSTM
+
+
+def test_an_attached_session_on_the_ray_backend(tmp_path: Path) -> None:
+    """The same session as a Ray actor: it joins, reads the owner's vehicles, and its
+    delete leaves the owner to finish."""
+    pytest.importorskip("ray", reason="needs Ray (the test extras)")
+    port = free_port()
+    log = tmp_path / "driver.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = driver(port, 800, log)
+    try:
+        (tmp_path / "srv").mkdir()
+        with serve(tmp_path / "srv", "--backend", "ray", "--max-sessions", "1") as srv:
+            with srv.client() as c:
+                s = c.create(attach={"port": port, "order": 2})
+                assert s["worker_pid"] not in (None, srv.proc.pid)
+                frame = c.step(200)["frame"]
+                assert frame["vehicles"] and {v["kind"] for v in frame["vehicles"]} == {"external"}
+                assert c.delete()["state"] == "closed"
+            assert drv.wait(timeout=300) == 0, drv.communicate()[1].decode()
+            assert json.loads(log.read_text())["steps"] == 800
+            assert sumo.wait(timeout=30) == 0
+            summary = json.loads((srv.runs / s["id"] / "summary.json").read_text())
+            assert summary["attach"]["ended"] == "closed" and summary["steps"] == 200
+    finally:
+        stop(drv, sumo)

@@ -218,7 +218,8 @@ def test_the_view_shows_the_sessions_warnings(server: Server, client: Client, dr
     plain = client.create("default", overrides=SMALL)
     assert plain["warnings"] == []
     assert len(noisy["warnings"]) == 1
-    assert noisy["warnings"][0].startswith("observer noise 0.1, but the IIN was trained at noise 0:")
+    assert noisy["warnings"][0].startswith(
+        "observer noise 0.1, but the IIN was trained at noise 0:")
     assert client.state(noisy["id"])["warnings"] == noisy["warnings"]
 
     _view(driver, server, noisy["id"])
@@ -228,3 +229,52 @@ def test_the_view_shows_the_sessions_warnings(server: Server, client: Client, dr
     _view(driver, server, plain["id"])
     assert not driver.find_element(By.ID, "warnings").is_displayed()
     assert driver.find_elements(By.CSS_SELECTOR, "#warnings li") == []
+
+
+# ---------------------------------------------------------------------- attach from the form
+def test_the_start_form_attaches_to_a_running_sumo(server: Server, client: Client, driver: Any,
+                                                    tmp_path: Any) -> None:
+    """"attach to a running SUMO" swaps steps and seed for host, port and order; the session
+    it starts joins that SUMO (realtime, factor 0: as fast as its owner steps), and its view
+    shows the owner's vehicles. The owner finishes its steps after the delete."""
+    import json
+
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    from tests.test_attach import driver as owner
+    from tests.test_attach import own_sumo, stop
+    from tests.test_cosim import free_port
+
+    port = free_port()
+    log = tmp_path / "owner.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = owner(port, 3000, log)
+    try:
+        driver.get(f"{server.url}/?token={TOKEN}")
+        assert driver.find_element(By.ID, "steps").is_displayed()
+        assert not driver.find_element(By.ID, "port").is_displayed()
+        Select(driver.find_element(By.ID, "scenario")).select_by_value("attach")
+        assert not driver.find_element(By.ID, "steps").is_displayed()
+        driver.find_element(By.ID, "port").send_keys(str(port))
+        factor = driver.find_element(By.ID, "factor")
+        factor.clear()
+        factor.send_keys("0")
+        driver.find_element(By.CSS_SELECTOR, "#start button[type=submit]").click()
+        _until(driver, lambda d: "/view" in d.current_url, timeout=60)
+        sid = driver.current_url.split("/sessions/")[1].split("/")[0]
+        _until(driver, lambda d: int(d.find_element(By.ID, "nveh").text) > 0, timeout=60)
+        # the table is rebuilt at every frame: its kinds read in one script
+        kinds = driver.execute_script(
+            "return [...document.querySelectorAll('#vehicles tbody tr')]"
+            ".map((tr) => tr.cells[1].textContent);")
+        assert kinds and set(kinds) == {"external"}, kinds
+        s = client.state(sid)
+        assert s["attach"] == {"host": "localhost", "port": port, "order": 2}
+        assert s["mode"] == "realtime" and s["state"] == "running"
+        assert client.delete(sid)["state"] == "closed"
+        assert drv.wait(timeout=300) == 0, drv.communicate()[1].decode()
+        assert json.loads(log.read_text())["steps"] == 3000
+        assert sumo.wait(timeout=30) == 0
+    finally:
+        stop(drv, sumo)

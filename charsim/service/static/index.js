@@ -60,18 +60,31 @@ async function refresh() {
   } catch (e) { if (msgFrom !== "action") setMsg(e.message, "list"); }
 }
 
+// "attach to a running SUMO" joins one someone else started (host, port, order) instead of a
+// scenario (steps, seed)
+const value = (id) => document.getElementById(id).value;
+function showFields() {
+  const attach = value("scenario") === "attach";
+  document.querySelector(".attach-only").hidden = !attach;
+  document.querySelector(".scenario-only").hidden = attach;
+}
+document.getElementById("scenario").addEventListener("change", showFields);
+showFields();
+
 document.getElementById("docs").href = "/docs";
 document.getElementById("start").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   setMsg("");
-  const mode = document.getElementById("mode").value;
+  const mode = value("mode");
+  const body = {mode, realtime_factor: Number(value("factor"))};
+  if (value("scenario") === "attach") {
+    body.attach = {host: value("host"), port: Number(value("port")), order: Number(value("order"))};
+  } else {
+    body.scenario = value("scenario");
+    body.overrides = {"sim.steps": Number(value("steps")), "sim.seed": Number(value("seed"))};
+  }
   try {
-    const s = await api("POST", "/v1/sessions", {
-      scenario: document.getElementById("scenario").value, mode,
-      realtime_factor: Number(document.getElementById("factor").value),
-      overrides: {"sim.steps": Number(document.getElementById("steps").value),
-                  "sim.seed": Number(document.getElementById("seed").value)},
-    });
+    const s = await api("POST", "/v1/sessions", body);
     location.href = withToken("/sessions/" + s.id + "/view" + (mode === "realtime" ? "?autorun=1" : ""));
   } catch (e) { setMsg(e.message, "action"); }
 });
