@@ -50,8 +50,11 @@ def own_sumo(tmp_path: Path, port: int, step_length: float,
                             start_new_session=True)
 
 
-def driver(port: int, steps: int, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(DRIVER), str(port), str(steps), str(log)],
+def driver(port: int, steps: int, log: Path, hold: tuple[int, float] | None = None) -> subprocess.Popen:
+    """SUMO's owner (tests/attach_driver.py); ``hold``: (after step, seconds) it holds the
+    lockstep, as a paused sumo-gui does."""
+    extra = [str(hold[0]), str(hold[1])] if hold else []
+    return subprocess.Popen([sys.executable, str(DRIVER), str(port), str(steps), str(log), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
@@ -170,6 +173,33 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
     assert 0 < summary["steps"] < 10000
     assert len(pd.read_parquet(out / "estimates.parquet")) > 0
     assert not (tmp_path / "run.partial").exists()
+    assert_no_sumo(port)
+
+
+def test_attach_sigterm_while_the_owner_holds_the_step_leaves_sumo_running(tmp_path: Path) -> None:
+    """The owner holds the lockstep (a paused sumo-gui) when charsim is stopped: charsim's
+    step and its close go unanswered. SUMO answers them once the owner goes on, and a
+    closed socket then killed it (SIGPIPE, every client's simulation with it). A small
+    process now holds charsim's end until SUMO closes it."""
+    port = free_port()
+    log = tmp_path / "driver.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = driver(port, 400, log, hold=(100, 8.0))
+    out = tmp_path / "run"
+    try:
+        proc = spawn(attach_args(port, out))
+        wait_for(lambda: Path(str(log) + ".held").exists(), LOAD_S, "the owner's hold", proc)
+        time.sleep(1.0)  # charsim's step 101 waits for the owner now
+        proc.send_signal(signal.SIGTERM)
+        rc, o, e = finish(proc, timeout=60)
+        assert rc == 143, (o, e)
+        assert drv.wait(timeout=120) == 0, drv.communicate()[1].decode()
+        assert json.loads(log.read_text())["steps"] == 400  # it ran on after the hold
+        assert sumo.wait(timeout=30) == 0
+    finally:
+        stop(drv, sumo)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["attach"]["ended"] == "SIGTERM" and summary["complete"] is True
     assert_no_sumo(port)
 
 

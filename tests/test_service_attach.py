@@ -10,9 +10,13 @@ order 2. That SUMO is never stopped by charsim: its owner finishes its steps.
 from __future__ import annotations
 
 import json
+import os
 import signal
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -165,3 +169,82 @@ def test_an_attached_session_on_the_ray_backend(tmp_path: Path) -> None:
             assert summary["attach"]["ended"] == "closed" and summary["steps"] == 200
     finally:
         stop(drv, sumo)
+
+
+def _held(tmp_path: Path, server: Server, hold_s: float) -> tuple[Any, ...]:
+    """A foreign SUMO whose owner holds the lockstep after its step 100 for ``hold_s``
+    seconds (a paused sumo-gui), an attached lockstep session asked for 1000 steps in a
+    thread of its own (it stops at step 100, held), and where that step request ended."""
+    port = free_port()
+    log = tmp_path / "driver.json"
+    sumo = own_sumo(tmp_path, port, 0.1)
+    drv = driver(port, 400, log, hold=(100, hold_s))
+    c = server.client()
+    s = c.create(attach={"port": port, "order": 2})
+    failed: list[ServiceError] = []
+
+    def step() -> None:
+        with server.client() as other:
+            try:
+                other.step(1000, session=s["id"])
+            except ServiceError as exc:
+                failed.append(exc)
+
+    t = threading.Thread(target=step, daemon=True)
+    t.start()
+    end = time.monotonic() + 60
+    while not Path(str(log) + ".held").exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    assert Path(str(log) + ".held").exists()
+    time.sleep(0.5)  # the session's step 101 waits for the owner now
+    return sumo, drv, log, c, s, t, failed
+
+
+def _owner_finished(drv: Any, sumo: Any, log: Path) -> None:
+    assert drv.wait(timeout=120) == 0, drv.communicate()[1].decode()
+    driven = json.loads(log.read_text())
+    assert driven["steps"] == 400 and not driven["ended_by_sumo"]  # it ran on after the hold
+    assert sumo.wait(timeout=30) == 0
+
+
+def test_a_delete_while_the_owner_holds_the_step_leaves_sumo_running(
+        server: Server, tmp_path: Path) -> None:
+    """The owner holds the lockstep for 20 s: the delete breaks the held step off after
+    2 s instead of waiting (60 s, then killing the worker, which made SUMO end the
+    simulation for every client), leaves SUMO and writes the run directory."""
+    sumo, drv, log, c, s, t, failed = _held(tmp_path, server, 20.0)
+    try:
+        t0 = time.monotonic()
+        closed = c.delete(s["id"])
+        took = time.monotonic() - t0
+        assert closed["state"] == "closed" and took < 15.0, took
+        t.join(30)
+        assert len(failed) == 1 and failed[0].status == 409
+        assert "held its step up" in failed[0].message
+        _owner_finished(drv, sumo, log)
+    finally:
+        c.close()
+        stop(drv, sumo)
+    summary = json.loads((server.runs / s["id"] / "summary.json").read_text())
+    assert summary["complete"] is True and summary["attach"]["ended"] == "closed"
+    assert 95 <= summary["steps"] <= 101
+
+
+def test_sigterm_to_a_held_attached_worker_leaves_sumo_running(
+        server: Server, tmp_path: Path) -> None:
+    """SIGTERM (the server's last resort for a worker that does not answer) breaks the held
+    step off too: the worker leaves SUMO, writes its run directory and ends the session as
+    closed; SUMO and its owner run on."""
+    sumo, drv, log, c, s, t, failed = _held(tmp_path, server, 10.0)
+    try:
+        os.kill(s["worker_pid"], signal.SIGTERM)
+        end = c.wait(lambda st: st["state"] in ("closed", "failed"), timeout=60)
+        assert end["state"] == "closed", end
+        t.join(30)
+        assert len(failed) == 1
+        _owner_finished(drv, sumo, log)
+    finally:
+        c.close()
+        stop(drv, sumo)
+    summary = json.loads((server.runs / s["id"] / "summary.json").read_text())
+    assert summary["complete"] is True and summary["attach"]["ended"] == "SIGTERM"

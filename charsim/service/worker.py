@@ -45,6 +45,16 @@ from charsim.errors import SimulationLost
 log = logging.getLogger(__name__)
 
 Emit = Callable[[tuple], None]
+BREAK_AFTER_S = 2.0
+"""[s] An attached session being deleted waits this long for its step to come back (SUMO's
+other clients may hold it up for good: a paused sumo-gui) before it breaks it off."""
+
+
+class StepBroken(BaseException):
+    """An attached session's exchange with SUMO broken off (its delete while SUMO's other
+    clients held its step up, or SIGTERM): nothing more is asked of that SUMO; the session
+    leaves it, which lets it run on for the others. Killing the worker instead would drop
+    the connection, and SUMO ends the simulation for every client when one vanishes."""
 STATUS_INTERVAL = 0.25  # [s] wall time between status messages while stepping
 FLUSH_S = 0.008  # [s] longest a built frame waits to go up with the next ones
 
@@ -93,7 +103,8 @@ class SessionWorker:
         self._frames: list[tuple[str, int]] = []  # built, not yet sent
         self._frames_t0 = 0.0  # when the oldest of them was built
         self._step_s = 0.0  # wall time of the last step [s]
-        self.lost = False  # attached: the SUMO it joined has ended
+        self.lost = False  # attached: the SUMO it joined has ended, or the exchange was broken
+        self.in_step = False  # inside the session's step (where SUMO's other clients hold us)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -265,12 +276,15 @@ class SessionWorker:
         Returns the frame and its JSON text when one was built (``frame`` or subscribers).
         """
         t = time.perf_counter()
+        self.in_step = True
         try:
             self.session.step()
         except SimulationLost:
             if self.attached is None:
                 raise
             self.lost = True  # SUMO ended the simulation (or died): the session ends here
+        finally:
+            self.in_step = False
         self._step_s = time.perf_counter() - t
         out = None
         if (frame or self.subscribers) and not self.lost:
@@ -368,6 +382,13 @@ class SessionWorker:
             self.lag = max(0.0, time.perf_counter() - due)
         self.step_once(frame=False)
 
+    def broken(self) -> None:
+        """The exchange with SUMO was broken off (:class:`StepBroken`): ask SUMO nothing
+        more; the close that follows leaves it and writes the run directory."""
+        self.lost = True
+        self.running = False
+        self.flush()
+
     # ------------------------------------------------------------------ commands
     def handle(self, cmd: tuple) -> bool:
         """Answer one command; False once the worker should stop."""
@@ -398,6 +419,11 @@ class SessionWorker:
                 raise ValueError(f"unknown command {op!r}")
         except ValueError as exc:  # a request the session cannot do now: the client's error
             self.emit(("reply", req, False, str(exc)))
+            return True
+        except StepBroken:  # attached: its delete broke off a step SUMO's other clients held
+            self.broken()
+            self.emit(("reply", req, False, "the session was deleted while SUMO's other "
+                                            "clients held its step up"))
             return True
         self.emit(("reply", req, True, payload))
         return True
@@ -451,8 +477,14 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
 
     worker = SessionWorker(cfg, mode, realtime_factor, run_dir, emit,
                            interrupted=None if interrupt is None else interrupt.is_set)
+    terminated = threading.Event()
+    if cfg.get("attach") is not None:
+        _break_steps_off(worker, interrupt, terminated)
     try:
         worker.start()
+    except StepBroken:  # SIGTERM while joining: what was opened is left
+        _send_quietly(conn, ("failed", worker.fail(SimulationLost("stopped while joining SUMO"))))
+        return
     except Exception as exc:  # anything that stops the session starting is its failure reason
         log.debug("session start failed", exc_info=True)
         _send_quietly(conn, ("failed", worker.fail(exc)))
@@ -460,18 +492,62 @@ def process_main(conn: Any, cfg: dict[str, Any], mode: str, realtime_factor: flo
     try:
         alive = True
         while alive:
-            if worker.running:
-                if conn.poll(worker.wait_s()):
+            try:
+                if worker.running:
+                    if conn.poll(worker.wait_s()):
+                        alive = worker.handle(conn.recv())
+                    elif worker.running:
+                        worker.realtime_step()
+                else:
                     alive = worker.handle(conn.recv())
-                elif worker.running:
-                    worker.realtime_step()
-            else:
-                alive = worker.handle(conn.recv())
+            except StepBroken:  # a realtime step broken off: the close comes next
+                worker.broken()
+            if terminated.is_set():  # SIGTERM (the server's last resort): leave and write
+                worker.broken()
+                try:
+                    worker.finalise("SIGTERM")
+                    worker.close()
+                except Exception:  # noqa: BLE001 - a save cut short: SUMO was left first
+                    log.debug("session close after SIGTERM", exc_info=True)
+                _send_quietly(conn, ("closed", worker.status()))
+                return
     except (EOFError, BrokenPipeError, ConnectionResetError):  # the API process is gone
         worker.close()
     except Exception as exc:  # a simulation error: the session fails with its reason
         log.debug("session failed", exc_info=True)
         _send_quietly(conn, ("failed", worker.fail(exc)))
+
+
+def _break_steps_off(worker: SessionWorker, interrupt: Any, terminated: threading.Event) -> None:
+    """An attached session's worker is never killed in a step: that would drop its
+    connection, and SUMO would end the simulation for every client. A delete
+    (``interrupt``) that finds a step still held up after :data:`BREAK_AFTER_S`, and
+    SIGTERM at any time, raise :class:`StepBroken` in the main thread instead, which breaks
+    the exchange off; the session then leaves SUMO (which runs on for its other clients)
+    and writes its run directory."""
+    main = threading.main_thread().ident
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if signum == signal.SIGTERM:
+            terminated.set()
+            raise StepBroken
+        if worker.in_step:  # SIGUSR1 from the watcher: only a step is broken off
+            raise StepBroken
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGUSR1, on_signal)
+    if interrupt is None:
+        return
+
+    def watch() -> None:
+        interrupt.wait()
+        end = time.monotonic() + BREAK_AFTER_S
+        while worker.in_step and time.monotonic() < end:
+            time.sleep(0.02)
+        if worker.in_step and main is not None:
+            signal.pthread_kill(main, signal.SIGUSR1)
+
+    threading.Thread(target=watch, name="charsim-break-steps", daemon=True).start()
 
 
 def failure_reason(exc: BaseException) -> str:

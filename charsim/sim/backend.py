@@ -38,6 +38,30 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+_DRAIN = ("import socket, sys\n"
+          "s = socket.socket(fileno=int(sys.argv[1]))\n"
+          "s.settimeout(None)\n"
+          "try:\n"
+          "    while s.recv(65536):\n"
+          "        pass\n"
+          "except OSError:\n"
+          "    pass\n")
+
+
+def _drain_until_sumo_closes(fd: int) -> None:
+    """Hand a connection (its file descriptor) that SUMO has yet to answer to a small
+    process of its own, which reads (and drops) whatever SUMO still sends and exits when
+    SUMO closes the connection: SUMO never writes to a closed socket, however long its
+    other clients hold it up."""
+    try:
+        subprocess.Popen([sys.executable, "-c", _DRAIN, str(fd)],
+                         pass_fds=(fd,), stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)  # Ctrl-C in the terminal is not for it
+    except OSError as exc:
+        log.warning("could not hand the connection to SUMO over before leaving: %s", exc)
+
+
 class Connection:
     """An open SUMO simulation.
 
@@ -216,18 +240,29 @@ class Connection:
         if hasattr(self.api, "_string"):
             self.api._string = b""
             self.api._queue = []
+        keep = None  # our end of the connection, open whatever traci's close does with it
         try:
             sock = getattr(self.api, "_socket", None)
             if sock is not None:  # an interrupted exchange must not leave us waiting for SUMO
                 sock.settimeout(self.CLOSE_TIMEOUT_S)
+                keep = os.dup(sock.fileno())
             self.api.close(wait=False)
         except Exception as exc:
             log.debug("leaving the co-simulation: %s", exc)
+            if keep is not None:
+                # SUMO did not answer the close (in time, or in order): the other clients hold
+                # its step up (a paused sumo-gui), or an exchange was cut short. SUMO still
+                # answers this connection once they go on, and a closed socket would kill it
+                # (SIGPIPE), and the simulation of every client with it
+                _drain_until_sumo_closes(keep)
             try:
                 if sock is not None:
                     sock.close()
             except OSError:
                 pass
+        finally:
+            if keep is not None:
+                os.close(keep)
         log.info("left the co-simulation on port %s; SUMO runs on for the other clients",
                  self.port)
 
