@@ -50,12 +50,13 @@ def own_sumo(tmp_path: Path, port: int, step_length: float,
                             start_new_session=True)
 
 
-def driver(port: int, steps: int, log: Path, hold: tuple[int, float] | None = None) -> subprocess.Popen:
+def driver(port: int, steps: int, log: Path,
+           hold: tuple[int, float] | None = None) -> subprocess.Popen:
     """SUMO's owner (tests/attach_driver.py); ``hold``: (after step, seconds) it holds the
     lockstep, as a paused sumo-gui does."""
     extra = [str(hold[0]), str(hold[1])] if hold else []
-    return subprocess.Popen([sys.executable, str(DRIVER), str(port), str(steps), str(log), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return subprocess.Popen([sys.executable, str(DRIVER), str(port), str(steps), str(log),
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
 def stop(*procs: subprocess.Popen) -> None:
@@ -176,7 +177,8 @@ def test_attach_sigterm_writes_the_directory_and_leaves_sumo_running(tmp_path: P
     assert_no_sumo(port)
 
 
-def test_attach_sigterm_while_the_owner_holds_the_step_leaves_sumo_running(tmp_path: Path) -> None:
+def test_attach_sigterm_while_the_owner_holds_the_step_leaves_sumo_running(
+        tmp_path: Path) -> None:
     """The owner holds the lockstep (a paused sumo-gui) when charsim is stopped: charsim's
     step and its close go unanswered. SUMO answers them once the owner goes on, and a
     closed socket then killed it (SIGPIPE, every client's simulation with it). A small

@@ -29,6 +29,13 @@ from tests.test_service import Server, serve
 pytestmark = pytest.mark.slow  # a real server, SUMO and its owner in processes (~40 s)
 
 
+def _complete(server: Server, sid: str, ended: str) -> dict:
+    """The session's summary.json: complete, and left SUMO for ``ended``."""
+    summary = json.loads((server.runs / sid / "summary.json").read_text())
+    assert summary["complete"] is True and summary["attach"]["ended"] == ended
+    return summary
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     with serve(tmp_path_factory.mktemp("attach"), "--max-sessions", "2") as s:
@@ -97,8 +104,7 @@ def test_an_attached_session_ends_when_its_sumo_ends(server: Server, tmp_path: P
             assert c.delete()["state"] == "closed"
     finally:
         stop(drv, sumo)
-    summary = json.loads((server.runs / s["id"] / "summary.json").read_text())
-    assert summary["complete"] is True and summary["attach"]["ended"] == "sumo"
+    summary = _complete(server, s["id"], "sumo")
     assert summary["steps"] >= 100
 
 
@@ -225,8 +231,7 @@ def test_a_delete_while_the_owner_holds_the_step_leaves_sumo_running(
     finally:
         c.close()
         stop(drv, sumo)
-    summary = json.loads((server.runs / s["id"] / "summary.json").read_text())
-    assert summary["complete"] is True and summary["attach"]["ended"] == "closed"
+    summary = _complete(server, s["id"], "closed")
     assert 95 <= summary["steps"] <= 101
 
 
@@ -246,5 +251,4 @@ def test_sigterm_to_a_held_attached_worker_leaves_sumo_running(
     finally:
         c.close()
         stop(drv, sumo)
-    summary = json.loads((server.runs / s["id"] / "summary.json").read_text())
-    assert summary["complete"] is True and summary["attach"]["ended"] == "SIGTERM"
+    _complete(server, s["id"], "SIGTERM")

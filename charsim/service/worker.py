@@ -422,8 +422,8 @@ class SessionWorker:
             return True
         except StepBroken:  # attached: its delete broke off a step SUMO's other clients held
             self.broken()
-            self.emit(("reply", req, False, "the session was deleted while SUMO's other "
-                                            "clients held its step up"))
+            self.emit(("reply", req, False, ("the session was deleted while SUMO's other "
+                                             "clients held its step up")))
             return True
         self.emit(("reply", req, True, payload))
         return True
