@@ -189,6 +189,37 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
             tmp_path.unlink()
 
 
+@contextmanager
+def interrupts_held() -> Iterator[None]:
+    """SIGINT and SIGTERM wait until the block is done, then arrive as they would have.
+
+    For writes that an exception must not cut: torch's zip writer, interrupted by
+    ``KeyboardInterrupt`` mid-file, raised a ``RuntimeError`` of its own on the way out
+    (``unexpected pos``) in place of the interrupt. Outside the main thread nothing is
+    changed (signals reach only the main thread anyway)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, lambda signum, _frame: came.append(signum))
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        for signum in dict.fromkeys(came):  # each once, in order
+            h = old[signum]
+            if callable(h):
+                h(signum, None)  # e.g. KeyboardInterrupt, or the CLI's own handler
+            elif h == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
+
+
 def write_text(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

@@ -210,6 +210,53 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path: Path) -> None:
     assert json.loads((out / "training.json").read_text())["steps"] == summary["steps"] + 200
 
 
+class _SignalledMidSave:
+    """A model whose save gets ``signum`` half-way through writing (as Ctrl-C can land while
+    torch writes a checkpoint, whose zip writer then raised RuntimeError, not the interrupt)."""
+
+    num_timesteps = 1234
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+
+    def save(self, path: Path, exclude: list[str] | None = None) -> None:
+        with open(path, "wb") as fh:
+            fh.write(b"first half;")
+            os.kill(os.getpid(), self.signum)
+            time.sleep(0.05)  # the signal is delivered here, if it is not held
+            fh.write(b"second half")
+
+    def save_replay_buffer(self, path: Path) -> None:
+        Path(path).write_bytes(b"buffer")
+
+
+def test_ctrl_c_during_a_checkpoint_arrives_after_it_is_written(tmp_path: Path) -> None:
+    from charsim.policy.train import save_checkpoint
+
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(_SignalledMidSave(signal.SIGINT), tmp_path)
+    ck = tmp_path / "checkpoints"
+    assert (ck / "latest.zip").read_bytes() == b"first half;second half"
+    assert (ck / "step_00001234.zip").read_bytes() == b"first half;second half"
+    assert (ck / "steps.txt").read_text() == "1234\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+def test_sigterm_during_a_checkpoint_reaches_the_handler_after_it(tmp_path: Path) -> None:
+    from charsim.policy.train import save_checkpoint
+
+    latest = tmp_path / "checkpoints" / "latest.zip"
+    seen: list[tuple[int, bool]] = []  # the signal, and whether the checkpoint was there
+    old = signal.signal(signal.SIGTERM,
+                        lambda signum, _frame: seen.append((signum, latest.exists())))
+    try:
+        save_checkpoint(_SignalledMidSave(signal.SIGTERM), tmp_path)
+        assert seen == [(signal.SIGTERM, True)]  # once, after the write
+        assert latest.read_bytes() == b"first half;second half"
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def test_cli_train_and_eval_policy(tmp_path: Path, trained: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(app, ["train", "policy", "--steps", "0", "--out", str(tmp_path / "x")])

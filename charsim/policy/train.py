@@ -163,7 +163,16 @@ def _recent(xs: list[float], k: int = 100) -> float | None:
 
 
 def save_checkpoint(model: Any, out: Path) -> Path:
-    """Save model + replay buffer under ``out/checkpoints`` (atomically replaced) and a snapshot ``step_<n>.zip``."""
+    """Save model + replay buffer under ``out/checkpoints`` (atomically replaced) and a snapshot ``step_<n>.zip``.
+
+    Ctrl-C and SIGTERM wait until the checkpoint is written (:func:`charsim.io.interrupts_held`)."""
+    from charsim.io import interrupts_held
+
+    with interrupts_held():
+        return _save_checkpoint(model, out)
+
+
+def _save_checkpoint(model: Any, out: Path) -> Path:
     from charsim.io import atomic_path
 
     ck = out / "checkpoints"
