@@ -8,7 +8,8 @@ simulations. libsumo allows one simulation per process, so the work goes to proc
   in job order; ``workers <= 1`` runs everything in this process.
 - :func:`ray_session` and :func:`ray_imap` do the same on a Ray cluster (or a local
   instance) for ``charsim eval densities --backend ray`` and
-  ``charsim data generate --backend ray``.
+  ``charsim data generate --backend ray``. Their tasks are not cancelled on an early
+  exit; they end with the job (:func:`ray_imap`).
 
 Every child has an owner (DESIGN rule 13):
 
@@ -308,10 +309,6 @@ def imap(fn: Callable[[J], R], jobs: Sequence[J], workers: int, *, ordered: bool
     ex.shutdown(wait=True)
 
 
-RAY_CANCEL_WAIT_S = 2.0
-"""[s] How long :func:`ray_imap`, cut short, lets its interrupted tasks end (a task still
-running then ends with its job: Ray's shutdown, or the driver leaving a cluster)."""
-
 RAY_REACH_S = 5.0
 """[s] How long :func:`ray_init` tries to reach a cluster's address before it says so."""
 
@@ -444,23 +441,11 @@ def ray_imap(ray: Any, fn: Callable[[J], R], jobs: Sequence[J], *, ordered: bool
             yielded += 1
             yield res
     finally:
-        _ray_cancel(ray, list(pending))
-
-
-def _ray_cancel(ray: Any, refs: list[Any]) -> None:
-    """Cancel ``refs``: interrupt them (a KeyboardInterrupt in the task, whose ``finally``
-    blocks close SUMO) and give them up to :data:`RAY_CANCEL_WAIT_S` to end.
-
-    Nothing is force-cancelled: a forced cancel of a task that was finishing made Ray 2.61's
-    task manager abort the driver (a C++ check failing, exit 1 with a stack dump, its agents
-    left running) on a SIGTERM of ``data generate``, and a wait of 2 s before forcing only
-    made it rarer (CI, 2026-12-25). A task that ignores the interrupt ends with its job:
-    ``ray.shutdown()`` stops the local instance's workers, and a cluster kills the workers
-    of a driver that has left."""
-    if not refs:
-        return
-    for r in refs:  # one at a time: a task Ray cannot cancel does not spare the others
-        with contextlib.suppress(Exception):
-            ray.cancel(r, force=False)
-    with contextlib.suppress(Exception):  # Ray failing to wait: nothing more to do
-        ray.wait(refs, num_returns=len(refs), timeout=RAY_CANCEL_WAIT_S)
+        # the tasks left are not cancelled: ``ray.cancel`` racing a task that was finishing
+        # made Ray 2.61's task manager abort the driver (a C++ check failing, exit 1 with a
+        # stack dump, its agents left running), forced or not, on a SIGTERM of ``data
+        # generate`` (CI, 3 of 11 runs, 2026-12-25). They end with the job: ray.shutdown()
+        # stops a local instance's workers, a cluster kills the workers of a driver that has
+        # left, and SUMO ends with its worker (libsumo is in it; a TraCI SUMO ends with its
+        # connection).
+        pending.clear()

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -403,35 +404,43 @@ def test_a_ray_session_worker_hands_its_batches_to_the_loop_in_order_and_polls_n
     assert got == [] and polls == []
 
 
-def test_ray_cancel_interrupts_every_task_waits_for_them_and_forces_none() -> None:
-    """One task Ray cannot cancel does not spare the others; the tasks get the wait to
-    end, and none is forced, left over or not (a forced cancel of a finishing task aborted
-    Ray's driver), nor when the wait fails."""
-    calls: list[tuple[str, bool]] = []
-    waits: list[list[str]] = []
+def test_ray_imap_closed_early_cancels_nothing() -> None:
+    """A map closed before its end (an interrupt, the caller's error) calls no ray.cancel:
+    a cancel racing a task that was just finishing aborted Ray 2.61's driver, forced or
+    not. Its tasks end with the job. What it yielded came in job order, from the window."""
+    calls: list[str] = []
+
+    class Ref:
+        def __init__(self, k: int) -> None:
+            self.k = k
 
     class FakeRay:
-        def __init__(self, left: list[str] | None) -> None:
-            self.left = left
+        class exceptions:
+            RayTaskError = RuntimeError
 
-        def cancel(self, ref: str, force: bool) -> None:
-            calls.append((ref, force))
-            if ref == "b":
-                raise RuntimeError("cannot cancel b")
+        def remote(self, **kw: Any) -> Any:
+            assert kw == {"num_cpus": 1, "max_retries": 0}
 
-        def wait(self, refs: list[str], num_returns: int, timeout: float) -> tuple[list, list]:
-            assert num_returns == len(refs) and timeout == parallel.RAY_CANCEL_WAIT_S
-            waits.append(list(refs))
-            if self.left is None:
-                raise RuntimeError("ray is gone")
-            return [r for r in refs if r not in self.left], self.left
+            def wrap(fn: Any) -> Any:
+                class Task:
+                    @staticmethod
+                    def remote(job: int) -> Ref:
+                        calls.append(f"submit {job}")
+                        return Ref(job)
+                return Task
+            return wrap
 
-    parallel._ray_cancel(FakeRay(["b", "c"]), ["a", "b", "c"])
-    assert calls == [("a", False), ("b", False), ("c", False)]
-    assert waits == [["a", "b", "c"]]
-    calls.clear()
-    parallel._ray_cancel(FakeRay(None), ["a", "b", "c"])
-    assert calls == [("a", False), ("b", False), ("c", False)]
-    calls.clear()
-    parallel._ray_cancel(FakeRay([]), [])
-    assert calls == []
+        def wait(self, refs: list[Ref], num_returns: int) -> tuple[list, list]:
+            return [min(refs, key=lambda r: r.k)], []
+
+        def get(self, ref: Ref) -> int:
+            return ref.k * 10
+
+        def cancel(self, ref: Ref, force: bool = False) -> None:  # pragma: no cover - a bug
+            calls.append(f"cancel {ref.k}")
+
+    gen = parallel.ray_imap(FakeRay(), abs, list(range(10)), ordered=True, window=3)
+    assert [next(gen), next(gen)] == [0, 10]
+    gen.close()
+    # 3 in the window, one more once the first was taken; none cancelled
+    assert calls == [f"submit {k}" for k in range(4)]

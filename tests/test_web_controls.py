@@ -263,12 +263,18 @@ def test_the_start_form_attaches_to_a_running_sumo(server: Server, client: Clien
         driver.find_element(By.CSS_SELECTOR, "#start button[type=submit]").click()
         _until(driver, lambda d: "/view" in d.current_url, timeout=60)
         sid = driver.current_url.split("/sessions/")[1].split("/")[0]
-        _until(driver, lambda d: int(d.find_element(By.ID, "nveh").text) > 0, timeout=60)
-        # the table is rebuilt at every frame: its kinds read in one script
-        kinds = driver.execute_script(
-            "return [...document.querySelectorAll('#vehicles tbody tr')]"
-            ".map((tr) => tr.cells[1].textContent);")
-        assert kinds and set(kinds) == {"external"}, kinds
+        # the table is rebuilt at an animation frame after the count (#nveh) is set: its kinds
+        # read in one script, until the rebuilt table has rows
+        kinds: list[str] = []
+
+        def rows(d: Any) -> bool:
+            kinds[:] = d.execute_script(
+                "return [...document.querySelectorAll('#vehicles tbody tr')]"
+                ".map((tr) => tr.cells[1].textContent);")
+            return bool(kinds)
+
+        _until(driver, rows, timeout=60)
+        assert set(kinds) == {"external"}, kinds
         s = client.state(sid)
         assert s["attach"] == {"host": "localhost", "port": port, "order": 2}
         assert s["mode"] == "realtime" and s["state"] == "running"
