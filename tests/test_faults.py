@@ -151,6 +151,49 @@ def test_run_traci_sigterm_stops_sumo(tmp_path: Path, when: str) -> None:
     assert not out.exists() and _hidden(tmp_path) == []
 
 
+@pytest.mark.parametrize("at", ["the watcher's start", "the watcher's release"])
+def test_an_interrupt_while_traci_sumo_starts_stops_it(monkeypatch: pytest.MonkeyPatch,
+                                                      at: str) -> None:
+    """Ctrl-C (or SIGTERM) landing as the traci backend starts SUMO's watcher, or releases
+    it once connected, stops SUMO before the interrupt goes on. Both windows once left a
+    SUMO that charsim no longer owned (CI under load: the SIGTERM test above found SUMO
+    alive after charsim's exit 143)."""
+    from charsim.sim import backend
+    from charsim.sumo_paths import sumo_binary
+
+    sumos: list[subprocess.Popen] = []
+    init, release = backend._StartWatch.__init__, backend._StartWatch.release
+
+    def interrupt() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the signal arrives here, unless it is held
+
+    def started(self: object, proc: subprocess.Popen) -> None:
+        init(self, proc)
+        sumos.append(proc)
+        if at == "the watcher's start":
+            interrupt()
+
+    def released(self: object) -> None:
+        release(self)
+        if at == "the watcher's release":
+            interrupt()
+
+    monkeypatch.setattr(backend._StartWatch, "__init__", started)
+    monkeypatch.setattr(backend._StartWatch, "release", released)
+    net = Path(__file__).resolve().parents[1] / "sumo_nets" / "roundabout.net.xml"
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            backend.Connection("traci", [sumo_binary("sumo"), "-n", str(net), "--no-step-log", "true"])
+        assert len(sumos) == 1
+        assert sumos[0].poll() is not None, "sumo left running"
+    finally:
+        for p in sumos:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 def test_sumo_killed_mid_run_is_one_error_line_exit_2(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = spawn(["run", "-c", "traci", "--steps", "1000000", "--out", str(out), "--quiet"])

@@ -116,15 +116,24 @@ class Connection:
             self.label = f"charsim-{_label_counter[0]}"
             if num_clients > 1:
                 cmd = [*cmd, "--num-clients", str(num_clients)]
-            self.api = _start_traci(cmd, self.port, self.label, handshake=num_clients == 1)
+            from charsim.io import interrupts_held
+
+            self.api = None
             try:
+                self.api = _start_traci(cmd, self.port, self.label, handshake=num_clients == 1)
                 if num_clients > 1:
                     _join_lockstep(self.api, self.port, num_clients, order, client_timeout)
+                # connected: SUMO ends with its clients. The watcher goes and the finalizer
+                # comes as one: an interrupt between them left SUMO owned by neither
+                with interrupts_held():
+                    self.api._process.start_watch.release()
+                    self._finalizer = weakref.finalize(self, _close_traci, self.api,
+                                                       self.api._process)
             except BaseException:  # an error, a timeout, Ctrl-C, SIGTERM: SUMO must not outlive it
-                _stop_process(self.api._process, grace_s=0.0)
+                if self.api is not None:
+                    self._detach_finalizer()
+                    _stop_process(self.api._process, grace_s=0.0)
                 raise
-            self.api._process.start_watch.release()  # connected: SUMO ends with its clients
-            self._finalizer = weakref.finalize(self, _close_traci, self.api, self.api._process)
             _guard_traci(self.api, self.port)
             self.fast_vehicle = self.api.vehicle
             import traci.constants as tc
@@ -342,19 +351,30 @@ def _start_traci(cmd: list[str], port: int, label: str, handshake: bool = True) 
     """
     from traci.connection import Connection as TraCIConnection
 
+    from charsim.io import interrupts_held
+
+    proc: subprocess.Popen | None = None
     try:
-        # its own process group: a terminal's Ctrl-C reaches charsim only, and charsim
-        # stops SUMO (and anything it forked) as one group on every exit path
-        # SUMO's output goes to a file, not to charsim's stdout/stderr: a SUMO that runs on
-        # for other clients must not hold charsim's pipes open (``charsim run | tee`` and a
-        # parent reading them would wait for SUMO), nor print into charsim's terminal
-        out = tempfile.TemporaryFile(prefix="charsim-sumo-")
-        proc = subprocess.Popen([*cmd, "--remote-port", str(port)], start_new_session=True,
-                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
-        proc.output = out  # type: ignore[attr-defined]
-        proc.start_watch = _StartWatch(proc)  # type: ignore[attr-defined]
+        # SUMO and its watcher start with SIGINT and SIGTERM held: an interrupt in between
+        # (while the watcher's shell was being forked) left SUMO running, watched by nobody
+        with interrupts_held():
+            # its own process group: a terminal's Ctrl-C reaches charsim only, and charsim
+            # stops SUMO (and anything it forked) as one group on every exit path
+            # SUMO's output goes to a file, not to charsim's stdout/stderr: a SUMO that runs
+            # on for other clients must not hold charsim's pipes open (``charsim run | tee``
+            # and a parent reading them would wait for SUMO), nor print into its terminal
+            out = tempfile.TemporaryFile(prefix="charsim-sumo-")
+            proc = subprocess.Popen([*cmd, "--remote-port", str(port)], start_new_session=True,
+                                    stdin=subprocess.DEVNULL, stdout=out,
+                                    stderr=subprocess.STDOUT)
+            proc.output = out  # type: ignore[attr-defined]
+            proc.start_watch = _StartWatch(proc)  # type: ignore[attr-defined]
     except OSError as exc:
         raise SimulationError(f"SUMO (traci) failed to start: {exc.strerror or exc}") from None
+    except BaseException:  # the interrupt held above, arriving now
+        if proc is not None:
+            _stop_process(proc, grace_s=0.0)
+        raise
     try:
         deadline = time.monotonic() + _TRACI_CONNECT_S
         while True:
