@@ -341,14 +341,52 @@ def ray_init(ray: Any, address: str | None, **kw: Any) -> None:
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
     _no_auto_init(ray)
     try:
-        ray.init(address=address or "local", **kw)
+        with _held_through_local_init(ray, address is None):
+            ray.init(address=address or "local", **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         text = " ".join(str(exc).split())
         raise ConfigError(f"cannot connect to {where}: {text or type(exc).__name__}") from None
+    except BaseException:  # an interrupt held through the start: the instance goes too
+        with contextlib.suppress(Exception):
+            if ray.is_initialized():
+                ray.shutdown()
+        raise
     finally:
         for sig, handler in saved.items():
             if handler is not None:
                 signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _held_through_local_init(ray: Any, local: bool) -> Iterator[None]:
+    """Start a local Ray instance with SIGINT and SIGTERM held until it stands.
+
+    Ray's start is not interruptible: a SIGTERM in it ended the command with exit 15 and no
+    message (``ray.init`` puts in a SIGTERM handler that calls ``sys.exit(15)``), left the
+    instance's processes running for a minute, or aborted the driver (a C++ stack dump,
+    exit -6). Held, the interrupt arrives once the instance stands (a few seconds), as
+    charsim's one line, and the caller shuts the instance down. The SIGTERM handlers Ray
+    would put in meanwhile are not put in (:func:`ray_init` puts charsim's back after the
+    start anyway). Connecting to a cluster is not held: it may take as long as the cluster
+    does, and Ctrl-C must reach it."""
+    if not local:
+        yield
+        return
+    from charsim.io import interrupts_held
+
+    try:
+        utils: Any = importlib.import_module("ray._private.utils")
+    except ImportError:  # pragma: no cover - another Ray layout: its handler goes in
+        utils = None
+    put_in = getattr(utils, "set_sigterm_handler", None)
+    if put_in is not None:
+        utils.set_sigterm_handler = lambda handler: None
+    try:
+        with interrupts_held():
+            yield
+    finally:
+        if put_in is not None:
+            utils.set_sigterm_handler = put_in
 
 
 def _no_auto_init(ray: Any) -> None:
