@@ -318,6 +318,24 @@ def test_data_generate_on_ray_sigterm_is_one_line_and_exit_143(tmp_path: Path) -
     wait_for(lambda: not any(alive(p) for p in seen), 30, "the Ray processes to exit")
 
 
+def _sigterm_as_ray_starts(proc: subprocess.Popen) -> set[int]:
+    """SIGTERM ``proc`` as soon as its first child (Ray's first process) is up; waits for
+    it to end, and returns every process it started meanwhile (Ray goes on starting until
+    the held SIGTERM arrives)."""
+    deadline = time.monotonic() + 120
+    while not children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    seen = set(children(proc.pid))
+    assert seen, "no Ray process started"
+    proc.send_signal(signal.SIGTERM)
+    while proc.poll() is None:
+        for p in list(seen):
+            seen.update(children(p))
+        seen.update(children(proc.pid))
+        time.sleep(0.05)
+    return seen
+
+
 def test_data_generate_sigterm_while_ray_starts_is_one_line_and_exit_143(tmp_path: Path) -> None:
     """SIGTERM while the local Ray instance is starting (its first process is up, ray.init
     has not returned): held until it stands, then charsim's one line, exit 143, and the
@@ -327,18 +345,7 @@ def test_data_generate_sigterm_while_ray_starts_is_one_line_and_exit_143(tmp_pat
     out = tmp_path / "d.parquet"
     proc = spawn(["data", "generate", "--episodes", "50", "--seed", "1", "--out", str(out),
                   "--episode-s", "30", "--backend", "ray", "--workers", "1", "--quiet"])
-    deadline = time.monotonic() + 120
-    while not children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    first = children(proc.pid)
-    assert first, "no Ray process started"
-    proc.send_signal(signal.SIGTERM)
-    seen = set(first)
-    while proc.poll() is None:  # what Ray starts before the held SIGTERM arrives
-        for p in list(seen):
-            seen.update(children(p))
-        seen.update(children(proc.pid))
-        time.sleep(0.05)
+    seen = _sigterm_as_ray_starts(proc)
     code, stdout, err = finish(proc, timeout=120)
     assert code == 143, (stdout, err)
     assert _one_line(err) == "interrupted (SIGTERM): nothing was written"
@@ -356,17 +363,7 @@ def test_serve_sigterm_while_ray_starts_exits_143_and_leaves_no_process(tmp_path
 
     proc = spawn(["serve", "--backend", "ray", "--port", str(free_port()),
                   "--runs-dir", str(tmp_path / "runs")])
-    deadline = time.monotonic() + 120
-    while not children(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    seen = set(children(proc.pid))
-    assert seen, "no Ray process started"
-    proc.send_signal(signal.SIGTERM)
-    while proc.poll() is None:
-        for p in list(seen):
-            seen.update(children(p))
-        seen.update(children(proc.pid))
-        time.sleep(0.05)
+    seen = _sigterm_as_ray_starts(proc)
     code, stdout, err = finish(proc, timeout=120)
     assert code == 143, (stdout, err)
     assert "Traceback" not in err and "startup failed" not in err, err
