@@ -6,7 +6,7 @@ PIP     := $(VPY) -m pip
 STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 
-.PHONY: demo test check install clean nets bench bench-service serve models models-policy models-policy-remeasure models-iin paper-noise sumo-drivers
+.PHONY: demo test browser check install clean nets bench bench-service serve models models-policy models-policy-remeasure models-iin paper-noise sumo-drivers
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -33,8 +33,20 @@ demo: $(STAMP)
 
 # the whole suite (what CI runs); `make check`: the fast inner loop, without the tests
 # marked slow (end-to-end runs with real processes, servers, training; a few minutes)
-test: $(TSTAMP)
+test: $(TSTAMP) browser
 	$(VPY) -m pytest -q
+
+# The web view's tests drive Debian's headless Chromium. Installed here when missing, if
+# this runs as root where apt-get is (CI's clean machine); elsewhere those tests skip and
+# say how to install it.
+browser:
+	@if ! command -v chromium > /dev/null || ! command -v chromedriver > /dev/null; then \
+	  if command -v apt-get > /dev/null && [ "$$(id -u)" = 0 ]; then \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      --no-install-recommends chromium chromium-driver > /dev/null) \
+	    || echo "warning: could not install chromium/chromium-driver; the web-view tests will skip" >&2; \
+	  fi; \
+	fi
 
 check: $(TSTAMP)
 	$(VPY) -m pytest -q -m "not slow"

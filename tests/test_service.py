@@ -1128,7 +1128,7 @@ CHROMEDRIVER = next((p for p in ("/usr/bin/chromedriver",) if Path(p).exists()),
 
 @pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
                     reason="needs Debian's chromium and chromium-driver (apt-get install chromium "
-                    "chromium-driver; .ci/run installs them)")
+                    "chromium-driver; make test installs them as root)")
 def test_web_view_in_headless_chromium(server: Server, tmp_path: Path) -> None:
     selenium = pytest.importorskip("selenium", reason="needs selenium (the test extras)")
     from selenium import webdriver

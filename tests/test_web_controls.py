@@ -21,7 +21,7 @@ pytestmark = [
     pytest.mark.slow,  # a real server, session workers and a browser (~30 s)
     pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
                        reason="needs Debian's chromium and chromium-driver (apt-get install "
-                       "chromium chromium-driver; .ci/run installs them)"),
+                       "chromium chromium-driver; make test installs them as root)"),
 ]
 
 TOKEN = "web-s3cret"
