@@ -282,6 +282,23 @@ def test_a_session_that_fails_to_start_marks_its_run_directory_with_the_reason(
         c.delete(session=sid)
 
 
+def test_a_noisy_sessions_warning_says_what_the_service_can_do(server: Server) -> None:
+    """The service names no IIN file: its noise warning points to charsim run --iin, not to
+    an option it refuses; the session's state and its summary.json keep the same line."""
+    with server.client() as c:
+        sid = c.create("default", overrides={"sim.steps": 20, "observer.noise": 0.1})["id"]
+        assert c.state(sid)["warnings"] == [
+            "observer noise 0.1, but the IIN was trained at noise 0: its accuracy at another "
+            "noise can be far below its card's (the service runs its shipped IINs only: train "
+            "one at this noise with charsim train iin --noise, and run it with charsim run "
+            "--iin)"]
+        c.step(20, session=sid)
+        st = c.wait(lambda st: st["state"] == "finished", session=sid, timeout=60)
+        summary = json.loads((Path(st["run_dir"]) / "summary.json").read_text())
+        assert summary["warnings"] == st["warnings"]
+        c.delete(session=sid)
+
+
 def test_three_sessions_one_killed_the_others_finish(server: Server) -> None:
     with server.client() as c:
         ids = [c.create("default", overrides={"sim.steps": 120, "sim.seed": k}, wait=False)["id"]

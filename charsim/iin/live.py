@@ -122,6 +122,8 @@ class LiveInference:
                               f"{net.n} character components (0..{net.n - 1})")
         self.colour_component = colour_component
         self.box = (float(box[0]), float(box[1]))
+        # the noise warning's advice: where to name another net (the service has its own)
+        self.noise_hint: str | None = None
 
     @classmethod
     def from_config(cls, cfg: ScenarioConfig, centre: tuple[float, float] | None = None,
@@ -165,7 +167,7 @@ class LiveInference:
             out.append(f"the scenario's characters {what}: its accuracy here means less than "
                        "its card's")
         other = noise_warning(self.net, self.observer.sigma_obs, self.observer.sigma_act,
-                              "inference.model (--iin)")
+                              "inference.model (--iin)", self.noise_hint)
         if other is not None:
             out.append(other)
         return out

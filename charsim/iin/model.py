@@ -434,10 +434,11 @@ def load_iin(path: str | Path) -> IINNet:
     return net
 
 
-def noise_warning(net: IINNet, sigma_obs: float, sigma_act: float, option: str) -> str | None:
+def noise_warning(net: IINNet, sigma_obs: float, sigma_act: float, option: str,
+                  hint: str | None = None) -> str | None:
     """One line if the pairs' noise (``sigma_obs``, ``sigma_act``) is not the noise ``net``
     was trained at (when its files say it: :func:`trained_noise`); ``option``: where the
-    user names another net."""
+    user names another net; ``hint``: what to do instead, where no option names one."""
     noise = getattr(net, "trained_noise", None)
     here = (float(sigma_obs), float(sigma_act))
     if noise is None or all(abs(a - b) <= 1e-9 for a, b in zip(here, noise)):
@@ -447,8 +448,8 @@ def noise_warning(net: IINNet, sigma_obs: float, sigma_act: float, option: str) 
         return f"{v[0]:g}" if v[0] == v[1] else f"{v[0]:g} (actions {v[1]:g})"
 
     return (f"observer noise {text(here)}, but the IIN was trained at noise {text(noise)}: its "
-            f"accuracy at another noise can be far below its card's (give {option} a net "
-            "trained at this noise)")
+            f"accuracy at another noise can be far below its card's "
+            f"({hint or f'give {option} a net trained at this noise'})")
 
 
 def trained_noise(model_file: str | Path) -> tuple[float, float] | None:

@@ -48,6 +48,11 @@ Emit = Callable[[tuple], None]
 BREAK_AFTER_S = 2.0
 """[s] An attached session being deleted waits this long for its step to come back (SUMO's
 other clients may hold it up for good: a paused sumo-gui) before it breaks it off."""
+# the noise warning's advice in a service session, which cannot name an IIN file
+SERVICE_NOISE_HINT = ("the service runs its shipped IINs only: train one at this noise with "
+                      "charsim train iin --noise, and run it with charsim run --iin")
+STATUS_INTERVAL = 0.25  # [s] wall time between status messages while stepping
+FLUSH_S = 0.008  # [s] longest a built frame waits to go up with the next ones
 
 
 class StepBroken(BaseException):
@@ -55,8 +60,6 @@ class StepBroken(BaseException):
     clients held its step up, or SIGTERM): nothing more is asked of that SUMO; the session
     leaves it, which lets it run on for the others. Killing the worker instead would drop
     the connection, and SUMO ends the simulation for every client when one vanishes."""
-STATUS_INTERVAL = 0.25  # [s] wall time between status messages while stepping
-FLUSH_S = 0.008  # [s] longest a built frame waits to go up with the next ones
 
 
 def _r(v: float, nd: int = 4) -> float:
@@ -122,6 +125,9 @@ class SessionWorker:
             from charsim.pipeline import build_session
 
             self.session = build_session(build_config(self.cfg_dict, source="session"))
+        live = self.session.hooks.get("inference")
+        if live is not None:  # the service takes shipped IINs only: no file to name here
+            live.noise_hint = SERVICE_NOISE_HINT
         # records stream into the run directory in chunks (marked INCOMPLETE until
         # finalised): a worker that is killed loses at most the last chunk
         self.session.record_to(self.run_dir, overwrite=True, in_place=True)
