@@ -1,8 +1,10 @@
 """Scale curve: cost per step vs controlled vehicles (10 ... 1000), full pipeline vs raw SUMO.
 
-One large roundabout built for the run with ``charsim net build`` (6 arms of 800 m, 4
-lanes each way, a 4-lane ring of 150 m radius; big enough to hold 1,000 vehicles; ``--net``
-takes another network, e.g. a town). The scenario is the shipped default one (``--config``
+A town built for the run with ``charsim net build --grid 4x4`` (16 roundabouts of 60 m
+radius with 3-lane rings, joined by 1,200 m roads of 3 lanes each way; 16 entries): big
+enough to hold 1,000 controlled vehicles at once, which the single big roundabout used
+before 2026-12-25 was not (its fill stopped at 565: everything passed one ring, and the
+first vehicles left before the last had entered). ``--net`` takes another network. The scenario is the shipped default one (``--config``
 another): its control (decisions every 0.5 s, the action held between), reward,
 character and inference settings, as ``charsim run`` runs it. For every size N, in its
 own process (libsumo allows one simulation per process), ``demand.controlled_count = N``
@@ -60,13 +62,15 @@ IIN_FLAT = 1.2
 """Online IIN per-vehicle-step cost at 10,000 steps over that at 1,000-2,000, at most."""
 PAIR_WAIT_S = 900.0
 """Longest wait for the other case's turn [s] (then it is taken to have stopped)."""
-TRAVEL_S = 140.0
-"""About how long a vehicle stays in the big network [s] (sizes the arrivals)."""
+TRAVEL_S = 200.0
+"""About how long a vehicle stays in the town [s] (sizes the arrivals)."""
+TOWN = ["--grid", "4x4", "--radius", "60", "--ring-lanes", "3", "--arm-length", "600",
+        "--arm-lanes", "3"]
+"""``charsim net build`` options of the benchmark's town."""
 
 
 def build_net(out: Path) -> Path:
-    cmd = [sys.executable, "-m", "charsim", "net", "build", "--radius", "150", "--ring-lanes", "4",
-           "--arms", "6", "--arm-length", "800", "--arm-lanes", "4", "--out", str(out)]
+    cmd = [sys.executable, "-m", "charsim", "net", "build", *TOWN, "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"net build failed:\n{proc.stdout}\n{proc.stderr}")
@@ -246,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="rounds of pairs; a size's row is its round with the median "
                          "full / raw ratio (the lower one of an even count)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--net", default=None, help=".net.xml [default: a big roundabout, built]")
+    ap.add_argument("--net", default=None, help=".net.xml [default: a 4x4 town, built]")
     ap.add_argument("--config", default="default",
                     help="scenario whose control, reward, character and inference settings "
                          "the pipeline runs (a YAML file or a shipped name) [default: the "
@@ -265,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(x) for x in args.sizes.split(",")]
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as d:
-        net = args.net or str(build_net(Path(d) / "big.net.xml"))
+        net = args.net or str(build_net(Path(d) / "town4x4.net.xml"))
         print(f"{'N':>5} {'ctrl':>6} {'veh':>6} {'full ms':>8} {'SUMO ms':>8} {'raw veh':>7} "
               f"{'raw ms':>7} {'full/raw':>8} {'full/own':>8} {'us/veh':>7}", flush=True)
         from concurrent.futures import ThreadPoolExecutor
