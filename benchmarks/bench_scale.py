@@ -5,10 +5,11 @@ radius with 3-lane rings, joined by 1,200 m roads of 3 lanes each way; 16 entrie
 enough to hold 1,000 controlled vehicles at once, which the single big roundabout used
 before 2026-12-25 was not (its fill stopped at 565: everything passed one ring, and the
 first vehicles left before the last had entered). ``--net`` takes another network. The
-scenario is the shipped default one (``--config`` another): its control (decisions every 0.5 s, the action held between), reward,
-character and inference settings, as ``charsim run`` runs it. For every size N, in its
-own process (libsumo allows one simulation per process), ``demand.controlled_count = N``
-with arrivals sized to keep about N vehicles in the network:
+scenario is the shipped default one (``--config`` another): its control (decisions every
+0.5 s, the action held between), reward, character and inference settings, as ``charsim
+run`` runs it. For every size N, in its own process (libsumo allows one simulation per
+process), ``demand.controlled_count = N`` with arrivals sized to keep about N vehicles
+in the network:
 
 - ``full``: the whole pipeline per step: the shipped policy decides for every controlled
   vehicle, the world observes them, the observer + online IIN (shipped LSTM) update every
